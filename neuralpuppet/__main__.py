@@ -1,0 +1,5 @@
+import sys
+
+from neuralpuppet.cli import main
+
+sys.exit(main())
