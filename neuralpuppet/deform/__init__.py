@@ -1,0 +1,1 @@
+"""The deformation network and its training (paper section 3.2)."""
