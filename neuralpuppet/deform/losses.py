@@ -1,0 +1,166 @@
+"""Losses of the deformation network: Eq. 1 (reconstruction), Eq. 2 (ARAP), Eq. 3 (joints), Eq. 4.
+
+Units, so that the paper's weights lambda_1 = 2500 and lambda_2 = 1e4 mean what they meant
+with the Neural Mesh Renderer:
+
+- images in [0, 1]; L_rec is the squared error *summed* over pixels and channels of one
+  image (Eq. 1 as written), at a reference canvas of 128 x 128, and averaged over the
+  batch. At another canvas size S the per-pixel mean is multiplied by 3 * 128 * 128, so
+  the balance with the regularisers does not change with resolution.
+- vertex coordinates for L_reg and L_joints in NMR's [-1, 1] image space (our normalised
+  [0, 1] coordinates times 2, minus 1): a 1-pixel gap at 128 px is 2 / 128 in these units.
+- L_reg (Eq. 2) and L_joints (Eq. 3) summed as written, per mesh, averaged over the batch.
+
+Beyond the paper, two optional terms help large articulations converge (see
+:class:`LossWeights`): a coarse-to-fine image pyramid, whose blurred coarse levels give a
+limb that moved far from its rest place a gradient towards where it is in the frame, and
+an L2 term on the coverage mask R(V, F, I^1) against the frame's foreground mask.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+
+from neuralpuppet.deform.arap import ArapTerms, arap_energy, joints_energy
+
+REFERENCE_PIXELS = 128 * 128  # L_rec is a sum over a 128 x 128 image (see module doc)
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """Weights of Eq. 4 and of the extra terms.
+
+    Attributes:
+        reg: lambda_1 of Eq. 4 (ARAP), 2500 as in the paper.
+        joints: lambda_2 of Eq. 4, 1e4 as in the paper.
+        mask: weight of the coverage-mask term (0 turns it off; not in the paper).
+        pyramid_levels: number of coarser levels besides the full-resolution one (each halves
+            the size and is blurred with a 1-pixel Gaussian at its own scale).
+        coarse_fraction: fraction of training during which the weight moves from the
+            coarsest level to full resolution; afterwards only full resolution counts.
+    """
+
+    reg: float = 2500.0
+    joints: float = 1e4
+    mask: float = 1.0
+    pyramid_levels: int = 3
+    coarse_fraction: float = 0.4
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def nmr_coordinates(vertices: torch.Tensor) -> torch.Tensor:
+    """Normalised [0, 1] coordinates -> the Neural Mesh Renderer's [-1, 1] space."""
+    return vertices * 2 - 1
+
+
+def _gauss_blur(x: torch.Tensor, sigma: float = 1.0) -> torch.Tensor:
+    radius = max(1, int(round(2.5 * sigma)))
+    t = torch.arange(-radius, radius + 1, dtype=x.dtype, device=x.device)
+    k = torch.exp(-0.5 * (t / sigma) ** 2)
+    k = k / k.sum()
+    C = x.shape[1]
+    x = F.conv2d(F.pad(x, (radius, radius, 0, 0), mode="replicate"), k.view(1, 1, 1, -1).expand(C, 1, 1, -1), groups=C)
+    x = F.conv2d(F.pad(x, (0, 0, radius, radius), mode="replicate"), k.view(1, 1, -1, 1).expand(C, 1, -1, 1), groups=C)
+    return x
+
+
+def pyramid(x: torch.Tensor, levels: int) -> list[torch.Tensor]:
+    """[x, blur(down2(x)), blur(down4(x)), ...]: ``levels`` coarser copies after x itself."""
+    out = [x]
+    cur = x
+    for _ in range(levels):
+        if min(cur.shape[-2:]) < 8:
+            break
+        cur = F.avg_pool2d(cur, 2)
+        out.append(_gauss_blur(cur, 1.0))
+    return out
+
+
+def level_weights(progress: float, num_levels: int, coarse_fraction: float) -> list[float]:
+    """Weights of pyramid levels 0 (full) .. num_levels - 1 (coarsest) at a training progress in [0, 1].
+
+    The weight slides linearly from the coarsest level to level 0 during the first
+    ``coarse_fraction`` of training (two adjacent levels share it), then stays on level 0.
+    """
+    if num_levels <= 1 or coarse_fraction <= 0:
+        return [1.0] + [0.0] * (num_levels - 1)
+    p = min(1.0, max(0.0, progress / coarse_fraction))
+    pos = (num_levels - 1) * (1.0 - p)  # which level is "current"
+    return [max(0.0, 1.0 - abs(level - pos)) for level in range(num_levels)]
+
+
+def reconstruction_loss(rendered: torch.Tensor, target: torch.Tensor, weights: list[float] | None = None) -> torch.Tensor:
+    """L_rec of Eq. 1, per image summed over a 128 x 128 reference canvas, averaged over the batch.
+
+    Args:
+        rendered: (B, C, H, W) in [0, 1].
+        target: (B, C, H, W) in [0, 1].
+        weights: per pyramid level (see :func:`level_weights`); None is full resolution only.
+
+    Returns:
+        scalar tensor.
+    """
+    weights = weights or [1.0]
+    scale = rendered.shape[1] * REFERENCE_PIXELS
+    levels = len(weights) - 1
+    total = rendered.new_zeros(())
+    pr, pt = pyramid(rendered, levels), pyramid(target, levels)
+    for w, r, t in zip(weights, pr, pt):
+        if w > 0:
+            total = total + w * scale * F.mse_loss(r, t)
+    return total
+
+
+@dataclass
+class LossTerms:
+    """The terms of Eq. 4 for one batch (each a scalar tensor)."""
+
+    total: torch.Tensor
+    rec: torch.Tensor
+    reg: torch.Tensor
+    joints: torch.Tensor
+    mask: torch.Tensor
+
+    def items(self) -> dict[str, float]:
+        return {k: float(getattr(self, k).detach()) for k in ("total", "rec", "reg", "joints", "mask")}
+
+
+def deformation_loss(
+    rendered_rgb: torch.Tensor,
+    rendered_mask: torch.Tensor,
+    frames: torch.Tensor,
+    frame_masks: torch.Tensor | None,
+    vertices: torch.Tensor,
+    arap: ArapTerms,
+    joints: torch.Tensor,
+    weights: LossWeights,
+    progress: float = 1.0,
+) -> LossTerms:
+    """L_total of Eq. 4 (plus the optional mask term).
+
+    Args:
+        rendered_rgb: (B, 3, S, S) rendering R(V_pred, F, I_uv) over the frames' background.
+        rendered_mask: (B, 1, S, S) coverage R(V_pred, F, I^1).
+        frames: (B, 3, S, S) input frames x.
+        frame_masks: (B, 1, S, S) foreground masks of the frames, or None.
+        vertices: (B, V, 2) predicted vertices, normalised [0, 1] coordinates.
+        arap: rest-mesh terms with ``rest`` in NMR [-1, 1] coordinates.
+        joints: (J, 2) int64 joint vertex pairs.
+        progress: training progress in [0, 1] (drives the coarse-to-fine schedule).
+    """
+    lw = level_weights(progress, weights.pyramid_levels + 1, weights.coarse_fraction)
+    rec = reconstruction_loss(rendered_rgb, frames, lw)
+    v_nmr = nmr_coordinates(vertices)
+    reg = arap_energy(arap, v_nmr, reduction="sum").mean()
+    jl = joints_energy(v_nmr, joints).mean()
+    if frame_masks is not None and weights.mask > 0:
+        mk = reconstruction_loss(rendered_mask, frame_masks, lw)
+    else:
+        mk = rec.new_zeros(())
+    total = rec + weights.reg * reg + weights.joints * jl + weights.mask * mk
+    return LossTerms(total=total, rec=rec, reg=reg, joints=jl, mask=mk)

@@ -1,0 +1,190 @@
+"""The deformation network (paper section 3.2, Figure 2): image -> latent -> vertex offsets.
+
+Encoder E: a convolutional network from a frame x (B, 3, S, S) to a latent z (B, Z).
+Decoder D: fully connected layers from z to vertex offsets (B, V, 2), added to the rest
+vertices \\hat V. The predicted vertices go to the renderer with the puppet's faces and atlas.
+
+All positions here are normalised canvas coordinates: (0, 0) top-left, (1, 1) bottom-right
+(see docs/CONVENTIONS.md).
+
+Beyond the paper (both optional, on by default, see :class:`DeformConfig`):
+
+- CoordConv input: two channels holding x and y are appended to the image, which helps a
+  convolutional encoder regress absolute positions (Liu et al. 2018).
+- Part-rigid head: besides the free per-vertex offsets, the decoder predicts one rotation
+  and translation per part, about the part's rest centroid. Offsets are then
+  ``rigid_k(\\hat v) - \\hat v + free``. This is still a fully connected decoder of vertex
+  offsets, but a limb's whole silhouette gradient now moves the limb as one piece, which
+  is what makes large articulations converge from the rest pose.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+from neuralpuppet.errors import InputError
+
+
+@dataclass(frozen=True)
+class DeformConfig:
+    """Architecture of the deformation network.
+
+    Attributes:
+        canvas_size: S, the side of the square input frames (a power of two, 32 to 512).
+        latent_dim: Z, size of the bottleneck z. 64 by default: enough for a few dozen
+            joints' angles, small enough that in-betweening by interpolation stays smooth.
+        encoder_base_channels: channels of the first conv; doubles each stride-2 level.
+            16 keeps a batch of 16 frames at 128 x 128 near 50 ms forward plus backward on
+            2 CPU cores (32 costs about three times that).
+        encoder_max_channels: cap on channels.
+        decoder_hidden: widths of the fully connected decoder's hidden layers.
+        part_rigid: add the per-part rotation and translation head (see module doc).
+        coordconv: append x, y coordinate channels to the input image.
+    """
+
+    canvas_size: int = 128
+    latent_dim: int = 64
+    encoder_base_channels: int = 16
+    encoder_max_channels: int = 256
+    decoder_hidden: tuple[int, ...] = (256, 512)
+    part_rigid: bool = True
+    coordconv: bool = True
+
+    def __post_init__(self) -> None:
+        S = self.canvas_size
+        if S < 32 or S > 512 or S & (S - 1):
+            raise InputError(f"canvas_size must be a power of two from 32 to 512, got {S}")
+        if self.latent_dim < 1:
+            raise InputError(f"latent_dim must be positive, got {self.latent_dim}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["decoder_hidden"] = list(self.decoder_hidden)
+        return d
+
+    @staticmethod
+    def from_dict(d: dict) -> "DeformConfig":
+        d = dict(d)
+        d["decoder_hidden"] = tuple(d.get("decoder_hidden", (256, 512)))
+        return DeformConfig(**d)
+
+
+class Encoder(nn.Module):
+    """E: (B, 3, S, S) in [0, 1] -> z (B, Z).
+
+    Stride-2 4x4 convs down to 4 x 4 (one level per halving), with an extra 3x3 conv at the
+    levels of 16 x 16 and below where it is cheap, GroupNorm (batch statistics would tie
+    a frame's latent to its batch), LeakyReLU; then one linear layer to z.
+    """
+
+    def __init__(self, config: DeformConfig):
+        super().__init__()
+        self.config = config
+        levels = int(math.log2(config.canvas_size // 4))
+        c_in = 3 + (2 if config.coordconv else 0)
+        layers: list[nn.Module] = []
+        c = config.encoder_base_channels
+        for k in range(levels):
+            c_out = min(config.encoder_base_channels * 2**k, config.encoder_max_channels)
+            layers += [
+                nn.Conv2d(c_in, c_out, 4, stride=2, padding=1),
+                nn.GroupNorm(min(8, c_out), c_out),
+                nn.LeakyReLU(0.2, inplace=True),
+            ]
+            if config.canvas_size >> (k + 1) <= 16:
+                layers += [
+                    nn.Conv2d(c_out, c_out, 3, padding=1),
+                    nn.GroupNorm(min(8, c_out), c_out),
+                    nn.LeakyReLU(0.2, inplace=True),
+                ]
+            c_in = c = c_out
+        self.features = nn.Sequential(*layers)
+        self.to_latent = nn.Linear(c * 16, config.latent_dim)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        B, C, H, W = images.shape
+        S = self.config.canvas_size
+        if C != 3 or H != S or W != S:
+            raise InputError(f"encoder input must be (B, 3, {S}, {S}), got {tuple(images.shape)}")
+        x = images * 2 - 1
+        if self.config.coordconv:
+            ys = torch.linspace(-1, 1, H, device=x.device, dtype=x.dtype)
+            xs = torch.linspace(-1, 1, W, device=x.device, dtype=x.dtype)
+            gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+            x = torch.cat([x, gx.expand(B, 1, H, W), gy.expand(B, 1, H, W)], 1)
+        h = self.features(x)  # (B, c, 4, 4)
+        return self.to_latent(h.flatten(1))  # (B, Z)
+
+
+class Decoder(nn.Module):
+    """D: z (B, Z) -> vertices (B, V, 2) = rest + offsets.
+
+    The last layers start at zero, so an untrained decoder returns the rest pose.
+    """
+
+    def __init__(self, config: DeformConfig, rest: np.ndarray, vertex_part: np.ndarray, num_parts: int):
+        super().__init__()
+        self.config = config
+        rest_t = torch.as_tensor(np.asarray(rest), dtype=torch.float32)  # (V, 2)
+        part_t = torch.as_tensor(np.asarray(vertex_part), dtype=torch.long)  # (V,)
+        self.register_buffer("rest", rest_t)
+        self.register_buffer("vertex_part", part_t)
+        counts = torch.bincount(part_t, minlength=num_parts).clamp(min=1).float()
+        centroids = torch.zeros(num_parts, 2).index_add(0, part_t, rest_t) / counts[:, None]
+        self.register_buffer("part_centroid", centroids)  # (P, 2)
+        self.num_parts = num_parts
+        V = rest_t.shape[0]
+        dims = (config.latent_dim, *config.decoder_hidden)
+        mlp: list[nn.Module] = []
+        for a, b in zip(dims[:-1], dims[1:]):
+            mlp += [nn.Linear(a, b), nn.LeakyReLU(0.2, inplace=True)]
+        self.hidden = nn.Sequential(*mlp)
+        self.to_offsets = nn.Linear(dims[-1], V * 2)
+        nn.init.zeros_(self.to_offsets.weight)
+        nn.init.zeros_(self.to_offsets.bias)
+        if config.part_rigid:
+            self.to_rigid = nn.Linear(dims[-1], num_parts * 3)  # (angle, tx, ty) per part
+            nn.init.zeros_(self.to_rigid.weight)
+            nn.init.zeros_(self.to_rigid.bias)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        B = z.shape[0]
+        h = self.hidden(z)
+        V = self.rest.shape[0]
+        offsets = self.to_offsets(h).view(B, V, 2)  # (B, V, 2)
+        verts = self.rest + offsets
+        if self.config.part_rigid:
+            rigid = self.to_rigid(h).view(B, self.num_parts, 3)  # (B, P, 3)
+            angle = rigid[..., 0][:, self.vertex_part]  # (B, V)
+            shift = rigid[..., 1:][:, self.vertex_part]  # (B, V, 2)
+            c, s = torch.cos(angle), torch.sin(angle)
+            rel = self.rest - self.part_centroid[self.vertex_part]  # (V, 2)
+            rotated = torch.stack([c * rel[:, 0] - s * rel[:, 1], s * rel[:, 0] + c * rel[:, 1]], -1)
+            verts = verts + (rotated - rel) + shift
+        return verts  # (B, V, 2)
+
+
+class DeformationNetwork(nn.Module):
+    """v = D(E(x)): the encoder and decoder together, with the puppet's rest pose inside."""
+
+    def __init__(self, config: DeformConfig, rest: np.ndarray, vertex_part: np.ndarray, num_parts: int):
+        super().__init__()
+        self.config = config
+        self.encoder = Encoder(config)
+        self.decoder = Decoder(config, rest, vertex_part, num_parts)
+
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, S, S) -> z (B, Z)."""
+        return self.encoder(images)
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        """z (B, Z) -> vertices (B, V, 2), normalised canvas coordinates."""
+        return self.decoder(z)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.decode(self.encode(images))
