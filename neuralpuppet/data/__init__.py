@@ -1,0 +1,1 @@
+"""Frames in (loading, normalising, splitting) and procedural characters with ground truth."""
