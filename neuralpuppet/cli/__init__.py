@@ -19,6 +19,8 @@ from neuralpuppet.errors import NeuralPuppetError
 COMMANDS: tuple[str, ...] = (
     "demo",
     "puppet",
+    "frames",
+    "synth",
 )
 
 

@@ -1,0 +1,100 @@
+"""``neuralpuppet frames``: load a character's frames, show them on a contact sheet, split them."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import warnings
+
+import numpy as np
+
+from neuralpuppet.errors import InputError
+
+
+def parse_color(text: str) -> tuple[int, int, int]:
+    """``"255,255,255"``, ``"#ffffff"``, ``"white"`` or ``"black"`` -> (r, g, b)."""
+    t = text.strip().lower()
+    named = {"white": (255, 255, 255), "black": (0, 0, 0), "grey": (128, 128, 128), "gray": (128, 128, 128)}
+    if t in named:
+        return named[t]
+    try:
+        if t.startswith("#") and len(t) == 7:
+            return tuple(int(t[i:i + 2], 16) for i in (1, 3, 5))  # type: ignore[return-value]
+        vals = tuple(int(v) for v in t.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != 3 or min(vals) < 0 or max(vals) > 255:
+        raise InputError(f"--background {text!r}: expected R,G,B (0..255), #rrggbb, white or black")
+    return vals  # type: ignore[return-value]
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "frames",
+        help="load frames (folder, video, GIF, sprite sheet), write a contact sheet, split train/test",
+        description="Load and normalise a character's frames the way every later command does: composite "
+        "over the background colour, fit all frames into the square canvas with one shared transform, "
+        "and split them 70/30 into train and test. Non-image files in a folder are skipped with a warning.",
+    )
+    p.add_argument("source", help="folder of images, video / animated GIF, or sprite sheet (with --grid or --cell)")
+    p.add_argument("--out", required=True, help="contact sheet to write (PNG)")
+    p.add_argument("--size", type=int, default=128, help="side of the square training canvas (default 128)")
+    p.add_argument("--background", type=parse_color, default=(255, 255, 255),
+                   help="background colour: R,G,B, #rrggbb, white or black (default white)")
+    grid = p.add_mutually_exclusive_group()
+    grid.add_argument("--grid", metavar="ROWSxCOLS", help="cut SOURCE as a sprite sheet of this many rows and columns")
+    grid.add_argument("--cell", metavar="WxH", help="cut SOURCE as a sprite sheet of cells of this size (or N for NxN)")
+    p.add_argument("--margin", type=float, default=0.05, help="free border of the canvas, fraction of its side (default 0.05)")
+    p.add_argument("--fit", choices=("content", "frame"), default="content",
+                   help="fit the union box of the character over all frames (content, default) or the full frames")
+    p.add_argument("--max-frames", type=int, default=None, help="keep only the first N frames")
+    p.add_argument("--seed", type=int, default=0, help="seed of the train/test split (default 0)")
+    p.add_argument("--train-fraction", type=float, default=0.7, help="share of frames for training (default 0.7)")
+    p.add_argument("--run", metavar="RUN_DIR", default=None,
+                   help="also write RUN_DIR/manifest.json (frames, transform, split) for later commands")
+    p.add_argument("--columns", type=int, default=None, help="contact sheet columns (default about sqrt(N))")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from neuralpuppet.data.contact import contact_sheet
+    from neuralpuppet.data.frames import load_frames
+    from neuralpuppet.data.split import split_indices, write_manifest
+    from neuralpuppet.utils.io import write_image
+
+    sheet_grid = args.grid if args.grid else (f"cell:{args.cell}" if args.cell else None)
+    load = {"canvas_size": args.size, "background": list(args.background), "sheet_grid": sheet_grid,
+            "margin": args.margin, "fit": args.fit, "max_frames": args.max_frames}
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        fs = load_frames(args.source, **load)
+    for w in caught:
+        print(f"warning: {w.message}", file=sys.stderr)
+    train, test = split_indices(len(fs), seed=args.seed, train_fraction=args.train_fraction)
+    is_train = np.zeros(len(fs), bool)
+    is_train[train] = True
+    labels = [f"{i} {'train' if is_train[i] else 'test'}" for i in range(len(fs))]
+    write_image(args.out, contact_sheet(list(fs.images), columns=args.columns, labels=labels))
+    if args.run:
+        write_manifest(args.run, fs, (train, test), args.source, seed=args.seed,
+                       train_fraction=args.train_fraction, load=load)
+
+    s = fs.summary()
+    sizes = ", ".join(f"{w}x{h}" for w, h in s["source_sizes"])
+    t = fs.transform
+    print(f"frames: {s['frames']} from {args.source}")
+    print(f"source sizes: {sizes}" + (" (different sizes: one shared transform, top-left corners aligned)"
+                                      if len(s["source_sizes"]) > 1 else ""))
+    print(f"canvas: {t.canvas_size}x{t.canvas_size}, scale {t.scale:.4g}, offset ({t.offset[0]:.2f}, {t.offset[1]:.2f})")
+    if s["masks_estimated"]:
+        print(f"masks: {s['masks_from_alpha']} from alpha, {s['masks_estimated']} estimated from the difference "
+              f"to the background colour {tuple(fs.background)}")
+    else:
+        print(f"masks: {s['masks_from_alpha']} from alpha")
+    print(f"split (seed {args.seed}): {len(train)} train, {len(test)} test; test frames: "
+          + (", ".join(str(i) for i in test) or "none"))
+    print(f"contact sheet: {args.out}")
+    if args.run:
+        print(f"manifest: {args.run}/manifest.json")
+    return 0
