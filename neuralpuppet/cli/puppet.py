@@ -1,0 +1,122 @@
+"""``neuralpuppet puppet build|show|info``: make a layered puppet from a segmented frame."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+
+from neuralpuppet.errors import InputError
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("puppet", help="build, show and inspect a layered puppet (paper section 3.1)",
+                              description="Build, show and inspect a layered deformable puppet.")
+    sub = p.add_subparsers(dest="puppet_command", metavar="ACTION", required=True)
+
+    b = sub.add_parser(
+        "build", help="build a puppet folder from a segmented reference frame",
+        description="Build a puppet from a reference frame and its parts: a label map image, a folder of "
+        "per-part masks (00_body.png, 01_head.png...), or a layered .psd/.ora file (one part per layer).",
+    )
+    b.add_argument("--image", metavar="REF", help="reference frame (optional for .psd/.ora: their composite is used)")
+    b.add_argument("--parts", metavar="PARTS", required=True, help="label map image, mask folder, .psd or .ora file")
+    b.add_argument("--order", metavar="NAME,NAME,...",
+                   help="part names back to front; label i is the i-th name; for colour label maps name=#rrggbb")
+    b.add_argument("--out", metavar="DIR", required=True, help="puppet folder to write")
+    b.add_argument("--force", action="store_true", help="overwrite the output folder if it exists")
+    b.add_argument("--joints", metavar="FILE", help="JSON file adding, moving or removing joints by part names")
+    size = b.add_mutually_exclusive_group()
+    size.add_argument("--edge-length", metavar="PX", type=float, default=8.0, help="target triangle edge length in pixels (default 8)")
+    size.add_argument("--target-vertices", metavar="N", type=int, help="choose the edge length for about N vertices in all")
+    b.add_argument("--subdivide", metavar="N", type=int, default=0, help="midpoint subdivision steps (default 0)")
+    b.add_argument("--triangulator", choices=("delaunay", "triangle"), default="delaunay",
+                   help="delaunay: built in (default); triangle: Shewchuk's Triangle (pip install 'neuralpuppet[triangle]', non-commercial licence)")
+    b.add_argument("--min-angle", metavar="DEG", type=float, default=25.0, help="smallest triangle angle, 20..30 (default 25)")
+    b.add_argument("--simplify", metavar="PX", type=float, default=0.5, help="outline simplification tolerance (default 0.5)")
+    b.add_argument("--grow-under", metavar="PX", type=int,
+                   help="grow parts under the parts in front so touching parts overlap (default: 3 for label maps, else 0)")
+    b.set_defaults(func=cmd_build)
+
+    s = sub.add_parser("show", help="draw the wireframe, joints, draw order and atlas into a PNG")
+    s.add_argument("dir", metavar="DIR", help="puppet folder")
+    s.add_argument("--out", metavar="PNG", required=True, help="preview image to write")
+    s.add_argument("--scale", type=float, help="upscaling factor (default: reference about 512 px tall)")
+    s.set_defaults(func=cmd_show)
+
+    i = sub.add_parser("info", help="print parts, sizes, joints and mesh quality")
+    i.add_argument("dir", metavar="DIR", help="puppet folder")
+    i.add_argument("--json", action="store_true", help="print one JSON object")
+    i.set_defaults(func=cmd_info)
+    return p
+
+
+def _print_warnings(caught) -> None:
+    for w in caught:
+        print(f"warning: {w.message}", file=sys.stderr)
+
+
+def cmd_build(args: argparse.Namespace) -> int:
+    from neuralpuppet.puppet.build import BuildSettings, build_puppet, read_joints_file
+    from neuralpuppet.puppet.model import save_puppet
+    from neuralpuppet.puppet.sources import parse_order, read_parts
+    from neuralpuppet.utils.io import atomic_dir
+
+    out = Path(args.out)
+    if out.exists() and not args.force:
+        raise InputError(f"{out}: output folder exists (use --force to overwrite)")
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a folder")
+    settings = BuildSettings(
+        target_edge_px=args.edge_length,
+        target_vertices=args.target_vertices,
+        min_angle_deg=args.min_angle,
+        subdivide=args.subdivide,
+        triangulator=args.triangulator,
+        simplify_px=args.simplify,
+        grow_under_px=args.grow_under,
+    ).validate()
+    t0 = time.perf_counter()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            joints = read_joints_file(args.joints) if args.joints else None
+            source = read_parts(args.parts, args.image, parse_order(args.order))
+            puppet = build_puppet(source, settings, joints)
+        finally:
+            _print_warnings(caught)
+    with atomic_dir(out, force=args.force) as tmp:
+        save_puppet(puppet, tmp)
+    print(
+        f"wrote {out}: {len(puppet.part_names)} parts, {puppet.num_vertices} vertices, {puppet.num_faces} triangles, "
+        f"{len(puppet.joints)} joints ({time.perf_counter() - t0:.2f} s)"
+    )
+    return 0
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    from neuralpuppet.puppet.model import load_puppet
+    from neuralpuppet.puppet.show import preview
+    from neuralpuppet.utils.io import write_image
+
+    if args.scale is not None and not 0 < args.scale <= 16:
+        raise InputError(f"--scale must lie in (0, 16], got {args.scale}")
+    puppet = load_puppet(args.dir)
+    out = Path(args.out)
+    if out.suffix.lower() != ".png":
+        raise InputError(f"{out}: the preview is written as PNG; give a .png file name")
+    write_image(out, preview(puppet, args.scale))
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    from neuralpuppet.puppet.info import describe, format_summary
+    from neuralpuppet.puppet.model import load_puppet
+
+    info = describe(load_puppet(args.dir))
+    print(json.dumps(info) if args.json else format_summary(info))
+    return 0

@@ -1,0 +1,510 @@
+"""Build a layered deformable puppet from one segmented reference frame (paper section 3.1).
+
+Pipeline (:func:`build_puppet`):
+
+1. check the parts (size, empty, one piece; specks under ``min_speck_px`` dropped with a
+   warning), optionally grow label-map parts under the parts in front of them;
+2. hinge joints: for every pair of overlapping masks, one at the centroid of the overlap,
+   then the edits of a joints file (add, move, remove by part names);
+3. per part: mask -> simplified polygon with holes -> quality triangulation with the
+   joints as vertices (every angle >= ``min_angle_deg``, edges about ``target_edge_px``);
+4. optional midpoint subdivision (``subdivide`` times);
+5. textures (layered file, or the reference with hidden areas inpainted from the part's
+   own visible colours), packed into one atlas; UVs.
+
+The result is one packed mesh whose connected components are the parts, back to front,
+and joints that are pairs of vertices of different parts at identical rest positions.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import shapely
+from scipy import ndimage
+from shapely.ops import nearest_points
+
+from neuralpuppet import __version__
+from neuralpuppet.errors import InputError, PuppetError
+from neuralpuppet.geometry.mesh import connected_components, mask_quality, midpoint_subdivide, min_angle_deg
+from neuralpuppet.geometry.polygon import mask_pieces, mask_to_polygon, pixel_region, remove_specks
+from neuralpuppet.geometry.triangulate import BACKENDS, triangulate_polygon
+from neuralpuppet.puppet.atlas import pack_atlas, vertex_uvs
+from neuralpuppet.puppet.inpaint import fill_hidden
+from neuralpuppet.puppet.model import Puppet
+from neuralpuppet.puppet.sources import PartSource, from_arrays
+from neuralpuppet.utils.io import read_json
+
+
+class PuppetWarning(UserWarning):
+    """Something the user should know about a built puppet (a part without joint...)."""
+
+
+@dataclass(frozen=True)
+class BuildSettings:
+    """How a puppet is built. Saved in ``Puppet.meta["settings"]``.
+
+    Attributes:
+        target_edge_px: target triangle edge length in reference pixels; 8 gives a 128 px
+            character a few hundred vertices.
+        target_vertices: if set, ``target_edge_px`` is ignored and chosen so the whole
+            puppet (after subdivision) has about this many vertices.
+        min_angle_deg: smallest angle allowed in any triangle (at least 20, at most 30).
+        subdivide: midpoint subdivision steps after triangulation (each x4 triangles).
+        triangulator: "delaunay" (built in) or "triangle" (optional, non-commercial).
+        simplify_px: Douglas-Peucker tolerance of the part outlines, in pixels.
+        grow_under_px: grow each part this far under the parts in front of it (into their
+            masks only), so that touching parts overlap and get a joint; None = 3 for label
+            maps (which cannot hold overlaps) and 0 for every other input.
+        min_speck_px: pieces and holes smaller than this are dropped with a warning.
+        min_overlap_px: two parts overlapping in fewer pixels get no automatic joint.
+        atlas_pad_px: edge-colour padding around each part in the atlas.
+    """
+
+    target_edge_px: float = 8.0
+    target_vertices: int | None = None
+    min_angle_deg: float = 25.0
+    subdivide: int = 0
+    triangulator: str = "delaunay"
+    simplify_px: float = 0.5
+    grow_under_px: int | None = None
+    min_speck_px: int = 4
+    min_overlap_px: int = 2
+    atlas_pad_px: int = 4
+
+    def validate(self) -> "BuildSettings":
+        """Raise InputError naming the first bad setting; return self."""
+        checks = [
+            (self.target_edge_px > 0 and math.isfinite(self.target_edge_px), f"--edge-length must be > 0 pixels, got {self.target_edge_px}"),
+            (self.target_vertices is None or self.target_vertices >= 3, f"--target-vertices must be >= 3, got {self.target_vertices}"),
+            (20 <= self.min_angle_deg <= 30, f"--min-angle must lie in [20, 30] degrees, got {self.min_angle_deg}"),
+            (0 <= self.subdivide <= 4, f"--subdivide must lie in [0, 4], got {self.subdivide}"),
+            (self.triangulator in BACKENDS, f"--triangulator must be one of {', '.join(BACKENDS)}, got {self.triangulator!r}"),
+            (0 <= self.simplify_px <= 1, f"--simplify must lie in [0, 1] pixels, got {self.simplify_px}"),
+            (self.grow_under_px is None or 0 <= self.grow_under_px <= 64, f"--grow-under must lie in [0, 64] pixels, got {self.grow_under_px}"),
+            (self.min_speck_px >= 0, f"min_speck_px must be >= 0, got {self.min_speck_px}"),
+            (self.min_overlap_px >= 1, f"min_overlap_px must be >= 1, got {self.min_overlap_px}"),
+            (0 <= self.atlas_pad_px <= 64, f"atlas_pad_px must lie in [0, 64], got {self.atlas_pad_px}"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise InputError(msg)
+        return self
+
+
+# ---- joints files ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class JointEdit:
+    parts: tuple[str, str]
+    at: tuple[float, float] | None  # None = remove
+    where: str
+
+
+def read_joints_file(path: str | Path) -> tuple[bool, list[JointEdit]]:
+    """Parse a joints file.
+
+    Format (JSON; positions in reference pixels, pixel centres at +0.5)::
+
+        {"auto": true,
+         "joints": [{"parts": ["torso", "head"], "at": [64.0, 30.5]},
+                    {"parts": ["torso", "tail"], "remove": true}]}
+
+    ``at`` adds the joint or moves the automatic one; ``remove`` deletes it; ``"auto":
+    false`` starts from no joints at all.
+
+    Returns:
+        (auto, edits).
+
+    Raises:
+        InputError: missing file, bad JSON or a malformed entry (named by its index).
+    """
+    doc = read_json(path)
+    p = str(path)
+    if isinstance(doc, list):
+        doc = {"joints": doc}
+    if not isinstance(doc, dict) or not isinstance(doc.get("joints", []), list):
+        raise InputError(f"{p}: expected an object with a 'joints' list")
+    unknown = set(doc) - {"auto", "joints", "version"}
+    if unknown:
+        raise InputError(f"{p}: unknown key {sorted(unknown)[0]!r} (expected 'auto' and 'joints')")
+    auto = doc.get("auto", True)
+    if not isinstance(auto, bool):
+        raise InputError(f"{p}: 'auto' must be true or false")
+    edits = []
+    for i, e in enumerate(doc.get("joints", [])):
+        where = f"{p}: joints[{i}]"
+        if not isinstance(e, dict):
+            raise InputError(f"{where}: expected an object {{'parts': [a, b], 'at': [x, y]}}")
+        bad = set(e) - {"parts", "at", "remove"}
+        if bad:
+            raise InputError(f"{where}: unknown key {sorted(bad)[0]!r} (expected 'parts' with 'at' or 'remove')")
+        parts = e.get("parts")
+        if not (isinstance(parts, list) and len(parts) == 2 and all(isinstance(n, str) for n in parts) and parts[0] != parts[1]):
+            raise InputError(f"{where}: 'parts' must be two different part names")
+        if e.get("remove") is True:
+            if "at" in e:
+                raise InputError(f"{where}: give either 'at' or 'remove', not both")
+            edits.append(JointEdit((parts[0], parts[1]), None, where))
+            continue
+        at = e.get("at")
+        if not (isinstance(at, list) and len(at) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in at)):
+            raise InputError(f"{where}: 'at' must be [x, y] in reference pixels (or use \"remove\": true)")
+        edits.append(JointEdit((parts[0], parts[1]), (float(at[0]), float(at[1])), where))
+    return auto, edits
+
+
+# ---- the builder -----------------------------------------------------------------------------
+
+
+def build_puppet_from_masks(
+    reference_rgba: np.ndarray,
+    parts: list[tuple[str, np.ndarray]],
+    settings: BuildSettings | None = None,
+    textures: list[np.ndarray | None] | None = None,
+    joints: tuple[bool, list[JointEdit]] | None = None,
+) -> Puppet:
+    """Build a puppet from in-memory masks (no files): for tests and generated data.
+
+    Args:
+        reference_rgba: (H, W, 4) uint8 RGBA reference frame (RGB (H, W, 3) is accepted).
+        parts: (name, (H, W) bool amodal mask), back to front.
+        settings: build settings (defaults if None).
+        textures: optional per-part (H, W, 4) uint8 full textures (None = inpaint).
+        joints: optional (auto, edits) as returned by :func:`read_joints_file`.
+    """
+    ref = np.asarray(reference_rgba)
+    if ref.ndim == 3 and ref.shape[2] == 3:
+        ref = np.concatenate([ref, np.full(ref.shape[:2] + (1,), 255, dtype=ref.dtype)], axis=2)
+    if ref.dtype != np.uint8 or ref.ndim != 3 or ref.shape[2] != 4:
+        raise InputError(f"reference must be (H, W, 4) uint8, got {ref.shape} {ref.dtype}")
+    return build_puppet(from_arrays(ref, parts, textures), settings, joints)
+
+
+def build_puppet(
+    source: PartSource,
+    settings: BuildSettings | None = None,
+    joints: tuple[bool, list[JointEdit]] | None = None,
+) -> Puppet:
+    """Build a puppet from a segmented reference frame.
+
+    Warnings (a part without joint, dropped specks...) are issued as :class:`PuppetWarning`
+    and recorded in ``meta["warnings"]``.
+
+    Raises:
+        PuppetError: an empty part, a part in several pieces, a bad joint.
+        InputError: bad settings, masks of the wrong size.
+    """
+    t_start = time.perf_counter()
+    settings = (settings or BuildSettings()).validate()
+    notes: list[str] = list(source.warnings)
+    ref = source.reference
+    H, W = ref.shape[:2]
+    layers = source.parts
+    if not layers:
+        raise PuppetError(f"{source.path or 'parts'}: no parts to build a puppet from")
+    names = [l.name for l in layers]
+    for l in layers:
+        if not l.name or l.name != l.name.strip():
+            raise InputError(f"{l.origin}: part names must be non-empty without surrounding spaces, got {l.name!r}")
+        if names.count(l.name) > 1:
+            raise InputError(f"{l.origin}: part name {l.name!r} is used twice; part names must be unique")
+        if l.mask.shape != (H, W):
+            raise InputError(f"{l.origin}: mask is {l.mask.shape[1]}x{l.mask.shape[0]} but the image is {W}x{H}; they must match")
+        if l.texture is not None and l.texture.shape != (H, W, 4):
+            raise InputError(f"{l.origin}: texture must be {W}x{H} RGBA, got {l.texture.shape}")
+
+    # 1. clean masks
+    masks = []
+    for l in layers:
+        m, n_specks, n_holes = remove_specks(np.asarray(l.mask, dtype=bool), settings.min_speck_px)
+        if n_specks:
+            notes.append(f"{l.origin}: dropped {n_specks} speck(s) smaller than {settings.min_speck_px} px from part {l.name!r}")
+        if n_holes:
+            notes.append(f"{l.origin}: filled {n_holes} hole(s) smaller than {settings.min_speck_px} px in part {l.name!r}")
+        if not m.any():
+            extra = f" (only specks smaller than {settings.min_speck_px} px)" if l.mask.any() else ""
+            raise PuppetError(f"{l.origin}: part {l.name!r} is empty{extra}; draw it or remove it from the order")
+        labels, sizes = mask_pieces(m)
+        if len(sizes) > 1 and source.modal:
+            joined = join_under_front(m, layers, masks_in=[np.asarray(x.mask, dtype=bool) for x in layers], k=len(masks))
+            if joined is not None:
+                notes.append(f"{l.origin}: part {l.name!r} is cut in {len(sizes)} pieces by the parts in front of it; joined them underneath")
+                m = joined
+                labels, sizes = mask_pieces(m)
+        if len(sizes) > 1:
+            order = np.argsort(-sizes)
+            ys, xs = np.nonzero(labels == order[1] + 1)
+            raise PuppetError(
+                f"{l.origin}: part {l.name!r} is in {len(sizes)} separate pieces "
+                f"({', '.join(str(int(s)) for s in sizes[order][:4])} px; the second near x={xs.mean():.0f}, y={ys.mean():.0f}): "
+                f"split it into separate parts or connect the pieces"
+            )
+        masks.append(m)
+    grow = settings.grow_under_px if settings.grow_under_px is not None else (3 if source.modal else 0)
+    if grow:
+        masks = grow_under(masks, grow)
+
+    # 2. polygons and joints
+    polys = [mask_to_polygon(m, settings.simplify_px) for m in masks]
+    joint_list = _find_joints(masks, settings.min_overlap_px)
+    joint_list = _edit_joints(joint_list, joints, names, polys, masks)
+    joint_list = _place_joints(joint_list, polys, names, notes)
+    has_joint = {k for (a, b, _) in joint_list for k in (a, b)}
+    if len(layers) > 1:
+        for k, n in enumerate(names):
+            if k not in has_joint:
+                notes.append(f"{layers[k].origin}: part {n!r} overlaps no other part, so it gets no joint (it will move freely)")
+
+    # 3. triangulate (choosing the edge length for a vertex budget if asked)
+    h = settings.target_edge_px
+    if settings.target_vertices:
+        budget = settings.target_vertices / 4.0**settings.subdivide
+        area = sum(p.area for p in polys)
+        h = max(math.sqrt(area / (0.75 * budget)), 0.5)
+        for _ in range(3):
+            meshes = _triangulate_all(polys, joint_list, h, settings)
+            n = sum(len(m.vertices) for m in meshes)
+            if abs(n - budget) <= 0.1 * budget:
+                break
+            h = max(h * math.sqrt(n / budget), 0.5)
+    meshes = _triangulate_all(polys, joint_list, h, settings)
+
+    # pack: parts back to front
+    verts, faces, vpart, offsets = [], [], [], []
+    base = 0
+    for k, m in enumerate(meshes):
+        if not m.complete:
+            notes.append(f"{layers[k].origin}: mesh refinement of part {names[k]!r} stopped at its limit; some triangles may be below the size/angle targets")
+        offsets.append(base)
+        verts.append(m.vertices)
+        faces.append(m.faces + base)
+        vpart.append(np.full(len(m.vertices), k, dtype=np.int64))
+        base += len(m.vertices)
+    V = np.concatenate(verts)
+    F = np.concatenate(faces)
+    VP = np.concatenate(vpart)
+    J = np.array(
+        [[offsets[a] + meshes[a].steiner[ia], offsets[b] + meshes[b].steiner[ib]] for (a, b, _), (ia, ib) in zip(joint_list, _steiner_slots(joint_list, len(meshes)))],
+        dtype=np.int64,
+    ).reshape(-1, 2)
+
+    # 4. subdivision
+    for _ in range(settings.subdivide):
+        V, F, parents = midpoint_subdivide(V, F)
+        VP = VP[parents[:, 0]]
+
+    # 5. textures and atlas
+    textures, keep_alpha = [], []
+    for k, l in enumerate(layers):
+        if l.texture is not None:
+            textures.append(l.texture)
+            keep_alpha.append(True)
+            continue
+        front = np.zeros((H, W), dtype=bool)
+        for m in masks[k + 1 :]:
+            front |= m
+        visible = masks[k] & ~front & (ref[..., 3] > 0)
+        if not visible.any():
+            notes.append(f"{l.origin}: part {l.name!r} is hidden everywhere in the reference; its texture is the reference under it")
+        textures.append(fill_hidden(ref, masks[k], visible))
+        keep_alpha.append(False)
+    atlas, tiles = pack_atlas(textures, masks, settings.atlas_pad_px, keep_alpha)
+    uvs = vertex_uvs(V, VP, tiles, (atlas.shape[1], atlas.shape[0]))
+
+    # checks and measures
+    quality = []
+    for k in range(len(layers)):
+        sel = np.flatnonzero(VP == k)
+        remap = np.full(len(V), -1, dtype=np.int64)
+        remap[sel] = np.arange(len(sel))
+        fk = remap[F[VP[F[:, 0]] == k]]
+        n_comp, _ = connected_components(len(sel), fk)
+        if n_comp != 1:  # pragma: no cover - guarded by the one-piece check above
+            raise PuppetError(f"{layers[k].origin}: the mesh of part {names[k]!r} fell into {n_comp} pieces (internal error)")
+        quality.append(mask_quality(V[sel], fk, masks[k], region=pixel_region(masks[k])))
+    min_ang = min_angle_deg(V, F)
+    if min_ang < 20.0:
+        notes.append(f"smallest triangle angle is {min_ang:.1f} degrees, below 20 (try a smaller --edge-length)")
+
+    for n in notes:
+        warnings.warn(n, PuppetWarning, stacklevel=2)
+    resolved = replace(settings, grow_under_px=grow)
+    meta = {
+        "builder": f"neuralpuppet {__version__}",
+        "source": {"kind": source.kind, "path": source.path},
+        "settings": asdict(resolved),
+        "triangulator": settings.triangulator,
+        "target_edge_px": float(h),
+        "subdivide": settings.subdivide,
+        "warnings": notes,
+        "atlas_tiles": [t.to_json() for t in tiles],
+        "quality": {
+            "min_angle_deg": float(min_ang),
+            "parts": [{k: float(v) for k, v in q.items()} for q in quality],
+        },
+        "build_seconds": round(time.perf_counter() - t_start, 4),
+    }
+    return Puppet(
+        part_names=tuple(names),
+        vertices=V,
+        faces=F,
+        uvs=uvs,
+        vertex_part=VP,
+        joints=J,
+        atlas=atlas,
+        reference=ref.copy(),
+        image_size=(W, H),
+        meta=meta,
+    )
+
+
+def join_under_front(mask: np.ndarray, layers, masks_in: list[np.ndarray], k: int) -> np.ndarray | None:
+    """Amodal completion of a label-map part that the parts in front of it cut in pieces.
+
+    Adds the part's convex hull where it lies under the parts in front (never over the
+    background). Returns the joined mask, or None if that does not make it one piece.
+    """
+    import cv2
+
+    front = np.zeros_like(mask)
+    for m in masks_in[k + 1 :]:
+        front |= m
+    ys, xs = np.nonzero(mask)
+    hull = cv2.convexHull(np.stack([xs, ys], 1).astype(np.int32))
+    filled = np.zeros(mask.shape, np.uint8)
+    cv2.fillPoly(filled, [hull], 1)
+    joined = mask | (filled.astype(bool) & front)
+    return joined if len(mask_pieces(joined)[1]) == 1 else None
+
+
+def grow_under(masks: list[np.ndarray], px: int) -> list[np.ndarray]:
+    """Grow each mask up to ``px`` pixels into the masks of the parts in front of it.
+
+    The growth is geodesic (one pixel at a time, staying inside the front parts), so a part
+    stays in one piece and never grows into the background.
+    """
+    out = [m.copy() for m in masks]
+    cross = ndimage.generate_binary_structure(2, 1)
+    for k in range(len(masks) - 1):
+        front = np.zeros_like(masks[k])
+        for m in masks[k + 1 :]:
+            front |= m
+        g = masks[k]
+        for _ in range(px):
+            g = g | (ndimage.binary_dilation(g, cross) & front)
+        out[k] = g
+    return out
+
+
+def _find_joints(masks: list[np.ndarray], min_px: int) -> list[tuple[int, int, np.ndarray]]:
+    """(a, b, (2,) centroid) for every pair of parts overlapping in >= min_px pixels."""
+    out = []
+    boxes = [ndimage.find_objects(m.astype(np.uint8))[0] for m in masks]
+    for a in range(len(masks)):
+        for b in range(a + 1, len(masks)):
+            ya, xa = boxes[a]
+            yb, xb = boxes[b]
+            y0, y1 = max(ya.start, yb.start), min(ya.stop, yb.stop)
+            x0, x1 = max(xa.start, xb.start), min(xa.stop, xb.stop)
+            if y1 <= y0 or x1 <= x0:
+                continue
+            ov = masks[a][y0:y1, x0:x1] & masks[b][y0:y1, x0:x1]
+            if ov.sum() < min_px:
+                continue
+            ys, xs = np.nonzero(ov)
+            out.append((a, b, np.array([xs.mean() + x0 + 0.5, ys.mean() + y0 + 0.5])))
+    return out
+
+
+def _edit_joints(joint_list, joints, names, polys, masks):
+    if joints is None:
+        return joint_list
+    auto, edits = joints
+    index = {n: k for k, n in enumerate(names)}
+    current = {(a, b): p for a, b, p in joint_list} if auto else {}
+    for e in edits:
+        for n in e.parts:
+            if n not in index:
+                raise InputError(f"{e.where}: no part named {n!r} (parts: {', '.join(names)})")
+        a, b = sorted((index[e.parts[0]], index[e.parts[1]]))
+        if e.at is None:
+            if (a, b) not in current:
+                raise InputError(f"{e.where}: there is no joint between {names[a]!r} and {names[b]!r} to remove")
+            del current[(a, b)]
+            continue
+        pt = shapely.Point(e.at)
+        for k in (a, b):
+            d = polys[k].distance(pt)
+            if d > 1.0:
+                raise InputError(f"{e.where}: joint at ({e.at[0]:g}, {e.at[1]:g}) is {d:.1f} px outside part {names[k]!r}; a joint must lie inside both parts")
+        current[(a, b)] = np.asarray(e.at, dtype=np.float64)
+    return [(a, b, p) for (a, b), p in sorted(current.items())]
+
+
+def _place_joints(joint_list, polys, names, notes, margin: float = 0.5):
+    """Move each joint strictly inside both part polygons (at least ``margin`` px in if it fits)."""
+    out = []
+    for a, b, p in joint_list:
+        inter = shapely.intersection(polys[a], polys[b])
+        if inter.is_empty or inter.area <= 0:
+            raise PuppetError(f"joint between {names[a]!r} and {names[b]!r}: the two parts' outlines do not overlap")
+        pt = shapely.Point(p)
+        target = None
+        for m in (margin, 0.25, 0.05):
+            safe = inter.buffer(-m)
+            if not safe.is_empty:
+                target = safe
+                break
+        if target is None:
+            q = np.asarray(inter.representative_point().coords[0])
+        elif target.contains(pt):
+            q = np.asarray(p, dtype=np.float64)
+        else:
+            q = np.asarray(nearest_points(target, pt)[0].coords[0])
+            q = q + 1e-3 * (q - np.asarray(p)) / max(np.hypot(*(q - p)), 1e-12)  # just inside
+            if not target.contains(shapely.Point(q)):
+                q = np.asarray(target.representative_point().coords[0])
+        moved = float(np.hypot(*(q - p)))
+        if moved > 1.0:
+            notes.append(
+                f"joint {names[a]!r}-{names[b]!r}: the overlap centroid ({p[0]:.1f}, {p[1]:.1f}) is outside the overlap, "
+                f"moved {moved:.1f} px to ({q[0]:.1f}, {q[1]:.1f})"
+            )
+        out.append((a, b, q))
+    return out
+
+
+def _steiner_slots(joint_list, n_parts):
+    """For each joint, its index in part a's and part b's Steiner point list (shared if equal)."""
+    points = [[] for _ in range(n_parts)]
+    slots = []
+    for a, b, p in joint_list:
+        pair = []
+        for k in (a, b):
+            hit = next((i for i, q in enumerate(points[k]) if np.allclose(q, p, atol=1e-9)), None)
+            if hit is None:
+                points[k].append(p)
+                hit = len(points[k]) - 1
+            pair.append(hit)
+        slots.append(tuple(pair))
+    return slots
+
+
+def _triangulate_all(polys, joint_list, h, settings):
+    points = [[] for _ in polys]
+    for (a, b, p), (ia, ib) in zip(joint_list, _steiner_slots(joint_list, len(polys))):
+        if ia == len(points[a]):
+            points[a].append(p)
+        if ib == len(points[b]):
+            points[b].append(p)
+    return [
+        triangulate_polygon(poly, h, settings.min_angle_deg, np.asarray(pts).reshape(-1, 2), backend=settings.triangulator)
+        for poly, pts in zip(polys, points)
+    ]
