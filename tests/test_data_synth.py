@@ -207,3 +207,20 @@ def test_bad_config():
     with pytest.raises(InputError, match="unknown effect"):
         parse_effects("shading,glow")
     assert parse_effects("all") == frozenset(EFFECTS) and parse_effects("") == frozenset()
+
+
+def test_shipped_demo_character():
+    from neuralpuppet.data.assets import demo_character_dir
+
+    folder = demo_character_dir()
+    gt = load_ground_truth(folder)
+    assert len(gt) == 48 and gt.image_size == (128, 128)
+    assert (folder / "order.txt").read_text().split() == list(gt.part_names)
+    assert len(list((folder / "parts").glob("*.png"))) == len(gt.part_names)
+    size = sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
+    assert size < 1.5e6
+    # the shipped files are what the generator makes today from the recorded command
+    again = synthesize(SynthConfig(frames=48, size=128, seed=7, effects={"shading", "redraw"}))
+    np.testing.assert_allclose(gt.affines, again.affines, atol=1e-9)
+    diff = np.abs(read_image(folder / "reference.png").astype(int) - again.reference.astype(int))
+    assert diff.mean() < 0.5  # anti-aliased drawing may differ by a level between OpenCV builds

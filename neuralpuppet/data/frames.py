@@ -143,7 +143,8 @@ def fit_transform(boxes_or_sizes: np.ndarray | Sequence, canvas_size: int, margi
     S = float(canvas_size)
     scale = S * (1.0 - 2.0 * margin) / max(w, h)
     cx, cy = (x0 + x1) / 2.0, (y0 + y1) / 2.0
-    return CanvasTransform(scale=float(scale), offset=(S / 2 - scale * cx, S / 2 - scale * cy), canvas_size=int(canvas_size))
+    return CanvasTransform(scale=float(scale), offset=(float(S / 2 - scale * cx), float(S / 2 - scale * cy)),
+                           canvas_size=int(canvas_size))
 
 
 # ---------------------------------------------------------------------------------------------
