@@ -1,0 +1,539 @@
+"""Training and inference of the appearance refinement cGAN (paper section 3.3).
+
+It runs after the deformation network, which stays frozen: the caller renders the fitted
+puppet for every training frame once and hands the renderings here. As in the paper, G sees
+only the rendering, never the input frame; the frame is used by the L1 term and, as x_real,
+by the critic.
+
+Each step is ``critic_steps`` critic updates (Eq. 6) and one generator update (Eq. 5).
+
+A run folder holds::
+
+    checkpoint.pt   latest checkpoint (atomic; loads with torch.load(weights_only=True))
+    config.json     the RefineConfig of the run, also stored inside the checkpoint
+    losses.json     per-step losses
+    losses.png      loss curves
+    preview.png     latest preview; previews/step_XXXXXX.png every preview_interval steps
+                    (rows of input | rendered | generated)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import random
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+from tqdm.auto import tqdm
+
+from neuralpuppet.errors import CheckpointError, InputError, TrainingError
+from neuralpuppet.refine.config import RESUMABLE_FIELDS, RefineConfig
+from neuralpuppet.refine.losses import critic_loss, generator_loss, l1_term
+from neuralpuppet.refine.networks import PatchCritic, UNetGenerator
+from neuralpuppet.utils.io import atomic_path, write_image, write_json
+
+logger = logging.getLogger(__name__)
+
+CHECKPOINT_FORMAT = "neuralpuppet-refine"
+CHECKPOINT_VERSION = 1
+CHECKPOINT_NAME = "checkpoint.pt"
+CONFIG_NAME = "config.json"
+LOSSES_NAME = "losses.json"
+PLOT_NAME = "losses.png"
+PREVIEW_NAME = "preview.png"
+PREVIEW_DIR = "previews"
+
+
+@dataclass(frozen=True, eq=False)
+class RefineResult:
+    """What :func:`train_refinement` returns.
+
+    Attributes:
+        generator: the trained G, in eval mode, on the training device.
+        config: the configuration of the run.
+        run_dir: the run folder.
+        checkpoint: path of the last checkpoint written.
+        steps: generator steps done in total (including those before a resume).
+        history: one dict of floats per step: step, critic, wasserstein, gp, adversarial, l1.
+        l1_rendered: mean L1 between renderings and frames over the training set (the baseline).
+        l1_generated: the same for G's outputs at the end.
+        seconds: wall time of this call.
+    """
+
+    generator: UNetGenerator
+    config: RefineConfig
+    run_dir: Path
+    checkpoint: Path
+    steps: int
+    history: list[dict[str, float]]
+    l1_rendered: float
+    l1_generated: float
+    seconds: float
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def _check_stack(t: Tensor | None, name: str, channels: int, n: int | None, size: tuple[int, int] | None) -> None:
+    if t is None:
+        return
+    if not isinstance(t, Tensor):
+        raise InputError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")
+    if t.ndim != 4 or t.shape[1] != channels:
+        raise InputError(f"{name}: expected shape (N, {channels}, H, W), got {tuple(t.shape)}")
+    if not t.is_floating_point():
+        raise InputError(f"{name}: expected a float tensor in [0, 1], got {t.dtype}")
+    if n is not None and t.shape[0] != n:
+        raise InputError(f"{name}: has {t.shape[0]} images, expected {n}")
+    if size is not None and tuple(t.shape[-2:]) != size:
+        raise InputError(f"{name}: images are {tuple(t.shape[-2:])}, expected {size} like the renderings")
+    if t.shape[0] == 0:
+        raise InputError(f"{name}: is empty")
+    if not torch.isfinite(t).all():
+        raise InputError(f"{name}: contains NaN or infinite values")
+    if t.min() < 0 or t.max() > 1:
+        raise InputError(f"{name}: values must lie in [0, 1], got [{t.min():.3g}, {t.max():.3g}]")
+
+
+def _fingerprint(*tensors: Tensor | None) -> str:
+    h = hashlib.sha1()
+    for t in tensors:
+        if t is None:
+            h.update(b"none")
+            continue
+        h.update(str(tuple(t.shape)).encode())
+        h.update(t.detach().to("cpu", torch.float32).contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+# ----------------------------------------------------------------------------- RNG states
+
+
+def _rng_state(data_rng: torch.Generator) -> dict:
+    keys, pos, has_gauss, cached = np.random.get_state()[1:]
+    py = random.getstate()
+    return {
+        "torch": torch.get_rng_state(),
+        "data": data_rng.get_state(),
+        "numpy": {
+            "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)),
+            "pos": int(pos), "has_gauss": int(has_gauss), "cached_gaussian": float(cached),
+        },
+        "python": [py[0], list(py[1]), py[2]],
+    }
+
+
+def _set_rng_state(state: dict, data_rng: torch.Generator) -> None:
+    torch.set_rng_state(state["torch"])
+    data_rng.set_state(state["data"])
+    n = state["numpy"]
+    np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"]))
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+
+def _load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dict:
+    if not path.exists():
+        raise CheckpointError(f"{path}: no refinement checkpoint here")
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # torch raises many types for truncated or foreign files
+        raise CheckpointError(f"{path}: not a readable checkpoint ({exc.__class__.__name__}: {exc})") from None
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: not a refinement checkpoint")
+    if state.get("version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path}: checkpoint version {state.get('version')}, expected {CHECKPOINT_VERSION}")
+    return state
+
+
+def _all_finite(*modules: torch.nn.Module) -> bool:
+    return all(torch.isfinite(p).all() for m in modules for p in m.parameters())
+
+
+# ----------------------------------------------------------------------------- data
+
+
+def _shift(tensors: list[Tensor | None], max_shift: int, rng: torch.Generator) -> list[Tensor | None]:
+    """Translate each frame by up to ``max_shift`` pixels (border replicated), the same shift
+    for the i-th frame of every tensor in ``tensors`` (so pairs stay aligned)."""
+    if max_shift == 0:
+        return tensors
+    B, _, H, W = next(t for t in tensors if t is not None).shape
+    offsets = torch.randint(0, 2 * max_shift + 1, (B, 2), generator=rng).tolist()
+    out: list[Tensor | None] = []
+    for t in tensors:
+        if t is None:
+            out.append(None)
+            continue
+        padded = F.pad(t, (max_shift,) * 4, mode="replicate")
+        out.append(torch.stack([padded[b, :, dy:dy + H, dx:dx + W] for b, (dy, dx) in enumerate(offsets)]))
+    return out
+
+
+@torch.no_grad()
+def _evaluate_l1(generator: UNetGenerator, rendered: Tensor, targets: Tensor, masks: Tensor | None, chunk: int = 16) -> float:
+    """Mean L1 of G(rendered) to targets over all frames (pixel-weighted like l1_term)."""
+    was_training = generator.training
+    generator.eval()
+    total, weight = 0.0, 0.0
+    for i in range(0, len(rendered), chunk):
+        fake = generator(rendered[i:i + chunk])
+        m = None if masks is None else masks[i:i + chunk]
+        w = float(fake.numel() if m is None else m.expand_as(fake).sum().clamp_min(1.0))
+        total += float(l1_term(fake, targets[i:i + chunk], m)) * w
+        weight += w
+    generator.train(was_training)
+    return total / weight
+
+
+def _l1_baseline(rendered: Tensor, targets: Tensor, masks: Tensor | None) -> float:
+    return float(l1_term(rendered, targets, masks))
+
+
+# ----------------------------------------------------------------------------- reports
+
+
+def _to_uint8(img: Tensor) -> np.ndarray:
+    """(3, H, W) float in [0, 1] -> (H, W, 3) uint8."""
+    return (img.detach().clamp(0, 1).permute(1, 2, 0).cpu().numpy() * 255.0 + 0.5).astype(np.uint8)
+
+
+@torch.no_grad()
+def _write_preview(path: Path, generator: UNetGenerator, rendered: Tensor, targets: Tensor, rows: Tensor) -> None:
+    """Rows of input | rendered | generated, with 2-pixel grey gutters."""
+    was_training = generator.training
+    generator.eval()
+    fake = generator(rendered[rows])
+    generator.train(was_training)
+    H, W = rendered.shape[-2:]
+    gutter = 2
+    n = len(rows)
+    sheet = np.full((n * H + (n + 1) * gutter, 3 * W + 4 * gutter, 3), 128, np.uint8)
+    for r in range(n):
+        y = gutter + r * (H + gutter)
+        for c, img in enumerate((targets[rows[r]], rendered[rows[r]], fake[r])):
+            x = gutter + c * (W + gutter)
+            sheet[y:y + H, x:x + W] = _to_uint8(img)
+    write_image(path, sheet)
+
+
+def _write_loss_plot(path: Path, history: list[dict[str, float]], l1_rendered: float) -> None:
+    # Object-oriented matplotlib with the Agg canvas: no pyplot state, no backend switch.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    steps = [h["step"] for h in history]
+    fig = Figure(figsize=(12, 3.4), dpi=100)
+    FigureCanvasAgg(fig)
+    ax1, ax2, ax3 = fig.subplots(1, 3)
+    ax1.plot(steps, [h["l1"] for h in history], lw=1, label="generated (batch)")
+    ax1.axhline(l1_rendered, color="k", ls="--", lw=1, label="rendered (all frames)")
+    ax1.set_title("L1 term (mean abs. error)")
+    ax1.legend(fontsize=8)
+    ax2.plot(steps, [h["wasserstein"] for h in history], lw=1, label="E[D(real)] - E[D(fake)]")
+    ax2.plot(steps, [h["gp"] for h in history], lw=1, label="gradient penalty")
+    ax2.set_title("critic")
+    ax2.legend(fontsize=8)
+    ax3.plot(steps, [h["adversarial"] for h in history], lw=1)
+    ax3.set_title("generator adversarial -E[D(G(x))]")
+    for ax in (ax1, ax2, ax3):
+        ax.set_xlabel("step")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp)
+
+
+# ----------------------------------------------------------------------------- training
+
+
+def _check_config_compatible(saved: dict, config: RefineConfig, path: Path) -> None:
+    current = config.to_dict()
+    differ = sorted(k for k in set(saved) | set(current) if k not in RESUMABLE_FIELDS and saved.get(k) != current.get(k))
+    if differ:
+        details = ", ".join(f"{k}: {saved.get(k)!r} -> {current.get(k)!r}" for k in differ)
+        raise CheckpointError(
+            f"{path}: cannot resume, the run was trained with other settings ({details}); "
+            f"only {', '.join(RESUMABLE_FIELDS)} may change"
+        )
+
+
+def train_refinement(
+    rendered: Tensor,
+    targets: Tensor,
+    real_pool: Tensor,
+    config: RefineConfig,
+    run_dir: str | Path,
+    device: str | torch.device = "cpu",
+    resume: bool = False,
+    progress: bool = True,
+    masks: Tensor | None = None,
+    real_masks: Tensor | None = None,
+    callback: Callable[[int, dict[str, float]], None] | None = None,
+) -> RefineResult:
+    """Train the refinement cGAN on renderings of the frozen, fitted puppet.
+
+    Args:
+        rendered: (N, 3, S, S) float32 in [0, 1], the renderings x_rend (G's only input).
+        targets: (N, 3, S, S) float32 in [0, 1], the frames x_input they were fitted to.
+        real_pool: (M, 3, S, S) float32 in [0, 1], training frames sampled as x_real by the
+            critic (usually ``targets``). Non-square sizes work too; each side must be a
+            multiple of ``2**config.depth``.
+        config: the settings; ``config.steps`` generator steps are done in total.
+        run_dir: run folder (created); holds checkpoint, config, previews and plots.
+        device: torch device for the networks; sampling is on the CPU so runs match across devices.
+        resume: continue from ``run_dir/checkpoint.pt``; the result is the same as an
+            uninterrupted run. Without a checkpoint there, training starts afresh.
+        progress: show a tqdm progress bar with the losses.
+        masks: (N, 1, S, S) in [0, 1] for characters in the wild: the critic sees masked
+            frames (``G(x_rend) * mask``) and the L1 term only counts masked pixels.
+        real_masks: (M, 1, S, S) masks of ``real_pool``; may be omitted when ``real_pool`` is
+            ``targets``, then ``masks`` are used.
+        callback: called as ``callback(step, losses)`` after every step (1-based step).
+
+    Returns:
+        :class:`RefineResult`.
+
+    Raises:
+        InputError: bad tensors (shape, range, NaN) or image size unsuited to the networks.
+        TrainingError: a checkpoint exists and ``resume`` is false; a loss became NaN or
+            infinite (the message names the step and the last good checkpoint).
+        CheckpointError: resuming a run trained with other settings or other data.
+    """
+    t_start = time.perf_counter()
+    _check_stack(rendered, "rendered", 3, None, None)
+    N, _, H, W = rendered.shape
+    _check_stack(targets, "targets", 3, N, (H, W))
+    _check_stack(real_pool, "real_pool", 3, None, (H, W))
+    _check_stack(masks, "masks", 1, N, (H, W))
+    _check_stack(real_masks, "real_masks", 1, len(real_pool), (H, W))
+    if real_masks is not None and masks is None:
+        raise InputError("real_masks given without masks: pass masks for the rendered frames too")
+    if masks is not None and real_masks is None:
+        if real_pool is targets or (real_pool.shape == targets.shape and torch.equal(real_pool, targets)):
+            real_masks = masks
+        else:
+            raise InputError("masks given but real_pool is not targets: pass real_masks for real_pool")
+    multiple = 2**config.depth
+    min_critic = 3 * 2**config.critic_layers
+    if H % multiple or W % multiple:
+        raise InputError(f"rendered: image size {H}x{W} must be a multiple of 2**depth = {multiple}")
+    if min(H, W) < min_critic:
+        raise InputError(f"rendered: image size {H}x{W} is below {min_critic}, the least the critic with {config.critic_layers} layers takes")
+
+    run_dir = Path(run_dir)
+    ckpt_path = run_dir / CHECKPOINT_NAME
+    if ckpt_path.exists() and not resume:
+        raise TrainingError(f"{run_dir}: a refinement run exists here (use --resume to continue it, or another folder)")
+    device = torch.device(device)
+    fingerprint = _fingerprint(rendered, targets, real_pool, masks, real_masks)
+
+    # Seed before building the networks (their initialisation draws from torch's global RNG).
+    torch.manual_seed(config.seed)
+    np.random.seed(config.seed)
+    random.seed(config.seed)
+    data_rng = torch.Generator().manual_seed(config.seed)
+    generator = UNetGenerator(config).to(device)
+    critic = PatchCritic(config).to(device)
+    opt_g = torch.optim.Adam(generator.parameters(), lr=config.generator_lr, betas=config.betas)
+    opt_d = torch.optim.Adam(critic.parameters(), lr=config.critic_lr, betas=config.betas)
+    history: list[dict[str, float]] = []
+    start = 0
+    last_good: Path | None = None
+
+    if resume and ckpt_path.exists():
+        state = _load_checkpoint(ckpt_path, map_location=device)
+        _check_config_compatible(state["config"], config, ckpt_path)
+        if state["data"]["fingerprint"] != fingerprint:
+            raise CheckpointError(f"{ckpt_path}: cannot resume, the run was trained on other frames or renderings")
+        generator.load_state_dict(state["generator"])
+        critic.load_state_dict(state["critic"])
+        opt_g.load_state_dict(state["opt_generator"])
+        opt_d.load_state_dict(state["opt_critic"])
+        _set_rng_state(state["rng"], data_rng)
+        history = list(state["history"])
+        start = int(state["step"])
+        last_good = ckpt_path
+        logger.info("refine: resuming %s at step %d of %d", run_dir, start, config.steps)
+    elif resume:
+        logger.warning("refine: --resume but no checkpoint in %s; starting afresh", run_dir)
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_json(run_dir / CONFIG_NAME, config.to_dict())
+
+    rendered, targets, real_pool = rendered.to(device), targets.to(device), real_pool.to(device)
+    masks = None if masks is None else masks.to(device)
+    real_masks = None if real_masks is None else real_masks.to(device)
+    M = len(real_pool)
+    B = config.batch_size
+    l1_rendered = _l1_baseline(rendered, targets, masks)
+    preview_rows = torch.linspace(0, N - 1, min(config.preview_rows, N)).round().long().unique().to(device)
+
+    def sample_pairs() -> tuple[Tensor, Tensor, Tensor | None]:
+        idx = torch.randint(0, N, (B,), generator=data_rng).to(device)
+        rend, tgt, m = _shift([rendered[idx], targets[idx], None if masks is None else masks[idx]], config.max_shift, data_rng)
+        return rend, tgt, m
+
+    def sample_real() -> Tensor:
+        idx = torch.randint(0, M, (B,), generator=data_rng).to(device)
+        real, m = _shift([real_pool[idx], None if real_masks is None else real_masks[idx]], config.max_shift, data_rng)
+        return real if m is None else real * m
+
+    def fail(what: str, value: Tensor, step: int) -> TrainingError:
+        where = str(last_good) if last_good is not None else "none written yet"
+        return TrainingError(f"refine: {what} is {float(value.detach())} at step {step}; last good checkpoint: {where}")
+
+    def save(step: int) -> None:
+        nonlocal last_good
+        if not _all_finite(generator, critic):
+            raise TrainingError(
+                f"refine: non-finite network weights at step {step}, checkpoint not written; "
+                f"last good checkpoint: {last_good if last_good is not None else 'none written yet'}"
+            )
+        state = {
+            "format": CHECKPOINT_FORMAT,
+            "version": CHECKPOINT_VERSION,
+            "config": config.to_dict(),
+            "step": step,
+            "generator": generator.state_dict(),
+            "critic": critic.state_dict(),
+            "opt_generator": opt_g.state_dict(),
+            "opt_critic": opt_d.state_dict(),
+            "rng": _rng_state(data_rng),
+            "history": history,
+            "data": {"n": N, "size": [H, W], "fingerprint": fingerprint},
+        }
+        with atomic_path(ckpt_path) as tmp:
+            torch.save(state, tmp)
+        write_json(run_dir / CONFIG_NAME, config.to_dict())
+        last_good = ckpt_path
+
+    def report(step: int) -> None:
+        _write_preview(run_dir / PREVIEW_DIR / f"step_{step:06d}.png", generator, rendered, targets, preview_rows)
+        _write_preview(run_dir / PREVIEW_NAME, generator, rendered, targets, preview_rows)
+        write_json(run_dir / LOSSES_NAME, {"l1_rendered": l1_rendered, "history": history})
+        if history:
+            _write_loss_plot(run_dir / PLOT_NAME, history, l1_rendered)
+
+    generator.train()
+    critic.train()
+    bar = tqdm(total=config.steps, initial=start, desc="refine", disable=not progress, dynamic_ncols=True)
+    try:
+        for step in range(start + 1, config.steps + 1):
+            # --- critic: Eq. 6, critic_steps times on fresh batches ---
+            critic.requires_grad_(True)
+            for _ in range(config.critic_steps):
+                rend, _, m = sample_pairs()
+                real = sample_real()
+                with torch.no_grad():
+                    fake = generator(rend)  # (B, 3, H, W)
+                    if m is not None:
+                        fake = fake * m
+                eps = torch.rand(B, generator=data_rng)
+                loss_d, parts_d = critic_loss(critic, real, fake, config.gamma_2, eps=eps)
+                if not torch.isfinite(loss_d):
+                    raise fail("critic loss", loss_d, step)
+                opt_d.zero_grad(set_to_none=True)
+                loss_d.backward()
+                opt_d.step()
+
+            # --- generator: Eq. 5, the critic frozen ---
+            critic.requires_grad_(False)
+            rend, tgt, m = sample_pairs()
+            fake = generator(rend)
+            loss_g, parts_g = generator_loss(critic, fake, tgt, config.gamma_1, mask=m)
+            if not torch.isfinite(loss_g):
+                raise fail("generator loss", loss_g, step)
+            opt_g.zero_grad(set_to_none=True)
+            loss_g.backward()
+            opt_g.step()
+
+            record = {
+                "step": float(step),
+                "critic": float(loss_d.detach()),
+                "wasserstein": float(parts_d["wasserstein"]),
+                "gp": float(parts_d["gp"]),
+                "adversarial": float(parts_g["adversarial"]),
+                "l1": float(parts_g["l1"]),
+            }
+            history.append(record)
+            bar.update(1)
+            bar.set_postfix(l1=f"{record['l1']:.4f}", W=f"{record['wasserstein']:.3f}", gp=f"{record['gp']:.3f}")
+            if callback is not None:
+                callback(step, record)
+            if step % config.preview_interval == 0 or step == config.steps:
+                report(step)
+            if step % config.checkpoint_interval == 0 or step == config.steps:
+                save(step)
+    finally:
+        bar.close()
+        critic.requires_grad_(True)
+
+    generator.eval()
+    l1_generated = _evaluate_l1(generator, rendered, targets, masks)
+    logger.info("refine: L1 rendered %.5f -> generated %.5f after %d steps", l1_rendered, l1_generated, config.steps)
+    return RefineResult(
+        generator=generator,
+        config=config,
+        run_dir=run_dir,
+        checkpoint=ckpt_path,
+        steps=max(start, config.steps),
+        history=history,
+        l1_rendered=l1_rendered,
+        l1_generated=l1_generated,
+        seconds=time.perf_counter() - t_start,
+    )
+
+
+# ----------------------------------------------------------------------------- inference
+
+
+def load_generator(run_dir: str | Path, device: str | torch.device = "cpu") -> UNetGenerator:
+    """Load the trained G from a run folder (or a checkpoint file), in eval mode.
+
+    Raises:
+        CheckpointError: missing, corrupt or foreign checkpoint.
+    """
+    path = Path(run_dir)
+    if path.is_dir():
+        path = path / CHECKPOINT_NAME
+    state = _load_checkpoint(path, map_location=device)
+    try:
+        config = RefineConfig.from_dict(state["config"])
+        generator = UNetGenerator(config).to(device)
+        generator.load_state_dict(state["generator"])
+    except (InputError, KeyError, RuntimeError) as exc:
+        raise CheckpointError(f"{path}: generator cannot be restored ({exc})") from None
+    return generator.eval()
+
+
+@torch.no_grad()
+def refine_images(generator: UNetGenerator, rendered: Tensor, batch_size: int = 16) -> Tensor:
+    """Apply G to renderings.
+
+    Args:
+        generator: a trained :class:`UNetGenerator` (see :func:`load_generator`).
+        rendered: (B, 3, H, W) float32 in [0, 1] renderings of the fitted puppet, H and W
+            multiples of ``2**depth``.
+        batch_size: frames per forward pass (bounds memory).
+
+    Returns:
+        (B, 3, H, W) float32 in [0, 1], on the device of ``rendered``.
+    """
+    _check_stack(rendered, "rendered", 3, None, None)
+    device = next(generator.parameters()).device
+    was_training = generator.training
+    generator.eval()
+    out = [generator(rendered[i:i + batch_size].to(device)).to(rendered.device) for i in range(0, len(rendered), batch_size)]
+    generator.train(was_training)
+    return torch.cat(out)
