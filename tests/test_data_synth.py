@@ -224,3 +224,16 @@ def test_shipped_demo_character():
     np.testing.assert_allclose(gt.affines, again.affines, atol=1e-9)
     diff = np.abs(read_image(folder / "reference.png").astype(int) - again.reference.astype(int))
     assert diff.mean() < 0.5  # anti-aliased drawing may differ by a level between OpenCV builds
+
+
+@pytest.mark.parametrize("size", [32, 128])
+def test_only_hinged_parts_overlap(size):
+    """The puppet builder makes a joint wherever two masks overlap: only true hinges may."""
+    char = synthesize(SynthConfig(frames=1, size=size))
+    m = char.part_masks
+    K = len(char.part_names)
+    for i in range(K):
+        for j in range(i + 1, K):
+            hinged = char.parents[i] == j or char.parents[j] == i
+            if not hinged:
+                assert not (m[i] & m[j]).any(), f"{char.part_names[i]} overlaps {char.part_names[j]}"
