@@ -1,0 +1,48 @@
+"""Stage 3: bilinear texture sampling."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from neuralpuppet.errors import InputError
+
+
+def texture(atlas: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    """Sample a texture bilinearly at per-pixel UVs.
+
+    UVs follow the project convention: (u, v) in [0, 1], u right, v down, texel (r, c) of an
+    (Ha, Wa) atlas centred at ``((c + .5) / Wa, (r + .5) / Ha)`` (``align_corners=False``).
+    Outside [0, 1] the border texel is repeated.
+
+    Args:
+        atlas: (C, Ha, Wa) or (B, C, Ha, Wa) float texture. Pass premultiplied RGBA when
+            alpha varies, so that filtering does not bleed the colour of transparent texels.
+        uv: (B, H, W, 2) float UVs.
+
+    Returns:
+        (B, C, H, W) sampled colours, differentiable with respect to ``uv`` and ``atlas``.
+
+    Shape:
+        - atlas: (C, Ha, Wa) or (B, C, Ha, Wa)
+        - uv: (B, H, W, 2)
+        - output: (B, C, H, W)
+    """
+    if not isinstance(atlas, torch.Tensor) or atlas.ndim not in (3, 4) or not atlas.is_floating_point():
+        desc = tuple(atlas.shape) if isinstance(atlas, torch.Tensor) else type(atlas).__name__
+        raise InputError(f"atlas must be a float tensor of shape (C, Ha, Wa) or (B, C, Ha, Wa), got {desc}")
+    if not isinstance(uv, torch.Tensor) or uv.ndim != 4 or uv.shape[-1] != 2 or not uv.is_floating_point():
+        desc = tuple(uv.shape) if isinstance(uv, torch.Tensor) else type(uv).__name__
+        raise InputError(f"uv must be a float tensor of shape (B, H, W, 2), got {desc}")
+    B, H, W, _ = uv.shape
+    grid = uv.to(atlas.dtype) * 2 - 1
+    if atlas.ndim == 3 or atlas.shape[0] == 1:
+        # one atlas for the whole batch: sample it once with a (1, B*H, W, 2) grid
+        a = atlas.reshape(1, *atlas.shape[-3:])
+        C = a.shape[1]
+        out = F.grid_sample(a, grid.reshape(1, B * H, W, 2), mode="bilinear", padding_mode="border",
+                            align_corners=False)  # (1, C, B*H, W)
+        return out.view(C, B, H, W).transpose(0, 1)
+    if atlas.shape[0] != B:
+        raise InputError(f"atlas has batch {atlas.shape[0]}, uv has batch {B}")
+    return F.grid_sample(atlas, grid, mode="bilinear", padding_mode="border", align_corners=False)
