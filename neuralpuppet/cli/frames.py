@@ -59,7 +59,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from neuralpuppet.data.contact import contact_sheet
-    from neuralpuppet.data.frames import load_frames
+    from neuralpuppet.data.frames import FrameWarning, load_frames
     from neuralpuppet.data.split import split_indices, write_manifest
     from neuralpuppet.utils.io import write_image
 
@@ -67,10 +67,13 @@ def run(args: argparse.Namespace) -> int:
     load = {"canvas_size": args.size, "background": list(args.background), "sheet_grid": sheet_grid,
             "margin": args.margin, "fit": args.fit, "max_frames": args.max_frames}
     with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
+        warnings.simplefilter("always", FrameWarning)  # other categories keep their filters
         fs = load_frames(args.source, **load)
     for w in caught:
-        print(f"warning: {w.message}", file=sys.stderr)
+        if issubclass(w.category, FrameWarning):
+            print(f"warning: {w.message}", file=sys.stderr)
+        else:
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
     train, test = split_indices(len(fs), seed=args.seed, train_fraction=args.train_fraction)
     is_train = np.zeros(len(fs), bool)
     is_train[train] = True
