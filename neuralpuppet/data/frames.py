@@ -34,7 +34,6 @@ from PIL import Image, UnidentifiedImageError
 
 from neuralpuppet.errors import InputError
 
-FRAME_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff", ".gif")
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".gif")
 
 #: a pixel counts as foreground when alpha >= this (0..255), for bounding boxes
