@@ -254,13 +254,16 @@ def build_puppet(
     # 2. polygons and joints
     polys = [mask_to_polygon(m, settings.simplify_px) for m in masks]
     joint_list = _find_joints(masks, settings.min_overlap_px)
+    overlapping = {k for (a, b, _) in joint_list for k in (a, b)}
     joint_list = _edit_joints(joint_list, joints, names, polys, masks)
     joint_list = _place_joints(joint_list, polys, names, notes)
     has_joint = {k for (a, b, _) in joint_list for k in (a, b)}
     if len(layers) > 1:
         for k, n in enumerate(names):
-            if k not in has_joint:
+            if k not in has_joint and k not in overlapping:
                 notes.append(f"{layers[k].origin}: part {n!r} overlaps no other part, so it gets no joint (it will move freely)")
+            elif k not in has_joint:
+                notes.append(f"{layers[k].origin}: part {n!r} has no joint left after the joints file (it will move freely)")
 
     # 3. triangulate (choosing the edge length for a vertex budget if asked)
     h = settings.target_edge_px

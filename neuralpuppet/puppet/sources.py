@@ -503,7 +503,7 @@ def write_ora(path: str | Path, layers: list[tuple[str, np.ndarray]], merged: np
 def from_arrays(reference: np.ndarray, parts: list[tuple[str, np.ndarray]], textures: list[np.ndarray | None] | None = None) -> PartSource:
     """A :class:`PartSource` from in-memory arrays (no files)."""
     textures = textures or [None] * len(parts)
-    layers = [PartLayer(str(n), np.asarray(m, dtype=bool), t, f"part {n!r}") for (n, m), t in zip(parts, textures)]
+    layers = [PartLayer(str(n), np.asarray(m, dtype=bool), t, f"parts[{k}]") for k, ((n, m), t) in enumerate(zip(parts, textures))]
     return PartSource("arrays", "", np.asarray(reference), layers)
 
 

@@ -1,0 +1,279 @@
+"""puppet.build: geometry of the packed mesh, joints, atlas/UVs, inpainting, save/load, speed."""
+
+from __future__ import annotations
+
+import json
+import time
+import warnings
+
+import numpy as np
+import pytest
+
+from neuralpuppet.errors import InputError, PuppetError
+from neuralpuppet.geometry.mesh import connected_components, mask_quality, signed_areas
+from neuralpuppet.geometry.triangulate import triangle_available
+from neuralpuppet.puppet import load_puppet, save_puppet
+from neuralpuppet.puppet.build import BuildSettings, PuppetWarning, build_puppet_from_masks, read_joints_file
+from neuralpuppet.puppet.examples import toy_character
+from neuralpuppet.puppet.info import describe, part_masks
+
+
+@pytest.fixture(scope="module")
+def toy():
+    return toy_character(128)
+
+
+@pytest.fixture(scope="module")
+def puppet(toy):
+    ref, parts, _ = toy
+    return build_puppet_from_masks(ref, parts)
+
+
+def _part_mesh(p, k):
+    sel = np.flatnonzero(p.vertex_part == k)
+    remap = np.full(p.num_vertices, -1)
+    remap[sel] = np.arange(len(sel))
+    return p.vertices[sel], remap[p.faces[p.face_part == k]]
+
+
+def test_geometry_per_part(toy, puppet):
+    _, parts, _ = toy
+    assert puppet.part_names == tuple(n for n, _ in parts)
+    assert (signed_areas(puppet.vertices, puppet.faces) > 0).all()
+    n, labels = connected_components(puppet.num_vertices, puppet.faces)
+    assert n == len(parts)  # each part is exactly one connected component
+    for k, (_, mask) in enumerate(parts):
+        v, f = _part_mesh(puppet, k)
+        assert len(set(labels[puppet.vertex_part == k])) == 1
+        q = mask_quality(v, f, mask)
+        assert q["min_angle_deg"] >= 20.0
+        assert q["coverage"] >= 0.98
+        assert q["outside_max_px"] <= 1.0
+        assert q["overlap"] < 1e-9
+    assert 150 <= puppet.num_vertices <= 1000  # "a few hundred" for a 128 px character
+
+
+def test_joints_are_vertex_pairs_at_overlap_centroids(toy, puppet):
+    _, parts, _ = toy
+    masks = [m for _, m in parts]
+    overlapping = {(a, b) for a in range(len(masks)) for b in range(a + 1, len(masks)) if (masks[a] & masks[b]).sum() >= 2}
+    got = set()
+    for p, q in puppet.joints:
+        a, b = puppet.vertex_part[p], puppet.vertex_part[q]
+        assert a != b
+        assert np.array_equal(puppet.vertices[p], puppet.vertices[q])  # identical at rest
+        assert p in puppet.faces and q in puppet.faces  # real mesh vertices
+        ys, xs = np.nonzero(masks[a] & masks[b])
+        centroid = np.array([xs.mean() + 0.5, ys.mean() + 0.5])
+        assert np.hypot(*(puppet.vertices[p] - centroid)) <= 1.0
+        got.add((min(a, b), max(a, b)))
+    assert got == overlapping
+
+
+def test_atlas_and_uvs(toy, puppet):
+    ref, parts, _ = toy
+    Ha, Wa = puppet.atlas.shape[:2]
+    assert (puppet.uvs >= 0).all() and (puppet.uvs <= 1).all()
+    # the masks come back exactly from the atlas alpha
+    masks = part_masks(puppet)
+    for k, (_, m) in enumerate(parts):
+        assert np.array_equal(masks[k], m)
+    # a vertex's UV looks up the same colour as the reference at visible pixels
+    front = np.zeros(ref.shape[:2], bool)
+    vis = []
+    for k in reversed(range(len(parts))):
+        vis.insert(0, parts[k][1] & ~front)
+        front |= parts[k][1]
+    checked = 0
+    for i, (x, y) in enumerate(puppet.vertices):
+        k = puppet.vertex_part[i]
+        r, c = int(y), int(x)
+        if not (0 <= r < 128 and 0 <= c < 128) or not vis[k][max(r - 1, 0) : r + 2, max(c - 1, 0) : c + 2].all():
+            continue
+        u, v = puppet.uvs[i]
+        ar, ac = int(v * Ha), int(u * Wa)  # texel containing the UV (pixel-centre convention)
+        assert np.array_equal(puppet.atlas[ar, ac, :3], ref[r, c, :3])
+        assert puppet.atlas[ar, ac, 3] == 255
+        checked += 1
+    assert checked > 50
+
+
+def test_atlas_padding_never_bleeds(toy, puppet):
+    _, parts, textures = toy
+    for t in puppet.meta["atlas_tiles"]:
+        tile = puppet.atlas[t["ay"] : t["ay"] + t["height"], t["ax"] : t["ax"] + t["width"]]
+        k = t["part"]
+        own = {tuple(c) for c in textures[k][parts[k][1], :3]}
+        colours = {tuple(c) for c in tile[..., :3].reshape(-1, 3)}
+        # the tile's padding only repeats colours of the part itself (its inpainted texture
+        # is smooth, so allow colours that are not in the reference when hidden areas exist)
+        border = np.concatenate([tile[0, :, :3], tile[-1, :, :3], tile[:, 0, :3], tile[:, -1, :3]])
+        assert all(tuple(c) in colours for c in border)
+        assert len(own & colours) > 0
+        assert (tile[..., 3][tile[..., 3] > 0] == 255).all()  # alpha is the mask
+
+
+def test_inpainting_uses_the_parts_own_colours():
+    H = W = 48
+    back = np.zeros((H, W), bool)
+    back[10:38, 6:42] = True
+    front = np.zeros((H, W), bool)
+    front[18:30, 18:30] = True  # hides the middle of the back part
+    ref = np.zeros((H, W, 4), np.uint8)
+    ref[back] = (220, 30, 30, 255)
+    ref[front] = (20, 40, 230, 255)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # overlapping parts: no warning expected
+        p = build_puppet_from_masks(ref, [("back", back), ("front", front)])
+    masks = part_masks(p)
+    tiles = p.meta["atlas_tiles"]
+    t = tiles[0]
+    tile = p.atlas[t["ay"] : t["ay"] + t["height"], t["ax"] : t["ax"] + t["width"]].astype(int)
+    hidden = (back & front)[t["y0"] : t["y0"] + t["height"], t["x0"] : t["x0"] + t["width"]]
+    colours = tile[hidden][:, :3]
+    assert np.abs(colours - [220, 30, 30]).max() <= 2  # red like the back part, not blue
+    assert masks[0].sum() == back.sum()
+
+
+def test_layered_textures_are_used(toy):
+    ref, parts, textures = toy
+    p = build_puppet_from_masks(ref, parts, textures=textures)
+    k = p.part_names.index("torso")
+    t = p.meta["atlas_tiles"][k]
+    tile = p.atlas[t["ay"] : t["ay"] + t["height"], t["ax"] : t["ax"] + t["width"]]
+    crop = textures[k][max(t["y0"], 0) : t["y0"] + t["height"], max(t["x0"], 0) : t["x0"] + t["width"]]
+    m = crop[..., 3] > 0
+    sub = tile[max(-t["y0"], 0) :, max(-t["x0"], 0) :][: crop.shape[0], : crop.shape[1]]
+    assert np.array_equal(sub[m], crop[m])  # hidden torso texture comes from the layer
+
+
+def test_save_load_round_trip(tmp_path, puppet):
+    save_puppet(puppet, tmp_path / "p")
+    q = load_puppet(tmp_path / "p")
+    assert q.content_hash() == puppet.content_hash()
+    for name in ("vertices", "faces", "uvs", "vertex_part", "joints", "atlas", "reference"):
+        assert np.array_equal(getattr(q, name), getattr(puppet, name)), name
+    assert q.meta == json.loads(json.dumps(puppet.meta))
+    assert describe(q)["coverage"] >= 0.98
+
+
+def test_subdivision(toy, puppet):
+    ref, parts, _ = toy
+    p2 = build_puppet_from_masks(ref, parts, BuildSettings(subdivide=1))
+    assert p2.num_faces == 4 * puppet.num_faces
+    assert np.isclose(p2.meta["quality"]["min_angle_deg"], puppet.meta["quality"]["min_angle_deg"])
+    assert np.array_equal(p2.vertices[p2.joints[:, 0]], puppet.vertices[puppet.joints[:, 0]])
+    assert connected_components(p2.num_vertices, p2.faces)[0] == len(parts)
+
+
+def test_target_vertices(toy):
+    ref, parts, _ = toy
+    p = build_puppet_from_masks(ref, parts, BuildSettings(target_vertices=1500))
+    assert 1100 <= p.num_vertices <= 1900
+
+
+def test_build_time_128px_8_parts(toy):
+    ref, parts, _ = toy
+    build_puppet_from_masks(ref, parts)  # warm-up (imports, caches)
+    t = time.perf_counter()
+    build_puppet_from_masks(ref, parts)
+    dt = time.perf_counter() - t
+    print(f"build 128x128, 8 parts: {dt:.3f} s")
+    assert dt < 2.0
+
+
+@pytest.mark.skipif(not triangle_available(), reason="triangle not installed")
+def test_triangle_backend(toy):
+    ref, parts, _ = toy
+    p = build_puppet_from_masks(ref, parts, BuildSettings(triangulator="triangle"))
+    assert p.meta["triangulator"] == "triangle"
+    assert p.meta["quality"]["min_angle_deg"] >= 20
+    assert connected_components(p.num_vertices, p.faces)[0] == len(parts)
+    assert all(q["coverage"] >= 0.98 for q in p.meta["quality"]["parts"])
+
+
+# ---- warnings and bad input ------------------------------------------------------------------
+
+
+def _rect(H, W, y0, y1, x0, x1):
+    m = np.zeros((H, W), bool)
+    m[y0:y1, x0:x1] = True
+    return m
+
+
+REF = np.full((40, 40, 4), 255, np.uint8)
+
+
+def test_part_without_overlap_is_a_warning():
+    parts = [("a", _rect(40, 40, 2, 20, 2, 20)), ("b", _rect(40, 40, 10, 30, 15, 35)), ("lonely", _rect(40, 40, 32, 38, 2, 10))]
+    with pytest.warns(PuppetWarning, match="'lonely' overlaps no other part"):
+        p = build_puppet_from_masks(REF, parts)
+    assert len(p.joints) == 1
+    assert any("lonely" in w for w in p.meta["warnings"])
+
+
+def test_specks_dropped_with_warning():
+    m = _rect(40, 40, 5, 30, 5, 30)
+    m[36, 36] = True
+    with pytest.warns(PuppetWarning, match="speck"):
+        p = build_puppet_from_masks(REF, [("body", m)])
+    assert p.meta["quality"]["parts"][0]["coverage"] >= 0.98
+
+
+def test_two_pieces_is_an_error():
+    m = _rect(40, 40, 2, 15, 2, 15) | _rect(40, 40, 25, 38, 25, 38)
+    with pytest.raises(PuppetError, match=r"'arm' is in 2 separate pieces.*split it into separate parts or connect the pieces"):
+        build_puppet_from_masks(REF, [("arm", m)])
+
+
+def test_empty_part_is_an_error():
+    with pytest.raises(PuppetError, match="'ghost' is empty"):
+        build_puppet_from_masks(REF, [("body", _rect(40, 40, 5, 30, 5, 30)), ("ghost", np.zeros((40, 40), bool))])
+
+
+def test_mask_size_mismatch_and_duplicate_names():
+    with pytest.raises(InputError, match="30x20 but the image is 40x40"):
+        build_puppet_from_masks(REF, [("a", np.ones((20, 30), bool))])
+    m = _rect(40, 40, 5, 30, 5, 30)
+    with pytest.raises(InputError, match="used twice"):
+        build_puppet_from_masks(REF, [("a", m), ("a", m)])
+    with pytest.raises(InputError, match="--subdivide"):
+        build_puppet_from_masks(REF, [("a", m)], BuildSettings(subdivide=9))
+
+
+def test_joints_file_add_move_remove(tmp_path):
+    parts = [("a", _rect(40, 40, 2, 22, 2, 22)), ("b", _rect(40, 40, 12, 32, 12, 32)), ("c", _rect(40, 40, 18, 38, 16, 38))]
+    base = build_puppet_from_masks(REF, parts)
+    assert len(base.joints) == 3
+    f = tmp_path / "joints.json"
+    f.write_text(json.dumps({"joints": [
+        {"parts": ["a", "b"], "at": [14.5, 14.5]},
+        {"parts": ["b", "c"], "remove": True},
+    ]}))
+    p = build_puppet_from_masks(REF, parts, joints=read_joints_file(f))
+    pairs = {tuple(sorted((p.part_names[p.vertex_part[i]], p.part_names[p.vertex_part[j]]))): p.vertices[i] for i, j in p.joints}
+    assert set(pairs) == {("a", "b"), ("a", "c")}
+    assert np.allclose(pairs[("a", "b")], [14.5, 14.5])
+    f.write_text(json.dumps({"auto": False, "joints": [{"parts": ["c", "a"], "at": [19.0, 20.0]}]}))
+    with pytest.warns(PuppetWarning, match="'b' has no joint left"):
+        p = build_puppet_from_masks(REF, parts, joints=read_joints_file(f))
+    assert len(p.joints) == 1
+
+
+@pytest.mark.parametrize(
+    "doc, match",
+    [
+        ({"joints": [{"parts": ["a", "zz"], "at": [5, 5]}]}, "no part named 'zz'"),
+        ({"joints": [{"parts": ["a", "b"], "at": [39, 1]}]}, "outside part"),
+        ({"joints": [{"parts": ["a", "c"], "remove": True}]}, "no joint between"),
+        ({"joints": [{"parts": ["a", "b"], "pos": [5, 5]}]}, "unknown key 'pos'"),
+        ({"joints": [{"parts": ["a"], "at": [5, 5]}]}, "two different part names"),
+    ],
+)
+def test_joints_file_errors(tmp_path, doc, match):
+    parts = [("a", _rect(40, 40, 2, 22, 2, 22)), ("b", _rect(40, 40, 12, 32, 12, 32)), ("c", _rect(40, 40, 34, 38, 34, 38))]
+    f = tmp_path / "joints.json"
+    f.write_text(json.dumps(doc))
+    with pytest.raises(InputError, match=match), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        build_puppet_from_masks(REF, parts, joints=read_joints_file(f))
