@@ -273,3 +273,21 @@ def test_bad_arguments(tmp_path):
         load_frames(tmp_path, canvas_size=2)
     with pytest.raises(InputError, match="margin"):
         fit_transform([(10, 10)], 32, margin=0.6)
+
+
+def test_load_frames_with_given_transform_matches_training_placement(tmp_path):
+    """New frames of the same footage, loaded with a run's transform, land where the originals did."""
+    import numpy as np
+    from PIL import Image
+
+    from neuralpuppet.data.frames import load_frames
+
+    for i in range(3):
+        img = np.zeros((40, 60, 4), np.uint8)
+        img[10 + i:20 + i, 5 + 3 * i:25 + 3 * i] = (200, 30, 30, 255)
+        Image.fromarray(img).save(tmp_path / f"f{i}.png")
+    full = load_frames(tmp_path, canvas_size=32)
+    one = load_frames(tmp_path / "f1.png", canvas_size=32, transform=full.transform)
+    assert one.transform == full.transform
+    np.testing.assert_array_equal(one.images[0], full.images[1])
+    np.testing.assert_array_equal(one.masks[0], full.masks[1])

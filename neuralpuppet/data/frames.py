@@ -474,6 +474,32 @@ def _composite(premult: np.ndarray, background: np.ndarray) -> tuple[np.ndarray,
             np.clip(np.rint(a[..., 0] * 255.0), 0, 255).astype(np.uint8))
 
 
+def normalize_frame(frame: np.ndarray, transform: CanvasTransform, background) -> tuple[np.ndarray, np.ndarray, str]:
+    """Put one raw frame on the canvas: composite over the background, keep its mask.
+
+    Args:
+        frame: (H, W, 3) or (H, W, 4) uint8 frame in original pixels.
+        transform: the shared original -> canvas transform.
+        background: RGB colour (0..255).
+
+    Returns:
+        image (S, S, 3) uint8, mask (S, S) uint8, and ``"alpha"`` or ``"estimated"``
+        (where the mask came from).
+    """
+    bg = _parse_background(background)
+    frame = _as_rgba(frame) if frame.ndim == 2 else frame
+    alpha, how = _alpha_of(frame, bg)
+    if how == "alpha":
+        rgba = np.concatenate([frame[..., :3], alpha[..., None]], axis=2)
+        image, mask = _composite(_warp_premultiplied(rgba, transform), bg)
+    else:
+        # the pixels already hold the background: warp them as opaque, the mask separately
+        image, _ = _composite(_warp_premultiplied(_as_rgba(frame[..., :3]), transform), bg)
+        warped = _warp_premultiplied(_as_rgba(alpha), transform)[..., 0]  # (S, S) in [0, 1]
+        mask = np.clip(np.rint(warped * 255.0), 0, 255).astype(np.uint8)
+    return image, mask, how
+
+
 def _parse_background(background) -> np.ndarray:
     try:
         bg = np.asarray([int(v) for v in background], dtype=np.int64)
@@ -492,6 +518,7 @@ def load_frames(
     margin: float = 0.05,
     fit: str = "content",
     max_frames: int | None = None,
+    transform: CanvasTransform | None = None,
 ) -> FrameSet:
     """Load and normalise the frames of a character.
 
@@ -508,6 +535,8 @@ def load_frames(
         fit: ``"content"`` fits the union bounding box of the character over all frames;
             ``"frame"`` fits the union of the full frames.
         max_frames: keep only the first frames (videos can be long).
+        transform: use this canvas transform instead of fitting one (e.g. a trained run's,
+            so new frames of the same footage land where the training frames did).
 
     Returns:
         the :class:`FrameSet`.
@@ -547,27 +576,22 @@ def load_frames(
         what = {"video": "video yields no frames", "sprite sheet": "sprite sheet has only empty cells"}.get(kind, "no frames")
         raise InputError(f"{source}: {what}")
     content = [b for b in boxes if b is not None]
-    if fit == "content" and content:
+    if transform is not None:
+        if int(transform.canvas_size) != int(canvas_size):
+            raise InputError(f"the given transform is for a {transform.canvas_size} canvas, not {canvas_size}")
+    elif fit == "content" and content:
         transform = fit_transform(np.asarray(content), canvas_size, margin)
     else:
         transform = fit_transform(np.asarray(sizes), canvas_size, margin)
 
     # pass 2: warp every frame with the shared transform
-    S = int(canvas_size)
+    S = transform.canvas_size
     images = np.empty((len(names), S, S, 3), np.uint8)
     masks = np.empty((len(names), S, S), np.uint8)
     for i, (name, frame, _) in enumerate(stream()):
         if i >= len(names) or name != names[i]:
             raise InputError(f"{source}: changed while it was being read")
-        alpha, how = _alpha_of(frame, bg)
-        if how == "alpha":
-            rgba = np.concatenate([frame[..., :3], alpha[..., None]], axis=2)
-            images[i], masks[i] = _composite(_warp_premultiplied(rgba, transform), bg)
-        else:
-            # the pixels already hold the background: warp them as opaque, the mask separately
-            images[i], _ = _composite(_warp_premultiplied(_as_rgba(frame[..., :3]), transform), bg)
-            warped = _warp_premultiplied(_as_rgba(alpha), transform)[..., 0]  # (S, S) in [0, 1]
-            masks[i] = np.clip(np.rint(warped * 255.0), 0, 255).astype(np.uint8)
+        images[i], masks[i], _ = normalize_frame(frame, transform, bg)
     return FrameSet(images=images, masks=masks, names=tuple(names), transform=transform,
                     source_sizes=tuple(sizes), origins=tuple(origins), mask_sources=tuple(mask_sources),
                     background=tuple(int(v) for v in bg))

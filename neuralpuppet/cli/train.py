@@ -1,0 +1,101 @@
+"""`neuralpuppet train`: fit the deformation network (and, with --stage refine/all, the refinement network)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("train", help="train the deformation (and refinement) networks on a character's frames",
+                       description="Train the deformation network (paper 3.2) through the differentiable renderer "
+                       "on the training split of FRAMES; --stage refine trains the appearance refinement "
+                       "network (3.3) of an existing run, --stage all does both in order.")
+    p.add_argument("--puppet", type=Path, help="puppet folder (from `neuralpuppet puppet build`); not needed with --resume or --stage refine")
+    p.add_argument("--frames", type=Path, help="frames: a folder of images, a video / GIF, or a sprite sheet (with --sheet-grid)")
+    p.add_argument("--out", type=Path, required=True, help="run folder")
+    p.add_argument("--stage", choices=("deform", "refine", "all"), default="deform")
+    p.add_argument("--size", type=int, default=128, help="square training canvas S (power of two, default 128)")
+    p.add_argument("--steps", type=int, default=None, help="optimisation steps of the deformation stage (default 3000)")
+    p.add_argument("--refine-steps", type=int, default=None, help="steps of the refinement stage")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--latent-dim", type=int, default=64)
+    p.add_argument("--no-part-rigid", action="store_true", help="decoder of free vertex offsets only, as in the paper")
+    p.add_argument("--mask-weight", type=float, default=1.0, help="weight of the coverage-mask term (0: off, as in the paper)")
+    p.add_argument("--preview-every", type=int, default=250)
+    p.add_argument("--checkpoint-every", type=int, default=250)
+    p.add_argument("--sheet-grid", default=None, help="cut FRAMES as a sprite sheet: ROWSxCOLS or cell:WxH")
+    p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    p.add_argument("--resume", action="store_true", help="continue a run from its last checkpoint")
+    p.add_argument("--tensorboard", action="store_true", help="also log to RUN/tensorboard")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+    return p
+
+
+def _check_device(device: str) -> str:
+    import torch
+
+    from neuralpuppet.errors import InputError
+
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError(f"--device {device}: CUDA is not available on this machine")
+    if not (device == "cpu" or device.startswith("cuda")):
+        raise InputError(f"--device must be cpu or cuda, got {device!r}")
+    return device
+
+
+def run_deform_stage(args) -> None:
+    import json
+
+    from neuralpuppet.data.frames import load_frames
+    from neuralpuppet.deform.losses import LossWeights
+    from neuralpuppet.deform.model import DeformConfig
+    from neuralpuppet.deform.train import CONFIG, TrainConfig, train_deformation
+    from neuralpuppet.errors import InputError
+    from neuralpuppet.puppet.model import load_puppet
+
+    run_dir: Path = args.out
+    frames_src = args.frames
+    if args.resume and (run_dir / CONFIG).exists():
+        saved = json.loads((run_dir / CONFIG).read_text())
+        frames_src = frames_src or Path(saved["frames_source"])
+        puppet = load_puppet(args.puppet or run_dir / "puppet")
+        size = saved["model"]["canvas_size"]
+    else:
+        if args.puppet is None or frames_src is None:
+            raise InputError("train needs --puppet DIR and --frames FRAMES")
+        puppet = load_puppet(args.puppet)
+        size = args.size
+    frames = load_frames(frames_src, canvas_size=size, sheet_grid=args.sheet_grid)
+    summary = frames.summary()
+    t = frames.transform
+    sizes = ", ".join(f"{w}x{h}" for w, h in summary["source_sizes"])
+    print(f"frames: {len(frames)} from {frames_src} ({sizes}) fitted into the {size}x{size} canvas "
+          f"(scale {t.scale:.3f}, offset {t.offset[0]:.1f},{t.offset[1]:.1f})", file=sys.stderr)
+    steps = args.steps if args.steps is not None else (None if args.resume else 3000)
+    tc = TrainConfig(steps=steps or 3000, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
+                     preview_every=args.preview_every, checkpoint_every=args.checkpoint_every,
+                     tensorboard=args.tensorboard)
+    mc = DeformConfig(canvas_size=size, latent_dim=args.latent_dim, part_rigid=not args.no_part_rigid)
+    lw = LossWeights(mask=args.mask_weight)
+    result = train_deformation(puppet, frames, run_dir, mc, tc if (steps or not args.resume) else None, lw,
+                               device=args.device, resume=args.resume, frames_source=str(frames_src),
+                               progress=not args.quiet)
+    last = result.history[-1] if result.history else {}
+    print(f"deformation stage: {result.steps} steps in {result.train_seconds:.0f} s, final loss "
+          f"{last.get('total', float('nan')):.2f}; previews and checkpoint in {run_dir}", file=sys.stderr)
+
+
+def run(args) -> int:
+    _check_device(args.device)
+    if args.stage in ("deform", "all"):
+        run_deform_stage(args)
+    if args.stage in ("refine", "all"):
+        from neuralpuppet.cli.refine_stage import run_refine_stage
+
+        run_refine_stage(args)
+    return 0

@@ -1,0 +1,63 @@
+"""Applying a trained deformation network to frames, with optional test-time refinement.
+
+Test-time refinement (beyond the paper): starting from the network's prediction
+v = D(E(x)), a few Adam steps on the latent z (the fit stays on the learned pose manifold)
+or on the vertices directly (freer, can fix what the network missed), with the same loss
+as training (Eq. 4, full resolution).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from neuralpuppet.errors import InputError
+
+
+@dataclass
+class FitResult:
+    """vertices: (B, V, 2) normalised canvas coordinates; z: (B, Z) latent (after refinement when refined on z)."""
+
+    vertices: torch.Tensor
+    z: torch.Tensor
+
+
+def fit_frames(model, images: torch.Tensor, masks: torch.Tensor | None = None, refine_steps: int = 0,
+               refine: str = "z", lr: float | None = None) -> FitResult:
+    """Fit the puppet to frames.
+
+    Args:
+        model: a :class:`~neuralpuppet.deform.train.DeformationModel`.
+        images: (B, 3, S, S) float in [0, 1] on the model's device.
+        masks: (B, 1, S, S) foreground masks or None (the mask term is then skipped).
+        refine_steps: 0 for the network's prediction alone.
+        refine: "z" or "vertices".
+        lr: Adam step size; default 1e-2 for z, 2e-3 (about 1/4 pixel at 128 px) for vertices.
+    """
+    if refine not in ("z", "vertices"):
+        raise InputError(f"refine must be 'z' or 'vertices', got {refine!r}")
+    net = model.network
+    net.eval()
+    with torch.no_grad():
+        z = net.encode(images)
+        verts = net.decode(z)
+    if refine_steps <= 0:
+        return FitResult(verts, z)
+    for p in net.parameters():
+        p.requires_grad_(False)
+    try:
+        var = (z if refine == "z" else verts).clone().requires_grad_(True)
+        opt = torch.optim.Adam([var], lr=lr or (1e-2 if refine == "z" else 2e-3))
+        for _ in range(refine_steps):
+            v = net.decode(var) if refine == "z" else var
+            loss = model.loss(v, images, masks).total * images.shape[0]  # per-frame losses are independent
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            v = net.decode(var) if refine == "z" else var
+    finally:
+        for p in net.parameters():
+            p.requires_grad_(True)
+    return FitResult(v.detach(), (var if refine == "z" else z).detach())

@@ -1,0 +1,76 @@
+"""Pictures of training: preview rows (input | rendering | wireframe over input) and loss curves."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from neuralpuppet.data.contact import contact_sheet
+from neuralpuppet.puppet.show import draw_wireframe
+from neuralpuppet.utils.io import atomic_path, write_image
+
+
+def to_uint8(images: torch.Tensor) -> np.ndarray:
+    """(B, C, H, W) float in [0, 1] -> (B, H, W, C) uint8."""
+    return (images.detach().clamp(0, 1).permute(0, 2, 3, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+
+
+def fit_panels(model, images: torch.Tensor, vertices: torch.Tensor) -> list[list[np.ndarray]]:
+    """For each frame: [input, rendering, wireframe of the fitted puppet over the input]."""
+    S = images.shape[-1]
+    with torch.no_grad():
+        out = model.render(vertices)
+    inp = to_uint8(images)
+    ren = to_uint8(out.rgba[:, :3])
+    px = (vertices.detach().cpu().numpy() * S).astype(np.float64)
+    rows = []
+    for b in range(len(inp)):
+        wire = draw_wireframe(inp[b], px[b], model.puppet.faces, model.puppet.vertex_part, model.puppet.joints)
+        rows.append([inp[b], ren[b], wire])
+    return rows
+
+
+def write_preview(model, images, masks, train_idx, test_idx, path: Path, step: int, per_split: int = 3) -> Path:
+    """Preview of a few training and test frames: input | rendering | wireframe, one row each."""
+    picks = [("train", int(i)) for i in np.asarray(train_idx)[:per_split]] + [("test", int(i)) for i in np.asarray(test_idx)[:per_split]]
+    idx = torch.as_tensor([i for _, i in picks], dtype=torch.long)
+    x = images[idx]
+    with torch.no_grad():
+        v = model.network(x)
+    rows = fit_panels(model, x, v)
+    tiles, labels = [], []
+    for (split, i), row in zip(picks, rows):
+        tiles += row
+        labels += [f"{split} {i} input", "rendering", "wireframe"]
+    sheet = contact_sheet(tiles, columns=3, labels=labels)
+    write_image(path, sheet)
+    write_image(Path(path).with_name(f"preview_{step:06d}.png"), sheet)
+    return Path(path)
+
+
+def write_loss_plot(history: list[dict], path: Path) -> Path:
+    """Loss curves (log scale) of the terms of Eq. 4, one line each."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = [h["step"] for h in history]
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
+    terms = (("total", "L_total (Eq. 4)"), ("rec", "L_rec (Eq. 1)"), ("mask", "mask term"),
+             ("reg", "L_reg (Eq. 2, unweighted)"), ("joints", "L_joints (Eq. 3, unweighted)"))
+    for key, label in terms:
+        vals = [h[key] for h in history]
+        if any(v > 0 for v in vals):
+            ax.plot(steps, vals, label=label, lw=1)
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp)
+    plt.close(fig)
+    return Path(path)
