@@ -21,6 +21,8 @@ COMMANDS: tuple[str, ...] = (
     "puppet",
     "frames",
     "synth",
+    "train",
+    "fit",
 )
 
 

@@ -84,10 +84,24 @@ def run_deform_stage(args) -> None:
     lw = LossWeights(mask=args.mask_weight)
     result = train_deformation(puppet, frames, run_dir, mc, tc if (steps or not args.resume) else None, lw,
                                device=args.device, resume=args.resume, frames_source=str(frames_src),
+                               frames_load={"canvas_size": size, "sheet_grid": args.sheet_grid},
                                progress=not args.quiet)
     last = result.history[-1] if result.history else {}
     print(f"deformation stage: {result.steps} steps in {result.train_seconds:.0f} s, final loss "
           f"{last.get('total', float('nan')):.2f}; previews and checkpoint in {run_dir}", file=sys.stderr)
+
+
+def run_refine_stage(args) -> None:
+    from neuralpuppet.pipeline import train_refine_stage
+    from neuralpuppet.refine.config import RefineConfig
+
+    overrides = {"seed": args.seed}
+    if args.refine_steps is not None:
+        overrides["steps"] = args.refine_steps
+    result = train_refine_stage(args.out, RefineConfig().replace(**overrides), device=args.device,
+                                resume=args.resume and args.stage == "refine", progress=not args.quiet)
+    print(f"refinement stage: {result.steps} steps; L1 of rendered {result.l1_rendered:.4f} -> generated "
+          f"{result.l1_generated:.4f} on the training frames; previews in {args.out / 'refine'}", file=sys.stderr)
 
 
 def run(args) -> int:
@@ -95,7 +109,5 @@ def run(args) -> int:
     if args.stage in ("deform", "all"):
         run_deform_stage(args)
     if args.stage in ("refine", "all"):
-        from neuralpuppet.cli.refine_stage import run_refine_stage
-
         run_refine_stage(args)
     return 0

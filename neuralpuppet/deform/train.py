@@ -119,6 +119,7 @@ class DeformationModel:
     loss_weights: LossWeights
     background: tuple[float, float, float]
     device: torch.device
+    source_size: tuple[int, int] | None = None  # (W, H) of the original frames the transform is for
 
     @property
     def canvas_size(self) -> int:
@@ -144,7 +145,8 @@ def build_model(puppet: Puppet, transform: CanvasTransform, source_size, model_c
     arap = ArapTerms.from_mesh(nmr_coordinates(torch.as_tensor(rest)).numpy(), puppet.faces, device=device)
     joints = torch.as_tensor(puppet.joints, dtype=torch.long, device=device)
     return DeformationModel(puppet, net, PuppetRenderer(puppet, device=device), arap, joints, transform,
-                            model_config, loss_weights, tuple(float(c) for c in background), device)
+                            model_config, loss_weights, tuple(float(c) for c in background), device,
+                            tuple(source_size) if source_size else None)
 
 
 @dataclass
@@ -223,6 +225,7 @@ def train_deformation(
     device: str = "cpu",
     resume: bool = False,
     frames_source: str = "",
+    frames_load: dict | None = None,
     progress: bool = True,
     stop_after: int | None = None,
     on_preview: Callable[[DeformationModel, int], None] | None = None,
@@ -233,6 +236,8 @@ def train_deformation(
         puppet: the template.
         frames: normalised frames; their canvas size must equal ``model_config.canvas_size``.
         run_dir: the run folder (created; must not exist unless ``resume``).
+        frames_source: where the frames came from (recorded in the manifest and config).
+        frames_load: the ``load_frames`` settings to reload them (default: canvas, background).
         stop_after: stop (with a checkpoint) after this many steps of this call: used by the
             tests to simulate a killed run.
 
@@ -291,7 +296,8 @@ def train_deformation(
     else:
         run_dir.mkdir(parents=True, exist_ok=True)
         save_puppet(puppet, run_dir / "puppet")
-        write_manifest(run_dir, frames, (train_idx, test_idx), frames_source)
+        write_manifest(run_dir, frames, (train_idx, test_idx), frames_source, seed=train_config.seed,
+                       train_fraction=0.7, load=frames_load)
         write_json(run_dir / CONFIG, {
             "format": "neuralpuppet.run",
             "version": 1,

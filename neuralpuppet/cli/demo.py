@@ -1,0 +1,82 @@
+"""`neuralpuppet demo`: the whole pipeline, end to end, on the character the project ships.
+
+It runs the same commands a user would (build the puppet, show it, train both stages, fit
+the test frames), so what the demo shows is what the commands do.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import time
+from pathlib import Path
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("demo", help="run the whole pipeline on the shipped demo character",
+                       description="Build the shipped character's puppet, train the deformation and refinement "
+                       "networks briefly, and fit the test frames; pictures go to --out.")
+    p.add_argument("--out", type=Path, default=Path("demo-output"), help="output folder (default demo-output)")
+    p.add_argument("--steps", type=int, default=1500, help="deformation training steps (default 1500)")
+    p.add_argument("--refine-steps", type=int, default=150, help="refinement training steps (default 150; 0 skips the stage)")
+    p.add_argument("--size", type=int, default=128, help="training canvas (default 128)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+    return p
+
+
+def _step(title: str) -> None:
+    print(f"\n== {title}", file=sys.stderr)
+
+
+def run(args) -> int:
+    from neuralpuppet.cli import main
+    from neuralpuppet.data.assets import demo_character_dir
+    from neuralpuppet.data.split import read_manifest
+    from neuralpuppet.errors import NeuralPuppetError
+
+    char = demo_character_dir()
+    out: Path = args.out
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    t0 = time.perf_counter()
+    quiet = ["--quiet"] if args.quiet else []
+
+    def call(argv: list[str]) -> None:
+        print("$ neuralpuppet " + " ".join(argv), file=sys.stderr)
+        rc = main(argv)
+        if rc != 0:
+            raise NeuralPuppetError(f"demo step failed: neuralpuppet {' '.join(argv)} (exit {rc})")
+
+    _step("1/4 build the layered puppet from the reference frame and its part masks (paper 3.1)")
+    call(["puppet", "build", "--image", str(char / "reference.png"), "--parts", str(char / "parts"),
+          "--out", str(out / "puppet")])
+    call(["puppet", "show", str(out / "puppet"), "--out", str(out / "puppet_preview.png")])
+
+    _step("2/4 train the deformation network through the differentiable renderer (paper 3.2)")
+    stage = "all" if args.refine_steps > 0 else "deform"
+    train = ["train", "--puppet", str(out / "puppet"), "--frames", str(char / "frames"), "--out", str(out / "run"),
+             "--stage", stage, "--size", str(args.size), "--steps", str(args.steps),
+             "--preview-every", str(max(1, args.steps // 4)), "--checkpoint-every", str(max(1, args.steps // 4)),
+             "--device", args.device, *quiet]
+    if args.refine_steps > 0:
+        _step("   ... then the appearance refinement network on the frozen fits (paper 3.3)")
+        train += ["--refine-steps", str(args.refine_steps)]
+    call(train)
+
+    _step("3/4 fit the held-out test frames")
+    manifest = read_manifest(out / "run")
+    test_files = [str(char / "frames" / manifest.names[i]) for i in manifest.test]
+    call(["fit", str(out / "run"), *test_files, "--out", str(out / "fit"), "--device", args.device])
+
+    _step("4/4 done")
+    print(f"demo finished in {time.perf_counter() - t0:.0f} s. Look at:\n"
+          f"  {out / 'puppet_preview.png'}   the puppet: parts, mesh, joints, atlas\n"
+          f"  {out / 'run' / 'preview_latest.png'}   training preview: input | rendering | wireframe\n"
+          f"  {out / 'run' / 'losses.png'}   loss curves\n"
+          + (f"  {out / 'run' / 'refine' / 'preview.png'}   refinement: input | rendered | generated\n" if args.refine_steps > 0 else "")
+          + f"  {out / 'fit' / 'sheet.png'}   fits of the test frames", file=sys.stderr)
+    return 0

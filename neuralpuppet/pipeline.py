@@ -1,0 +1,99 @@
+"""The two stages chained, as the paper trains them (section 3.3: the cGAN is trained after
+the deformation network, which stays frozen), and inference through both.
+
+Above ``deform`` and ``refine`` in the layering; the CLI and the applications call it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from neuralpuppet.data.frames import to_tensor
+from neuralpuppet.data.split import read_manifest
+from neuralpuppet.deform.fit import fit_frames
+from neuralpuppet.deform.train import DeformationModel, load_deformation_model
+
+REFINE_DIR = "refine"
+
+
+def render_fits(model: DeformationModel, images: torch.Tensor, masks: torch.Tensor | None = None,
+                batch_size: int = 16, refine_steps: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Fit and render frames in batches.
+
+    Args:
+        images: (N, 3, S, S) in [0, 1].
+
+    Returns:
+        rendered (N, 3, S, S) over the model's background, vertices (N, V, 2) normalised.
+    """
+    rendered, verts = [], []
+    for i in range(0, len(images), batch_size):
+        x = images[i:i + batch_size].to(model.device)
+        m = masks[i:i + batch_size].to(model.device) if masks is not None else None
+        fit = fit_frames(model, x, m, refine_steps=refine_steps)
+        with torch.no_grad():
+            rendered.append(model.render(fit.vertices).rgb)
+        verts.append(fit.vertices)
+    return torch.cat(rendered), torch.cat(verts)
+
+
+def train_refine_stage(run_dir: str | Path, config, device: str = "cpu", resume: bool = False,
+                       progress: bool = True):
+    """Train the refinement network of a run whose deformation stage is trained.
+
+    The fitted puppet is rendered once for every training frame (the deformation network is
+    frozen); those renderings are G's inputs, the frames its L1 targets and the critic's
+    real samples. Results go to ``RUN/refine/``.
+    """
+    from neuralpuppet.refine.train import train_refinement
+
+    run_dir = Path(run_dir)
+    model = load_deformation_model(run_dir, device)
+    manifest = read_manifest(run_dir)
+    frames = manifest.load_frames()
+    images, masks = to_tensor(frames)
+    train = torch.as_tensor(manifest.train, dtype=torch.long)
+    rendered, _ = render_fits(model, images[train])
+    targets = images[train]
+    return train_refinement(rendered.cpu(), targets, targets, config, run_dir / REFINE_DIR,
+                            device=device, resume=resume, progress=progress)
+
+
+@dataclass
+class PipelineOutput:
+    """vertices (B, V, 2) normalised; rendered (B, 3, S, S); generated (B, 3, S, S) or None."""
+
+    vertices: torch.Tensor
+    rendered: torch.Tensor
+    generated: torch.Tensor | None
+
+
+class Pipeline:
+    """A trained run: the deformation model and, when trained, the refinement generator."""
+
+    def __init__(self, run_dir: str | Path, device: str = "cpu"):
+        self.run_dir = Path(run_dir)
+        self.model = load_deformation_model(self.run_dir, device)
+        self.generator = None
+        if (self.run_dir / REFINE_DIR / "checkpoint.pt").exists():
+            from neuralpuppet.refine.train import load_generator
+
+            self.generator = load_generator(self.run_dir / REFINE_DIR, device)
+
+    def from_vertices(self, vertices: torch.Tensor) -> PipelineOutput:
+        with torch.no_grad():
+            rendered = self.model.render(vertices).rgb
+            generated = None
+            if self.generator is not None:
+                from neuralpuppet.refine.train import refine_images
+
+                generated = refine_images(self.generator, rendered)
+        return PipelineOutput(vertices, rendered, generated)
+
+    def __call__(self, images: torch.Tensor, masks: torch.Tensor | None = None, refine_steps: int = 0) -> PipelineOutput:
+        fit = fit_frames(self.model, images.to(self.model.device), masks, refine_steps=refine_steps)
+        return self.from_vertices(fit.vertices)
