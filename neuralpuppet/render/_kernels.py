@@ -28,7 +28,7 @@ def jobs_for(B: int, H: int) -> tuple[int, int]:
 # ---------------------------------------------------------------------------------------
 @numba.njit(parallel=True, cache=True, nogil=True)
 def bary_fwd(vpx, faces, face_id, band, out):  # pragma: no cover - compiled
-    # vpx (B, V, 2) f8 pixels; face_id (B, H, W) i8; out (B, H, W, 3) f8 zero-initialised
+    # vpx (B, V, 2) pixels; face_id (B, H, W) i8; out (B, H, W, 3), zeros written where empty
     B, H, W = face_id.shape
     nb = (H + band - 1) // band
     for job in numba.prange(B * nb):
@@ -39,6 +39,9 @@ def bary_fwd(vpx, faces, face_id, band, out):  # pragma: no cover - compiled
             for c in range(W):
                 f = face_id[b, r, c] - 1
                 if f < 0:
+                    out[b, r, c, 0] = 0.0
+                    out[b, r, c, 1] = 0.0
+                    out[b, r, c, 2] = 0.0
                     continue
                 px = c + 0.5
                 x0 = vpx[b, faces[f, 0], 0]
@@ -97,7 +100,7 @@ def bary_bwd(vpx, faces, face_id, bary, grad, band, gbuf):  # pragma: no cover -
 # ---------------------------------------------------------------------------------------
 @numba.njit(parallel=True, cache=True, nogil=True)
 def interp_fwd(attr, faces, face_id, bary, band, out):  # pragma: no cover - compiled
-    # attr (Ba, V, C) f8 with Ba in {1, B}; out (B, H, W, C) f8 zero-initialised
+    # attr (Ba, V, C) with Ba in {1, B}; out (B, H, W, C), zeros written where empty
     B, H, W = face_id.shape
     C = attr.shape[2]
     shared = attr.shape[0] == 1
@@ -110,6 +113,8 @@ def interp_fwd(attr, faces, face_id, bary, band, out):  # pragma: no cover - com
             for c in range(W):
                 f = face_id[b, r, c] - 1
                 if f < 0:
+                    for k in range(C):
+                        out[b, r, c, k] = 0.0
                     continue
                 w0 = bary[b, r, c, 0]
                 w1 = bary[b, r, c, 1]
@@ -123,7 +128,7 @@ def interp_fwd(attr, faces, face_id, bary, band, out):  # pragma: no cover - com
 
 @numba.njit(parallel=True, cache=True, nogil=True)
 def interp_bwd(attr, faces, face_id, bary, grad, band, need_attr, gbary, gattr):  # pragma: no cover
-    # grad (B, H, W, C); gbary (B, H, W, 3) zero-init; gattr (jobs, V, C) zero-init if need_attr
+    # grad (B, H, W, C); gbary (B, H, W, 3) zeros written where empty; gattr (jobs, V, C) zero-init
     B, H, W = face_id.shape
     C = attr.shape[2]
     shared = attr.shape[0] == 1
@@ -136,6 +141,9 @@ def interp_bwd(attr, faces, face_id, bary, grad, band, need_attr, gbary, gattr):
             for c in range(W):
                 f = face_id[b, r, c] - 1
                 if f < 0:
+                    gbary[b, r, c, 0] = 0.0
+                    gbary[b, r, c, 1] = 0.0
+                    gbary[b, r, c, 2] = 0.0
                     continue
                 i0 = faces[f, 0]
                 i1 = faces[f, 1]
@@ -282,3 +290,122 @@ def aa_pairs(vpx, faces, adj, face_id, rank, group, band, counts, out, count_onl
                     n += 1
         if count_only:
             counts[job] = n
+
+
+# ---------------------------------------------------------------------------------------
+# bilinear texture (align_corners=False, border padding: torch grid_sample's semantics)
+# ---------------------------------------------------------------------------------------
+@numba.njit(parallel=True, cache=True, nogil=True)
+def tex_fwd(atlas, uv, band, out):  # pragma: no cover - compiled
+    # atlas (C, Ha, Wa); uv (B, H, W, 2); out (B, C, H, W)
+    C, Ha, Wa = atlas.shape
+    B, H, W, _ = uv.shape
+    nb = (H + band - 1) // band
+    for job in numba.prange(B * nb):
+        b = job // nb
+        r0 = (job % nb) * band
+        for r in range(r0, min(H, r0 + band)):
+            for c in range(W):
+                x = min(max(uv[b, r, c, 0] * Wa - 0.5, 0.0), Wa - 1.0)
+                y = min(max(uv[b, r, c, 1] * Ha - 0.5, 0.0), Ha - 1.0)
+                x0 = int(math.floor(x))
+                y0 = int(math.floor(y))
+                x1 = min(x0 + 1, Wa - 1)
+                y1 = min(y0 + 1, Ha - 1)
+                fx = x - x0
+                fy = y - y0
+                for k in range(C):
+                    out[b, k, r, c] = ((1 - fx) * (1 - fy) * atlas[k, y0, x0] + fx * (1 - fy) * atlas[k, y0, x1]
+                                       + (1 - fx) * fy * atlas[k, y1, x0] + fx * fy * atlas[k, y1, x1])
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def tex_bwd(atlas, uv, grad, band, need_atlas, guv, gatlas):  # pragma: no cover - compiled
+    # grad (B, C, H, W); guv (B, H, W, 2) written everywhere; gatlas (jobs, C, Ha, Wa) zero-init
+    C, Ha, Wa = atlas.shape
+    B, H, W, _ = uv.shape
+    nb = (H + band - 1) // band
+    for job in numba.prange(B * nb):
+        b = job // nb
+        r0 = (job % nb) * band
+        for r in range(r0, min(H, r0 + band)):
+            for c in range(W):
+                xr = uv[b, r, c, 0] * Wa - 0.5
+                yr = uv[b, r, c, 1] * Ha - 0.5
+                x = min(max(xr, 0.0), Wa - 1.0)
+                y = min(max(yr, 0.0), Ha - 1.0)
+                x0 = int(math.floor(x))
+                y0 = int(math.floor(y))
+                x1 = min(x0 + 1, Wa - 1)
+                y1 = min(y0 + 1, Ha - 1)
+                fx = x - x0
+                fy = y - y0
+                gx = 0.0
+                gy = 0.0
+                for k in range(C):
+                    g = grad[b, k, r, c]
+                    if g == 0.0:
+                        continue
+                    a00 = atlas[k, y0, x0]
+                    a01 = atlas[k, y0, x1]
+                    a10 = atlas[k, y1, x0]
+                    a11 = atlas[k, y1, x1]
+                    gx += g * ((1 - fy) * (a01 - a00) + fy * (a11 - a10))
+                    gy += g * ((1 - fx) * (a10 - a00) + fx * (a11 - a01))
+                    if need_atlas:
+                        gatlas[job, k, y0, x0] += g * (1 - fx) * (1 - fy)
+                        gatlas[job, k, y0, x1] += g * fx * (1 - fy)
+                        gatlas[job, k, y1, x0] += g * (1 - fx) * fy
+                        gatlas[job, k, y1, x1] += g * fx * fy
+                # clamped coordinates carry no gradient (grid_sample's border padding)
+                guv[b, r, c, 0] = gx * Wa if (xr > 0.0 and xr < Wa - 1.0) else 0.0
+                guv[b, r, c, 1] = gy * Ha if (yr > 0.0 and yr < Ha - 1.0) else 0.0
+
+
+# ---------------------------------------------------------------------------------------
+# composite: premultiplied texture x coverage over the background, plus the coverage channel
+# ---------------------------------------------------------------------------------------
+@numba.njit(parallel=True, cache=True, nogil=True)
+def comp_fwd(tex, face_id, bg, has_bg, band, out):  # pragma: no cover - compiled
+    # tex (B, 4, H, W) premultiplied; bg (3,); out (B, 5, H, W): rgb, a, coverage
+    B, _, H, W = tex.shape
+    nb = (H + band - 1) // band
+    for job in numba.prange(B * nb):
+        b = job // nb
+        r0 = (job % nb) * band
+        for r in range(r0, min(H, r0 + band)):
+            for c in range(W):
+                if face_id[b, r, c] > 0:
+                    a = tex[b, 3, r, c]
+                    for k in range(3):
+                        out[b, k, r, c] = tex[b, k, r, c] + ((1.0 - a) * bg[k] if has_bg else 0.0)
+                    out[b, 3, r, c] = a
+                    out[b, 4, r, c] = 1.0
+                else:
+                    for k in range(3):
+                        out[b, k, r, c] = bg[k] if has_bg else 0.0
+                    out[b, 3, r, c] = 0.0
+                    out[b, 4, r, c] = 0.0
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def comp_bwd(face_id, grad, bg, has_bg, band, gtex):  # pragma: no cover - compiled
+    # grad (B, 5, H, W); gtex (B, 4, H, W) written everywhere
+    B, _, H, W = grad.shape
+    nb = (H + band - 1) // band
+    for job in numba.prange(B * nb):
+        b = job // nb
+        r0 = (job % nb) * band
+        for r in range(r0, min(H, r0 + band)):
+            for c in range(W):
+                if face_id[b, r, c] > 0:
+                    ga = grad[b, 3, r, c]
+                    for k in range(3):
+                        g = grad[b, k, r, c]
+                        gtex[b, k, r, c] = g
+                        if has_bg:
+                            ga -= g * bg[k]
+                    gtex[b, 3, r, c] = ga
+                else:
+                    for k in range(4):
+                        gtex[b, k, r, c] = 0.0

@@ -258,5 +258,10 @@ def _blend(color: torch.Tensor, vpx: torch.Tensor, faces: torch.Tensor, pairs: t
     lin_back = (b * (C * H * W) + back).unsqueeze(1) + chan  # (M, C)
     lin_front = (b * (C * H * W) + front).unsqueeze(1) + chan
     idx = torch.cat([lin_back, lin_front], 0).reshape(-1)
-    delta = torch.cat([torch.relu(t) * diff, -torch.relu(-t) * diff], 0).reshape(-1)
+    # an edge exactly on the midpoint (t == 0, common when vertices sit on integer pixel
+    # positions) gets the one-sided derivative towards the back pixel, not relu's zero
+    zero = torch.zeros_like(t)
+    w_back = torch.where(t >= 0, t, zero)
+    w_front = torch.where(t < 0, -t, zero)
+    delta = torch.cat([w_back * diff, -w_front * diff], 0).reshape(-1)
     return color.reshape(-1).index_add(0, idx, delta).view(B, C, H, W)

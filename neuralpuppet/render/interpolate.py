@@ -22,14 +22,15 @@ if _HAVE_NUMBA:
             # attr (Ba, V, C), Ba in {1, B}
             B, H, W = face_id.shape
             band, nb = _kernels.jobs_for(B, H)
-            a = np.ascontiguousarray(attr.detach().to(torch.float64).numpy())
-            w = np.ascontiguousarray(bary.detach().to(torch.float64).numpy())
+            dt = torch.promote_types(attr.dtype, bary.dtype)
+            a = np.ascontiguousarray(attr.detach().to(dt).numpy())
+            w = np.ascontiguousarray(bary.detach().to(dt).numpy())
             fc, fid = faces.numpy(), face_id.numpy()
-            out = np.zeros((B, H, W, a.shape[2]), np.float64)
+            out = np.empty((B, H, W, a.shape[2]), a.dtype)
             _kernels.interp_fwd(a, fc, fid, w, band, out)
             ctx.np_saved = (a, w, fc, fid, band, nb)
-            ctx.dtypes = (attr.dtype, bary.dtype)
-            return torch.from_numpy(out).to(torch.promote_types(attr.dtype, bary.dtype))
+            ctx.dtypes = (attr.dtype, bary.dtype, dt)
+            return torch.from_numpy(out)
 
         @staticmethod
         @once_differentiable
@@ -37,8 +38,8 @@ if _HAVE_NUMBA:
             a, w, fc, fid, band, nb = ctx.np_saved
             B, H, W = fid.shape
             need_attr = bool(ctx.needs_input_grad[0])
-            g = np.ascontiguousarray(grad.to(torch.float64).numpy())
-            gbary = np.zeros((B, H, W, 3), np.float64)
+            g = np.ascontiguousarray(grad.to(ctx.dtypes[2]).numpy())
+            gbary = np.empty((B, H, W, 3), a.dtype)
             gattr = np.zeros((B * nb if need_attr else 0, a.shape[1], a.shape[2]), np.float64)
             _kernels.interp_bwd(a, fc, fid, w, g, band, need_attr, gbary, gattr)
             ga = None

@@ -236,20 +236,20 @@ class _BaryNumba(torch.autograd.Function):
     def forward(ctx, vpx, faces, face_id):
         B, H, W = face_id.shape
         band, nb = _kernels.jobs_for(B, H)
-        v = np.ascontiguousarray(vpx.detach().to(torch.float64).numpy())
+        v = np.ascontiguousarray(vpx.detach().numpy())
         fc, fid = faces.numpy(), face_id.numpy()
-        out = np.zeros((B, H, W, 3), np.float64)
+        out = np.empty((B, H, W, 3), v.dtype)
         _kernels.bary_fwd(v, fc, fid, band, out)
         ctx.np_saved = (v, fc, fid, out, band, nb)
         ctx.dtype = vpx.dtype
-        return torch.from_numpy(out).to(vpx.dtype)
+        return torch.from_numpy(out)
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad):
         v, fc, fid, bary, band, nb = ctx.np_saved
         B, V = v.shape[:2]
-        g = np.ascontiguousarray(grad.to(torch.float64).numpy())
+        g = np.ascontiguousarray(grad.to(ctx.dtype).numpy())
         gbuf = np.zeros((B * nb, V, 2), np.float64)
         _kernels.bary_bwd(v, fc, fid, bary, g, band, gbuf)
         return torch.from_numpy(gbuf.reshape(B, nb, V, 2).sum(1)).to(ctx.dtype), None, None

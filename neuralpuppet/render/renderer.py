@@ -17,6 +17,8 @@ import torch
 from neuralpuppet.errors import InputError
 from neuralpuppet.render._validate import check_faces, check_per_face, check_vertices, parse_size
 from neuralpuppet.render.antialias import antialias as antialias_stage
+from neuralpuppet.render.antialias import compute_face_adjacency
+from neuralpuppet.render.composite import composite
 from neuralpuppet.render.interpolate import interpolate
 from neuralpuppet.render.rasterize import Fragments, rasterize
 from neuralpuppet.render.texture import texture
@@ -70,7 +72,8 @@ def _parse_background(background, dtype, device) -> torch.Tensor | None:
 
 def render(vertices: torch.Tensor, faces: torch.Tensor, uvs: torch.Tensor, face_layer: torch.Tensor,
            atlas: torch.Tensor, size, background=(1.0, 1.0, 1.0), face_group: torch.Tensor | None = None,
-           antialias: bool = True, backend: str = "auto") -> RenderOutput:
+           antialias: bool = True, backend: str = "auto",
+           face_adjacency: torch.Tensor | None = None) -> RenderOutput:
     """Render layered textured 2D meshes: rasterize -> interpolate -> texture -> antialias.
 
     Args:
@@ -86,6 +89,8 @@ def render(vertices: torch.Tensor, faces: torch.Tensor, uvs: torch.Tensor, face_
         antialias: False skips the last stage (no silhouette gradients).
         backend: "auto" (compiled numba kernels on the CPU, torch elsewhere), "numba" or
             "torch" (the device-agnostic path, also used on CUDA).
+        face_adjacency: (F, 3) int64 from
+            :func:`~neuralpuppet.render.antialias.compute_face_adjacency` (computed when None).
 
     Returns:
         :class:`RenderOutput` with rgba (B, 4, H, W), mask (B, 1, H, W) and the fragments.
@@ -109,18 +114,16 @@ def render(vertices: torch.Tensor, faces: torch.Tensor, uvs: torch.Tensor, face_
     face_layer = check_per_face(face_layer, faces.shape[0], "face_layer")
     dt = vertices.dtype
     bg = _parse_background(background, dt, vertices.device)
+    bg = None if bg is None else bg.reshape(3)
 
     frags = rasterize(vertices, faces, face_layer, H, W, backend)  # (B, H, W), (B, H, W, 3)
     uv = interpolate(uvs.to(dt), frags, faces, backend)  # (B, H, W, 2)
-    tex = texture(atlas.to(dt), uv)  # (B, 4, H, W) premultiplied
-    cov = frags.mask.unsqueeze(1).to(dt)  # (B, 1, H, W)
-    rgba = tex * cov
-    if bg is not None:
-        rgba = torch.cat([rgba[:, :3] + (1 - rgba[:, 3:]) * bg, rgba[:, 3:]], 1)
-    img = torch.cat([rgba, cov], 1)  # (B, 5, H, W)
+    tex = texture(atlas.to(dt), uv, backend)  # (B, 4, H, W) premultiplied
+    img = composite(tex, frags, bg, backend)  # (B, 5, H, W) rgb, a, coverage
     if antialias:
-        img = antialias_stage(img, frags, vertices, faces, face_layer, face_group, backend)
-    return RenderOutput(rgba=img[:, :4], mask=img[:, 4:], fragments=frags)
+        img = antialias_stage(img, frags, vertices, faces, face_layer, face_group, backend, face_adjacency)
+    rgba, mask = img.split([4, 1], dim=1)  # one backward node (cat), not two zero-filled slices
+    return RenderOutput(rgba=rgba, mask=mask, fragments=frags)
 
 
 class PuppetRenderer(torch.nn.Module):
@@ -140,6 +143,7 @@ class PuppetRenderer(torch.nn.Module):
     uvs: torch.Tensor
     face_layer: torch.Tensor
     atlas: torch.Tensor
+    face_adjacency: torch.Tensor
 
     def __init__(self, puppet, device="cpu", dtype=torch.float32):
         super().__init__()
@@ -148,6 +152,7 @@ class PuppetRenderer(torch.nn.Module):
         self.register_buffer("uvs", torch.as_tensor(np.asarray(puppet.uvs), dtype=dtype).to(device))
         self.register_buffer("face_layer", torch.as_tensor(np.asarray(puppet.face_part), dtype=torch.int64).to(device))
         self.register_buffer("atlas", premultiply_atlas(puppet.atlas, dtype=dtype, device=device))
+        self.register_buffer("face_adjacency", compute_face_adjacency(self.faces, self.face_layer))
         self.num_vertices = int(puppet.num_vertices)
 
     def forward(self, vertices: torch.Tensor, size, background=(1.0, 1.0, 1.0), antialias: bool = True,
@@ -158,4 +163,4 @@ class PuppetRenderer(torch.nn.Module):
             raise InputError(f"vertices must have shape (B, {self.num_vertices}, 2) for this puppet, "
                              f"got {tuple(vertices.shape)}")
         return render(vertices, self.faces, self.uvs, self.face_layer, self.atlas, size, background,
-                      antialias=antialias, backend=backend)
+                      antialias=antialias, backend=backend, face_adjacency=self.face_adjacency)

@@ -6,9 +6,44 @@ import torch
 import torch.nn.functional as F
 
 from neuralpuppet.errors import InputError
+from neuralpuppet.render.rasterize import _HAVE_NUMBA
+
+if _HAVE_NUMBA:
+    import numpy as np
+    from torch.autograd.function import once_differentiable
+
+    from neuralpuppet.render import _kernels
+
+    class _TextureNumba(torch.autograd.Function):
+        """Bilinear lookup in one shared atlas by the numba kernels (grid_sample's semantics)."""
+
+        @staticmethod
+        def forward(ctx, atlas, uv):
+            # atlas (C, Ha, Wa), uv (B, H, W, 2), same dtype
+            B, H, W, _ = uv.shape
+            band, nb = _kernels.jobs_for(B, H)
+            a = np.ascontiguousarray(atlas.detach().numpy())
+            u = np.ascontiguousarray(uv.detach().numpy())
+            out = np.empty((B, a.shape[0], H, W), a.dtype)
+            _kernels.tex_fwd(a, u, band, out)
+            ctx.np_saved = (a, u, band, nb)
+            return torch.from_numpy(out)
+
+        @staticmethod
+        @once_differentiable
+        def backward(ctx, grad):
+            a, u, band, nb = ctx.np_saved
+            B, H, W, _ = u.shape
+            need_atlas = bool(ctx.needs_input_grad[0])
+            g = np.ascontiguousarray(grad.to(torch.from_numpy(a[:0]).dtype).numpy())
+            guv = np.empty(u.shape, u.dtype)
+            gatlas = np.zeros((B * nb if need_atlas else 0, *a.shape), np.float64)
+            _kernels.tex_bwd(a, u, g, band, need_atlas, guv, gatlas)
+            ga = torch.from_numpy(gatlas.sum(0)).to(grad.dtype) if need_atlas else None
+            return ga, torch.from_numpy(guv)
 
 
-def texture(atlas: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+def texture(atlas: torch.Tensor, uv: torch.Tensor, backend: str = "auto") -> torch.Tensor:
     """Sample a texture bilinearly at per-pixel UVs.
 
     UVs follow the project convention: (u, v) in [0, 1], u right, v down, texel (r, c) of an
@@ -19,6 +54,8 @@ def texture(atlas: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
         atlas: (C, Ha, Wa) or (B, C, Ha, Wa) float texture. Pass premultiplied RGBA when
             alpha varies, so that filtering does not bleed the colour of transparent texels.
         uv: (B, H, W, 2) float UVs.
+        backend: "auto" (numba on the CPU for a shared atlas, else ``grid_sample``), "numba"
+            or "torch" (``grid_sample``, any device).
 
     Returns:
         (B, C, H, W) sampled colours, differentiable with respect to ``uv`` and ``atlas``.
@@ -35,8 +72,11 @@ def texture(atlas: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
         desc = tuple(uv.shape) if isinstance(uv, torch.Tensor) else type(uv).__name__
         raise InputError(f"uv must be a float tensor of shape (B, H, W, 2), got {desc}")
     B, H, W, _ = uv.shape
+    shared = atlas.ndim == 3 or atlas.shape[0] == 1
+    if shared and (backend == "numba" or (backend == "auto" and atlas.device.type == "cpu" and _HAVE_NUMBA)):
+        return _TextureNumba.apply(atlas.reshape(atlas.shape[-3:]), uv.to(atlas.dtype))
     grid = uv.to(atlas.dtype) * 2 - 1
-    if atlas.ndim == 3 or atlas.shape[0] == 1:
+    if shared:
         # one atlas for the whole batch: sample it once with a (1, B*H, W, 2) grid
         a = atlas.reshape(1, *atlas.shape[-3:])
         C = a.shape[1]
