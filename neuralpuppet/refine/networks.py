@@ -60,10 +60,13 @@ def _check_images(x: Tensor, name: str, multiple: int, minimum: int) -> None:
     if x.ndim != 4 or x.shape[1] != 3:
         raise InputError(f"{name}: expected images of shape (B, 3, H, W), got {tuple(x.shape)}")
     H, W = x.shape[-2:]
-    if H % multiple or W % multiple or H < minimum or W < minimum:
+    if H % multiple or W % multiple:
         raise InputError(
-            f"{name}: image size {H}x{W} must be a multiple of {multiple} and at least {minimum} "
-            f"(set by the network depth in the refine config)"
+            f"{name}: image size {H}x{W} must be a multiple of {multiple} (2**depth in the refine config)"
+        )
+    if H < minimum or W < minimum:
+        raise InputError(
+            f"{name}: image size {H}x{W} must be at least {minimum} (set by the layer count in the refine config)"
         )
 
 
