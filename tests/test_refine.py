@@ -36,6 +36,15 @@ from neuralpuppet.refine import train as refine_train
 from neuralpuppet.refine.networks import clamp_toward_range
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """One intra-op thread: these nets are tiny and the test machine is shared (restored after)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def synthetic_pairs(n: int, size: int, seed: int = 0, outline: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Cartoon-like renderings and their 'drawn' frames.
 
@@ -288,6 +297,8 @@ def test_training_bad_input(tmp_path):
     bad[0, 0, 0, 0] = float("nan")
     with pytest.raises(InputError, match="NaN"):
         train_refinement(rendered, bad, target, tiny_config(), tmp_path / "b", progress=False)
+    with pytest.raises(InputError, match=r"\[0, 1\]"):
+        train_refinement(rendered * 1.1, target, target, tiny_config(), tmp_path / "d", progress=False)
     with pytest.raises(InputError, match="multiple of"):
         train_refinement(rendered[..., :28, :28], target[..., :28, :28], target[..., :28, :28],
                          tiny_config(), tmp_path / "c", progress=False)
@@ -372,6 +383,7 @@ def test_load_generator_errors(tmp_path):
 @pytest.mark.skipif(os.environ.get("REFINE_BENCH") != "1", reason="measurement; set REFINE_BENCH=1")
 def test_bench_128(tmp_path):
     steps = int(os.environ.get("REFINE_BENCH_STEPS", "60"))
+    torch.set_num_threads(int(os.environ.get("REFINE_BENCH_THREADS", "2")))  # restored by one_thread
     changes = json.loads(os.environ.get("REFINE_BENCH_CONFIG", "{}"))  # e.g. '{"gamma_1": 100}'
     rendered, target, _ = synthetic_pairs(32, 128, seed=0)
     config = RefineConfig(steps=steps, preview_interval=steps, checkpoint_interval=steps).replace(**changes)

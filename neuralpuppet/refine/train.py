@@ -49,6 +49,8 @@ LOSSES_NAME = "losses.json"
 PLOT_NAME = "losses.png"
 PREVIEW_NAME = "preview.png"
 PREVIEW_DIR = "previews"
+# Renderers may overshoot [0, 1] by rounding; inputs this close are clamped, not refused.
+RANGE_TOLERANCE = 1e-3
 
 
 @dataclass(frozen=True, eq=False)
@@ -98,7 +100,7 @@ def _check_stack(t: Tensor | None, name: str, channels: int, n: int | None, size
         raise InputError(f"{name}: is empty")
     if not torch.isfinite(t).all():
         raise InputError(f"{name}: contains NaN or infinite values")
-    if t.min() < 0 or t.max() > 1:
+    if t.min() < -RANGE_TOLERANCE or t.max() > 1 + RANGE_TOLERANCE:
         raise InputError(f"{name}: values must lie in [0, 1], got [{t.min():.3g}, {t.max():.3g}]")
 
 
@@ -371,9 +373,9 @@ def train_refinement(
     run_dir.mkdir(parents=True, exist_ok=True)
     write_json(run_dir / CONFIG_NAME, config.to_dict())
 
-    rendered, targets, real_pool = rendered.to(device), targets.to(device), real_pool.to(device)
-    masks = None if masks is None else masks.to(device)
-    real_masks = None if real_masks is None else real_masks.to(device)
+    rendered, targets, real_pool = (t.to(device).clamp(0, 1) for t in (rendered, targets, real_pool))
+    masks = None if masks is None else masks.to(device).clamp(0, 1)
+    real_masks = None if real_masks is None else real_masks.to(device).clamp(0, 1)
     M = len(real_pool)
     B = config.batch_size
     l1_rendered = _l1_baseline(rendered, targets, masks)
@@ -534,6 +536,7 @@ def refine_images(generator: UNetGenerator, rendered: Tensor, batch_size: int = 
     device = next(generator.parameters()).device
     was_training = generator.training
     generator.eval()
-    out = [generator(rendered[i:i + batch_size].to(device)).to(rendered.device) for i in range(0, len(rendered), batch_size)]
+    out = [generator(rendered[i:i + batch_size].to(device).clamp(0, 1)).to(rendered.device)
+           for i in range(0, len(rendered), batch_size)]
     generator.train(was_training)
     return torch.cat(out)
