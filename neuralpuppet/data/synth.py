@@ -976,3 +976,24 @@ def parse_effects(text: str | None) -> frozenset:
 
 __all__ = ["EFFECTS", "BACKGROUNDS", "SynthConfig", "SynthCharacter", "GroundTruth", "synthesize",
            "render_parts", "write_character", "load_ground_truth", "parse_effects"]
+
+
+def synth_frameset(char: SynthCharacter) -> "FrameSet":
+    """The character's frames as a :class:`~neuralpuppet.data.frames.FrameSet` on their own canvas.
+
+    The frames are already square, so the canvas transform is the identity and the ground
+    truth (``char.affines``) is directly in canvas pixels.
+    """
+    from neuralpuppet.data.frames import CanvasTransform, FrameSet
+
+    N, S = len(char.frames), char.config.size
+    return FrameSet(
+        images=np.ascontiguousarray(char.frames[..., :3]),
+        masks=np.ascontiguousarray(char.alpha.astype(np.uint8)),
+        names=tuple(f"frame_{i:04d}.png" for i in range(N)),
+        transform=CanvasTransform(scale=1.0, offset=(0.0, 0.0), canvas_size=S),
+        source_sizes=((S, S),) * N,
+        origins=((0, 0),) * N,
+        mask_sources=("alpha",) * N,
+        background=(255, 255, 255),
+    )

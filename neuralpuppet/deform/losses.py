@@ -58,15 +58,24 @@ def nmr_coordinates(vertices: torch.Tensor) -> torch.Tensor:
     return vertices * 2 - 1
 
 
+def _gauss_matrix(n: int, sigma: float, dtype, device) -> torch.Tensor:
+    """(n, n) Gaussian blur matrix with the rows renormalised at the borders."""
+    t = torch.arange(n, dtype=dtype, device=device)
+    g = torch.exp(-0.5 * ((t[:, None] - t[None, :]) / sigma) ** 2)
+    g = torch.where(g > 1e-4, g, torch.zeros_like(g))
+    return g / g.sum(1, keepdim=True)
+
+
 def _gauss_blur(x: torch.Tensor, sigma: float = 1.0) -> torch.Tensor:
-    radius = max(1, int(round(2.5 * sigma)))
-    t = torch.arange(-radius, radius + 1, dtype=x.dtype, device=x.device)
-    k = torch.exp(-0.5 * (t / sigma) ** 2)
-    k = k / k.sum()
-    C = x.shape[1]
-    x = F.conv2d(F.pad(x, (radius, radius, 0, 0), mode="replicate"), k.view(1, 1, 1, -1).expand(C, 1, 1, -1), groups=C)
-    x = F.conv2d(F.pad(x, (0, 0, radius, radius), mode="replicate"), k.view(1, 1, -1, 1).expand(C, 1, -1, 1), groups=C)
-    return x
+    """Separable Gaussian blur of (B, C, H, W) as two small matrix products.
+
+    On the CPU this is several times faster than a depthwise convolution at the pyramid's
+    sizes (16 to 64 pixels), and the renormalised rows treat the border like a crop.
+    """
+    H, W = x.shape[-2:]
+    gh = _gauss_matrix(H, sigma, x.dtype, x.device)
+    gw = gh if W == H else _gauss_matrix(W, sigma, x.dtype, x.device)
+    return gh @ x @ gw.T
 
 
 def pyramid(x: torch.Tensor, levels: int) -> list[torch.Tensor]:

@@ -17,9 +17,18 @@ def to_uint8(images: torch.Tensor) -> np.ndarray:
     return (images.detach().clamp(0, 1).permute(0, 2, 3, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
 
 
-def fit_panels(model, images: torch.Tensor, vertices: torch.Tensor) -> list[list[np.ndarray]]:
-    """For each frame: [input, rendering, wireframe of the fitted puppet over the input]."""
+def _upscale(img: np.ndarray, scale: int) -> np.ndarray:
+    return img if scale == 1 else np.repeat(np.repeat(img, scale, 0), scale, 1)
+
+
+def fit_panels(model, images: torch.Tensor, vertices: torch.Tensor, min_size: int = 256) -> list[list[np.ndarray]]:
+    """For each frame: [input, rendering, wireframe of the fitted puppet over the input].
+
+    Panels are upscaled (nearest) by a whole factor to at least ``min_size`` pixels so the
+    mesh stays legible at small canvases.
+    """
     S = images.shape[-1]
+    scale = max(1, -(-min_size // S))
     with torch.no_grad():
         out = model.render(vertices)
     inp = to_uint8(images)
@@ -27,8 +36,9 @@ def fit_panels(model, images: torch.Tensor, vertices: torch.Tensor) -> list[list
     px = (vertices.detach().cpu().numpy() * S).astype(np.float64)
     rows = []
     for b in range(len(inp)):
-        wire = draw_wireframe(inp[b], px[b], model.puppet.faces, model.puppet.vertex_part, model.puppet.joints)
-        rows.append([inp[b], ren[b], wire])
+        wire = draw_wireframe(inp[b], px[b], model.puppet.faces, model.puppet.vertex_part, model.puppet.joints,
+                              scale=scale, fill_alpha=0.1)
+        rows.append([_upscale(inp[b], scale), _upscale(ren[b], scale), wire])
     return rows
 
 

@@ -341,7 +341,7 @@ def train_deformation(
         terms = model.loss(verts, x, m, progress=step / train_config.steps)
         if not torch.isfinite(terms.total):
             raise TrainingError(
-                f"loss became {float(terms.total)} at step {step + 1} ({terms.items()}); "
+                f"loss became {float(terms.total.detach())} at step {step + 1} ({terms.items()}); "
                 f"last good checkpoint: {last_good}. Try a lower --lr."
             )
         optimizer.zero_grad(set_to_none=True)
