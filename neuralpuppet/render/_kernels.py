@@ -296,8 +296,9 @@ def aa_pairs(vpx, faces, adj, face_id, rank, group, band, counts, out, count_onl
 # bilinear texture (align_corners=False, border padding: torch grid_sample's semantics)
 # ---------------------------------------------------------------------------------------
 @numba.njit(parallel=True, cache=True, nogil=True)
-def tex_fwd(atlas, uv, band, out):  # pragma: no cover - compiled
-    # atlas (C, Ha, Wa); uv (B, H, W, 2); out (B, C, H, W)
+def tex_fwd(atlas, uv, mask, use_mask, band, out):  # pragma: no cover - compiled
+    # atlas (C, Ha, Wa); uv (B, H, W, 2); mask (B, H, W) bool, zeros written where False
+    # when use_mask; out (B, C, H, W)
     C, Ha, Wa = atlas.shape
     B, H, W, _ = uv.shape
     nb = (H + band - 1) // band
@@ -306,6 +307,10 @@ def tex_fwd(atlas, uv, band, out):  # pragma: no cover - compiled
         r0 = (job % nb) * band
         for r in range(r0, min(H, r0 + band)):
             for c in range(W):
+                if use_mask and not mask[b, r, c]:
+                    for k in range(C):
+                        out[b, k, r, c] = 0.0
+                    continue
                 x = min(max(uv[b, r, c, 0] * Wa - 0.5, 0.0), Wa - 1.0)
                 y = min(max(uv[b, r, c, 1] * Ha - 0.5, 0.0), Ha - 1.0)
                 x0 = int(math.floor(x))
@@ -320,7 +325,7 @@ def tex_fwd(atlas, uv, band, out):  # pragma: no cover - compiled
 
 
 @numba.njit(parallel=True, cache=True, nogil=True)
-def tex_bwd(atlas, uv, grad, band, need_atlas, guv, gatlas):  # pragma: no cover - compiled
+def tex_bwd(atlas, uv, mask, use_mask, grad, band, need_atlas, guv, gatlas):  # pragma: no cover - compiled
     # grad (B, C, H, W); guv (B, H, W, 2) written everywhere; gatlas (jobs, C, Ha, Wa) zero-init
     C, Ha, Wa = atlas.shape
     B, H, W, _ = uv.shape
@@ -330,6 +335,10 @@ def tex_bwd(atlas, uv, grad, band, need_atlas, guv, gatlas):  # pragma: no cover
         r0 = (job % nb) * band
         for r in range(r0, min(H, r0 + band)):
             for c in range(W):
+                if use_mask and not mask[b, r, c]:
+                    guv[b, r, c, 0] = 0.0
+                    guv[b, r, c, 1] = 0.0
+                    continue
                 xr = uv[b, r, c, 0] * Wa - 0.5
                 yr = uv[b, r, c, 1] * Ha - 0.5
                 x = min(max(xr, 0.0), Wa - 1.0)
@@ -409,3 +418,43 @@ def comp_bwd(face_id, grad, bg, has_bg, band, gtex):  # pragma: no cover - compi
                 else:
                     for k in range(4):
                         gtex[b, k, r, c] = 0.0
+
+
+# ---------------------------------------------------------------------------------------
+# antialias blend: out = color + pair deltas, and its backward, without full-size scatters
+# ---------------------------------------------------------------------------------------
+@numba.njit(cache=True, nogil=True)
+def blend_fwd(color, t, b, front, back, out):  # pragma: no cover - compiled
+    # color, out (B, C, HW) (out a copy of color); t (M,) in [-.5, .5]; b/front/back (M,)
+    C = color.shape[1]
+    for m in range(t.shape[0]):
+        bb = b[m]
+        f = front[m]
+        k = back[m]
+        tm = t[m]
+        for ch in range(C):
+            d = color[bb, ch, f] - color[bb, ch, k]
+            if tm >= 0.0:
+                out[bb, ch, k] += tm * d
+            else:
+                out[bb, ch, f] += tm * d
+
+
+@numba.njit(cache=True, nogil=True)
+def blend_bwd(color, t, b, front, back, grad, gcolor, gt):  # pragma: no cover - compiled
+    # grad (B, C, HW); gcolor (B, C, HW) a copy of grad; gt (M,) written
+    C = color.shape[1]
+    for m in range(t.shape[0]):
+        bb = b[m]
+        f = front[m]
+        k = back[m]
+        tm = t[m]
+        acc = 0.0
+        for ch in range(C):
+            d = color[bb, ch, f] - color[bb, ch, k]
+            g = grad[bb, ch, k] if tm >= 0.0 else grad[bb, ch, f]
+            acc += g * d
+            w = tm * g
+            gcolor[bb, ch, f] += w
+            gcolor[bb, ch, k] -= w
+        gt[m] = acc

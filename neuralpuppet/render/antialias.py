@@ -99,7 +99,7 @@ def antialias(color: torch.Tensor, fragments: Fragments, vertices: torch.Tensor,
         pairs = _pairs_numba(vpx, faces, face_adjacency, fragments.face_id, rank, face_group)
     else:
         pairs = _pairs_torch(vpx, faces, face_adjacency, fragments.face_id, rank, face_group)
-    return _blend(color, vpx, faces, pairs)
+    return _blend(color, vpx, faces, pairs, use_numba)
 
 
 def _pairs_numba(vpx, faces, adj, face_id, rank, group) -> torch.Tensor:
@@ -224,7 +224,8 @@ def _kernels_max_walk() -> int:
     return 8  # same as _kernels.MAX_WALK
 
 
-def _blend(color: torch.Tensor, vpx: torch.Tensor, faces: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
+def _blend(color: torch.Tensor, vpx: torch.Tensor, faces: torch.Tensor, pairs: torch.Tensor,
+           use_numba: bool = False) -> torch.Tensor:
     """Differentiable part: edge crossings of the selected pairs, blend, scatter-add."""
     B, C, H, W = color.shape
     V = vpx.shape[1]
@@ -249,6 +250,8 @@ def _blend(color: torch.Tensor, vpx: torch.Tensor, faces: torch.Tensor, pairs: t
     direction = torch.where(back > front, 1.0, -1.0).to(dt)
     x = Pa + (s - Pp) * (Qa - Pa) / (Qp - Pp)  # crossing along the pair (den != 0 by selection)
     t = ((x - a0) * direction).clamp(0.0, 1.0) - 0.5  # (M,)
+    if use_numba:
+        return _BlendNumba.apply(color, t.to(color.dtype), b, front, back)
     col = color.reshape(B, C, H * W)
     cf = col[b, :, front]  # (M, C)
     cb = col[b, :, back]
@@ -265,3 +268,32 @@ def _blend(color: torch.Tensor, vpx: torch.Tensor, faces: torch.Tensor, pairs: t
     w_front = torch.where(t < 0, -t, zero)
     delta = torch.cat([w_back * diff, -w_front * diff], 0).reshape(-1)
     return color.reshape(-1).index_add(0, idx, delta).view(B, C, H, W)
+
+
+if _HAVE_NUMBA:
+    from torch.autograd.function import once_differentiable
+
+    class _BlendNumba(torch.autograd.Function):
+        """The blend of :func:`_blend` by numba: no full-size zero-filled scatter tensors."""
+
+        @staticmethod
+        def forward(ctx, color, t, b, front, back):
+            B, C, H, W = color.shape
+            col = np.ascontiguousarray(color.detach().numpy()).reshape(B, C, H * W)
+            tt = np.ascontiguousarray(t.detach().numpy())
+            bn, fn, kn = b.numpy(), front.numpy(), back.numpy()
+            out = col.copy()
+            _kernels.blend_fwd(col, tt, bn, fn, kn, out)
+            ctx.np_saved = (col, tt, bn, fn, kn)
+            return torch.from_numpy(out).view(B, C, H, W)
+
+        @staticmethod
+        @once_differentiable
+        def backward(ctx, grad):
+            col, tt, bn, fn, kn = ctx.np_saved
+            B, C, HW = col.shape
+            g = np.ascontiguousarray(grad.to(torch.from_numpy(col[:0, :0, :0]).dtype).numpy()).reshape(B, C, HW)
+            gcol = g.copy()
+            gt = np.empty_like(tt)
+            _kernels.blend_bwd(col, tt, bn, fn, kn, g, gcol, gt)
+            return torch.from_numpy(gcol).view(grad.shape), torch.from_numpy(gt), None, None, None

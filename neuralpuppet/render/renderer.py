@@ -118,7 +118,7 @@ def render(vertices: torch.Tensor, faces: torch.Tensor, uvs: torch.Tensor, face_
 
     frags = rasterize(vertices, faces, face_layer, H, W, backend)  # (B, H, W), (B, H, W, 3)
     uv = interpolate(uvs.to(dt), frags, faces, backend)  # (B, H, W, 2)
-    tex = texture(atlas.to(dt), uv, backend)  # (B, 4, H, W) premultiplied
+    tex = texture(atlas.to(dt), uv, frags.mask, backend)  # (B, 4, H, W) premultiplied, 0 where empty
     img = composite(tex, frags, bg, backend)  # (B, 5, H, W) rgb, a, coverage
     if antialias:
         img = antialias_stage(img, frags, vertices, faces, face_layer, face_group, backend, face_adjacency)

@@ -18,32 +18,34 @@ if _HAVE_NUMBA:
         """Bilinear lookup in one shared atlas by the numba kernels (grid_sample's semantics)."""
 
         @staticmethod
-        def forward(ctx, atlas, uv):
-            # atlas (C, Ha, Wa), uv (B, H, W, 2), same dtype
+        def forward(ctx, atlas, uv, mask):
+            # atlas (C, Ha, Wa), uv (B, H, W, 2), same dtype; mask (B, H, W) bool or None
             B, H, W, _ = uv.shape
             band, nb = _kernels.jobs_for(B, H)
             a = np.ascontiguousarray(atlas.detach().numpy())
             u = np.ascontiguousarray(uv.detach().numpy())
+            m = np.zeros((1, 1, 1), np.bool_) if mask is None else np.ascontiguousarray(mask.numpy())
             out = np.empty((B, a.shape[0], H, W), a.dtype)
-            _kernels.tex_fwd(a, u, band, out)
-            ctx.np_saved = (a, u, band, nb)
+            _kernels.tex_fwd(a, u, m, mask is not None, band, out)
+            ctx.np_saved = (a, u, m, mask is not None, band, nb)
             return torch.from_numpy(out)
 
         @staticmethod
         @once_differentiable
         def backward(ctx, grad):
-            a, u, band, nb = ctx.np_saved
+            a, u, m, use_mask, band, nb = ctx.np_saved
             B, H, W, _ = u.shape
             need_atlas = bool(ctx.needs_input_grad[0])
             g = np.ascontiguousarray(grad.to(torch.from_numpy(a[:0]).dtype).numpy())
             guv = np.empty(u.shape, u.dtype)
             gatlas = np.zeros((B * nb if need_atlas else 0, *a.shape), np.float64)
-            _kernels.tex_bwd(a, u, g, band, need_atlas, guv, gatlas)
+            _kernels.tex_bwd(a, u, m, use_mask, g, band, need_atlas, guv, gatlas)
             ga = torch.from_numpy(gatlas.sum(0)).to(grad.dtype) if need_atlas else None
-            return ga, torch.from_numpy(guv)
+            return ga, torch.from_numpy(guv), None
 
 
-def texture(atlas: torch.Tensor, uv: torch.Tensor, backend: str = "auto") -> torch.Tensor:
+def texture(atlas: torch.Tensor, uv: torch.Tensor, mask: torch.Tensor | None = None,
+            backend: str = "auto") -> torch.Tensor:
     """Sample a texture bilinearly at per-pixel UVs.
 
     UVs follow the project convention: (u, v) in [0, 1], u right, v down, texel (r, c) of an
@@ -54,6 +56,8 @@ def texture(atlas: torch.Tensor, uv: torch.Tensor, backend: str = "auto") -> tor
         atlas: (C, Ha, Wa) or (B, C, Ha, Wa) float texture. Pass premultiplied RGBA when
             alpha varies, so that filtering does not bleed the colour of transparent texels.
         uv: (B, H, W, 2) float UVs.
+        mask: optional (B, H, W) bool, e.g. ``fragments.mask``: the output is 0 where False
+            (and those pixels are skipped, which saves most of the work on a sparse image).
         backend: "auto" (numba on the CPU for a shared atlas, else ``grid_sample``), "numba"
             or "torch" (``grid_sample``, any device).
 
@@ -74,7 +78,20 @@ def texture(atlas: torch.Tensor, uv: torch.Tensor, backend: str = "auto") -> tor
     B, H, W, _ = uv.shape
     shared = atlas.ndim == 3 or atlas.shape[0] == 1
     if shared and (backend == "numba" or (backend == "auto" and atlas.device.type == "cpu" and _HAVE_NUMBA)):
-        return _TextureNumba.apply(atlas.reshape(atlas.shape[-3:]), uv.to(atlas.dtype))
+        if mask is not None and mask.shape != (B, H, W):
+            raise InputError(f"mask must have shape {(B, H, W)}, got {tuple(mask.shape)}")
+        return _TextureNumba.apply(atlas.reshape(atlas.shape[-3:]), uv.to(atlas.dtype),
+                                   None if mask is None else mask.bool())
+    out = _texture_torch(atlas, uv, shared)
+    if mask is not None:
+        if mask.shape != (B, H, W):
+            raise InputError(f"mask must have shape {(B, H, W)}, got {tuple(mask.shape)}")
+        out = out * mask.unsqueeze(1).to(out.dtype)
+    return out
+
+
+def _texture_torch(atlas: torch.Tensor, uv: torch.Tensor, shared: bool) -> torch.Tensor:
+    B, H, W, _ = uv.shape
     grid = uv.to(atlas.dtype) * 2 - 1
     if shared:
         # one atlas for the whole batch: sample it once with a (1, B*H, W, 2) grid
