@@ -23,6 +23,10 @@ COMMANDS: tuple[str, ...] = (
     "synth",
     "train",
     "fit",
+    "inbetween",
+    "deform",
+    "correspond",
+    "render",
 )
 
 

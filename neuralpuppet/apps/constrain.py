@@ -1,0 +1,388 @@
+"""User-constrained deformation (paper section 4.2, Eq. 7-9) and the vertex-space comparison.
+
+The user picks control points p_i on a frame and gives them targets p_i^trg. The puppet is
+fitted to the frame (v = D(E(x))), each control point is located on the top-most triangle
+under it and written with barycentric coordinates, p_i(v) = sum_k b_ik v_{f_i k}. Then
+
+    L_user   = sum_i || p_i(v) - p_i^trg ||^2                                   (7)
+    L_deform = L_user + alpha_1 L_reg + alpha_2 L_joints                          (8)
+
+is minimised over the latent z, v = D(z), starting from z_0 = E(x) (Eq. 9 uses plain
+gradient descent). The comparison of the paper's Figure 6 (right) minimises the same energy
+directly over the vertices, with no learned prior.
+
+Units (stated so alpha_1 = 25 and alpha_2 = 50 mean one thing): every term is measured in
+the Neural Mesh Renderer's [-1, 1] image coordinates, as in training
+(:func:`neuralpuppet.deform.losses.nmr_coordinates`): L_user sums the squared distances of
+the N control points in those units (1 canvas pixel at S = 128 is 2/128), L_reg is
+``arap_energy(model.arap, nmr(v), reduction="sum")`` (Eq. 2 against the puppet's rest pose,
+as in training) and L_joints is ``joints_energy(nmr(v), joints)`` (Eq. 3).
+
+Solver. Plain gradient descent with the paper's eta = 3e-4 and 2-5 iterations does not move
+the control points measurably with these units (the gradient of L_user for a 10-pixel drag is
+about 0.3 in z), so the default is Adam on z (lr 0.05) with an early stop once every control
+point is within ``tolerance_px`` of its target or the relative decrease of L_deform stalls.
+``optimizer="gd"`` runs Eq. 9 literally; ``"lbfgs"`` is also offered. The vertex-space
+solve uses ARAP's local-global iteration (exact linear solves). See
+``benchmarks/deform.py`` for the measured speed and accuracy of each.
+
+Everything takes and returns tensors, so an interactive front end can call
+:func:`constrained_deformation` on every mouse move.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from neuralpuppet.deform.arap import ArapTerms, arap_energy, joints_energy
+from neuralpuppet.deform.losses import nmr_coordinates
+from neuralpuppet.deform.metrics import locate_points
+from neuralpuppet.errors import InputError
+
+#: the paper's weights of Eq. 8
+ALPHA_REG = 25.0
+ALPHA_JOINTS = 50.0
+
+
+class Controls(NamedTuple):
+    """Control points fixed to the mesh.
+
+    Attributes:
+        face: (N,) int64 face of the top-most triangle under each point.
+        bary: (N, 3) float32 barycentric coordinates in that face.
+    """
+
+    face: torch.Tensor
+    bary: torch.Tensor
+
+
+@dataclass(frozen=True)
+class ConstrainedResult:
+    """Outcome of a constrained solve.
+
+    Attributes:
+        vertices: (1, V, 2) float32 normalised canvas coordinates.
+        z: (1, Z) float32 latent (None for the vertex-space solve).
+        positions: (N, 2) float32 achieved control-point positions, normalised.
+        distance_px: (N,) float32 distance of each control point to its target, canvas pixels.
+        iterations: optimiser iterations used.
+        seconds: wall-clock time of the solve.
+        energy: dict of the final terms (user, reg, joints, total), floats.
+    """
+
+    vertices: torch.Tensor
+    z: torch.Tensor | None
+    positions: torch.Tensor
+    distance_px: torch.Tensor
+    iterations: int
+    seconds: float
+    energy: dict
+
+
+def locate_controls(model, vertices: torch.Tensor, points_canvas_px, labels=None) -> Controls:
+    """Locate control points on the fitted puppet (top-most part, barycentric coordinates).
+
+    Args:
+        model: a :class:`~neuralpuppet.deform.train.DeformationModel`.
+        vertices: (V, 2) or (1, V, 2) fitted vertices, normalised canvas coordinates.
+        points_canvas_px: (N, 2) points in canvas pixels (x right, y down).
+        labels: optional (N,) names of the points for error messages (e.g. as the user gave them).
+
+    Raises:
+        InputError: a point lies outside the character (the message names it).
+    """
+    S = model.canvas_size
+    v = torch.as_tensor(vertices).detach().reshape(-1, 2).cpu().numpy().astype(np.float64) * S
+    p = np.asarray(points_canvas_px, dtype=np.float64).reshape(-1, 2)
+    if len(p) == 0:
+        raise InputError("no control points given")
+    face, bary = locate_points(v, model.puppet.faces, model.puppet.face_part, p)
+    for i in np.nonzero(face < 0)[0]:
+        name = labels[i] if labels is not None else f"at canvas ({p[i, 0]:.1f}, {p[i, 1]:.1f}) px"
+        raise InputError(f"control point {i + 1} {name} is outside the character: pick a point on the drawing")
+    dev = model.device
+    return Controls(torch.as_tensor(face, dtype=torch.long, device=dev),
+                    torch.as_tensor(bary, dtype=torch.float32, device=dev))
+
+
+def control_positions(faces: torch.Tensor, controls: Controls, vertices: torch.Tensor) -> torch.Tensor:
+    """p_i(v) of Eq. 7: (B, V, 2) vertices -> (B, N, 2) control-point positions."""
+    tri = vertices[:, faces[controls.face]]  # (B, N, 3, 2)
+    return (controls.bary[None, :, :, None] * tri).sum(2)
+
+
+def arap_terms(model, rest: str = "start", v0: torch.Tensor | None = None) -> ArapTerms:
+    """The ARAP terms L_reg is measured with.
+
+    Args:
+        rest: "rest" measures Eq. 2 against the puppet's rest pose, exactly as in training;
+            "start" against the fitted pose ``v0`` (the shape being edited, as in ARAP
+            editing: the fit is then a minimum of L_reg, and only the user's drag moves it).
+            Same edges and cotangent weights (of the puppet's rest mesh) either way.
+        v0: (1, V, 2) or (V, 2) normalised starting vertices, needed for "start".
+    """
+    if rest == "rest":
+        return model.arap
+    if rest != "start":
+        raise InputError(f"rest must be 'start' or 'rest', got {rest!r}")
+    if v0 is None:
+        raise InputError("arap_terms: rest='start' needs the starting vertices v0")
+    a = model.arap
+    start = nmr_coordinates(torch.as_tensor(v0).detach().reshape(-1, 2)).to(a.rest)
+    return ArapTerms(start, a.src, a.dst, a.weight, a.num_vertices)
+
+
+def deform_energy(model, vertices: torch.Tensor, controls: Controls, targets: torch.Tensor,
+                  alpha_1: float = ALPHA_REG, alpha_2: float = ALPHA_JOINTS,
+                  arap: ArapTerms | None = None) -> dict[str, torch.Tensor]:
+    """The terms of Eq. 8 for (B, V, 2) normalised vertices and (N, 2) normalised targets.
+
+    ``arap`` defaults to ``model.arap`` (Eq. 2 against the rest pose); see :func:`arap_terms`.
+
+    Returns:
+        dict of (B,) tensors: user (Eq. 7), reg (Eq. 2), joints (Eq. 3), total (Eq. 8), all in
+        NMR [-1, 1] units (see the module doc).
+    """
+    faces = model.renderer.faces
+    p = nmr_coordinates(control_positions(faces, controls, vertices))  # (B, N, 2)
+    t = nmr_coordinates(targets)[None]  # (1, N, 2)
+    user = ((p - t) ** 2).sum((1, 2))
+    v = nmr_coordinates(vertices)
+    reg = arap_energy(arap if arap is not None else model.arap, v, reduction="sum")
+    jl = joints_energy(v, model.joints)
+    return {"user": user, "reg": reg, "joints": jl, "total": user + alpha_1 * reg + alpha_2 * jl}
+
+
+def _check_targets(controls: Controls, targets) -> torch.Tensor:
+    t = torch.as_tensor(targets, dtype=torch.float32, device=controls.bary.device).reshape(-1, 2)
+    if t.shape[0] != controls.face.shape[0]:
+        raise InputError(f"{t.shape[0]} targets for {controls.face.shape[0]} control points")
+    if not bool(torch.isfinite(t).all()):
+        raise InputError("targets must be finite")
+    return t
+
+
+def _solve(var: torch.Tensor, to_vertices, model, controls, targets, arap, alpha_1, alpha_2, steps, lr,
+           optimizer: str, tolerance_px: float, min_improvement: float, patience: int = 5):
+    """Shared optimisation loop over ``var`` ((1, Z) or (1, V, 2)); returns (var, iterations).
+
+    Stops after ``steps`` iterations, once every control point is within ``tolerance_px``, or
+    when L_deform has not dropped by ``min_improvement`` (relative) below its best for
+    ``patience`` iterations.
+    """
+    S = model.canvas_size
+    faces = model.renderer.faces
+    if optimizer == "adam":
+        opt = torch.optim.Adam([var], lr=lr)
+    elif optimizer == "gd":
+        opt = torch.optim.SGD([var], lr=lr)
+    elif optimizer == "lbfgs":
+        opt = torch.optim.LBFGS([var], lr=lr, max_iter=1, history_size=20, line_search_fn="strong_wolfe")
+    else:
+        raise InputError(f"optimizer must be 'adam', 'gd' or 'lbfgs', got {optimizer!r}")
+
+    best, since, it = float("inf"), 0, 0
+
+    def stop(v, val) -> bool:
+        """Within tolerance, or stalled; updates the stall counter."""
+        nonlocal best, since
+        d = (control_positions(faces, controls, v.detach())[0] - targets).norm(dim=-1) * S  # (N,) px
+        if float(d.max()) <= tolerance_px:
+            return True
+        if val < best * (1 - min_improvement):
+            best, since = val, 0
+        else:
+            since += 1
+        return min_improvement > 0 and since >= patience
+
+    if optimizer == "lbfgs":
+        def closure():
+            opt.zero_grad(set_to_none=True)
+            e = deform_energy(model, to_vertices(var), controls, targets, alpha_1, alpha_2, arap)["total"].sum()
+            e.backward()
+            return e
+
+        for it in range(1, steps + 1):
+            opt.step(closure)
+            with torch.no_grad():
+                v = to_vertices(var)
+                val = float(deform_energy(model, v, controls, targets, alpha_1, alpha_2, arap)["total"].sum())
+            if stop(v, val):
+                break
+        return var, it
+    # first-order methods: one forward and backward per iteration; the check uses the iterate
+    # the forward pass was at, and the loop ends there (before stepping away from it)
+    for it in range(steps + 1):
+        v = to_vertices(var)
+        e = deform_energy(model, v, controls, targets, alpha_1, alpha_2, arap)["total"].sum()
+        if stop(v, float(e.detach())) or it == steps:
+            break
+        opt.zero_grad(set_to_none=True)
+        e.backward()
+        opt.step()
+    return var, it
+
+
+def _frozen(module: torch.nn.Module):
+    class _Ctx:
+        def __enter__(self):
+            self.flags = [p.requires_grad for p in module.parameters()]
+            for p in module.parameters():
+                p.requires_grad_(False)
+
+        def __exit__(self, *exc):
+            for p, f in zip(module.parameters(), self.flags):
+                p.requires_grad_(f)
+
+    return _Ctx()
+
+
+def _result(model, vertices, z, controls, targets, arap, alpha_1, alpha_2, iterations, t0) -> ConstrainedResult:
+    with torch.no_grad():
+        pos = control_positions(model.renderer.faces, controls, vertices)[0]
+        terms = deform_energy(model, vertices, controls, targets, alpha_1, alpha_2, arap)
+    dist = (pos - targets).norm(dim=-1) * model.canvas_size
+    return ConstrainedResult(vertices.detach(), None if z is None else z.detach(), pos.detach(), dist.detach(),
+                             iterations, time.perf_counter() - t0, {k: float(v[0]) for k, v in terms.items()})
+
+
+def constrained_deformation(model, z0: torch.Tensor, controls: Controls, targets, alpha_1: float = ALPHA_REG,
+                            alpha_2: float = ALPHA_JOINTS, steps: int = 50, lr: float | None = None,
+                            optimizer: str = "adam", tolerance_px: float = 0.5,
+                            min_improvement: float = 1e-3, rest: str = "rest") -> ConstrainedResult:
+    """Minimise L_deform (Eq. 8) over the latent z, starting from z_0 = E(x) (Eq. 9).
+
+    Args:
+        model: a :class:`~neuralpuppet.deform.train.DeformationModel`.
+        z0: (1, Z) float32 starting latent (``model.network.encode(x)``).
+        controls: from :func:`locate_controls` on ``D(z0)``.
+        targets: (N, 2) target positions, normalised canvas coordinates (pixels / S).
+        alpha_1, alpha_2: weights of L_reg and L_joints (the paper's 25 and 50).
+        steps: most optimiser iterations.
+        lr: step size; default 0.1 for Adam, the paper's 3e-4 for "gd", 1 for L-BFGS.
+        optimizer: "adam" (default), "gd" (Eq. 9 literally) or "lbfgs".
+        tolerance_px: stop once every control point is this close to its target (canvas px).
+        min_improvement: stop when L_deform has not dropped by this fraction below its best
+            for 5 iterations (0 disables; the constraints may be unreachable on the manifold).
+        rest: what L_reg measures rigidity against: "rest" (the puppet's rest pose, as in
+            training; default) or "start" (the fit D(z0)); see :func:`arap_terms`.
+
+    Returns:
+        :class:`ConstrainedResult` with z (1, Z) and vertices (1, V, 2).
+    """
+    if steps < 0:
+        raise InputError(f"steps must be >= 0, got {steps}")
+    targets = _check_targets(controls, targets)
+    net = model.network
+    z0 = torch.as_tensor(z0, dtype=torch.float32, device=model.device).reshape(1, -1)
+    lr = lr if lr is not None else {"adam": 0.1, "gd": 3e-4, "lbfgs": 1.0}.get(optimizer, 0.1)
+    t0 = time.perf_counter()
+    was_training = net.training
+    net.eval()
+    try:
+        with _frozen(net):
+            z = z0.detach().clone().requires_grad_(True)
+            with torch.no_grad():
+                arap = arap_terms(model, rest, net.decode(z) if rest == "start" else None)
+            it = 0
+            if steps:
+                z, it = _solve(z, net.decode, model, controls, targets, arap, alpha_1, alpha_2, steps, lr, optimizer,
+                               tolerance_px, min_improvement)
+            with torch.no_grad():
+                v = net.decode(z)
+    finally:
+        net.train(was_training)
+    return _result(model, v, z, controls, targets, arap, alpha_1, alpha_2, it, t0)
+
+
+def _system_matrix(model, controls: Controls, alpha_1: float, alpha_2: float, damping: float) -> torch.Tensor:
+    """(V, V) float64 matrix of the quadratic part of Eq. 8 in v (rotations fixed).
+
+    sum_e alpha_1 w_e (e_i - e_j)(e_i - e_j)^T + alpha_2 sum_joints (e_p - e_q)(...)^T
+    + sum_n b_n b_n^T + damping I, with b_n the control point's barycentric row.
+    """
+    a = model.arap
+    V = a.num_vertices
+    src, dst = a.src.cpu(), a.dst.cpu()
+    w = a.weight.detach().cpu().double() * alpha_1
+    A = torch.zeros(V, V, dtype=torch.float64)
+    A.index_put_((src, src), w, accumulate=True)
+    A.index_put_((dst, dst), w, accumulate=True)
+    A.index_put_((src, dst), -w, accumulate=True)
+    A.index_put_((dst, src), -w, accumulate=True)
+    j = model.joints.cpu()
+    if j.numel():
+        wj = torch.full((len(j),), float(alpha_2), dtype=torch.float64)
+        p, q = j[:, 0], j[:, 1]
+        A.index_put_((p, p), wj, accumulate=True)
+        A.index_put_((q, q), wj, accumulate=True)
+        A.index_put_((p, q), -wj, accumulate=True)
+        A.index_put_((q, p), -wj, accumulate=True)
+    B = torch.zeros(len(controls.face), V, dtype=torch.float64)  # (N, V)
+    B.scatter_(1, model.renderer.faces.cpu()[controls.face.cpu()], controls.bary.cpu().double())
+    A += B.T @ B
+    A += damping * torch.eye(V, dtype=torch.float64)
+    return A, B
+
+
+def vertex_space_deformation(model, v0: torch.Tensor, controls: Controls, targets, alpha_1: float = ALPHA_REG,
+                             alpha_2: float = ALPHA_JOINTS, steps: int = 100, rest: str = "rest",
+                             tolerance: float = 1e-4, damping: float = 1e-6) -> ConstrainedResult:
+    """The paper's comparison (Figure 6, right): the same energy (Eq. 8) minimised over the vertices.
+
+    No learned prior: only ARAP and the joints keep the mesh together, so the deformation
+    stays local. The solver is ARAP's own local-global iteration (Sorkine and Alexa 2007):
+    with the rotations R_i fixed, Eq. 8 is quadratic in v and its minimiser is one linear
+    solve with a (V, V) matrix that does not change (Cholesky-factored once); then the
+    rotations are refitted (:func:`~neuralpuppet.deform.arap.optimal_rotations`). Each
+    iteration lowers Eq. 8; it stops when the vertices move less than ``tolerance``.
+
+    Args:
+        v0: (1, V, 2) or (V, 2) starting vertices (the fit D(E(x))), normalised.
+        steps: most local-global iterations.
+        rest: "rest" (default, Eq. 2 as in training) or "start" (against ``v0``).
+        tolerance: stop when no vertex moved more than this (NMR units: 1e-4 is 0.006 px at
+            S = 128) in an iteration.
+        damping: a tiny pull towards ``v0`` (times I) so parts tied to nothing stay put.
+
+    Returns:
+        :class:`ConstrainedResult` with z None.
+    """
+    from neuralpuppet.deform.arap import optimal_rotations
+
+    if steps < 0:
+        raise InputError(f"steps must be >= 0, got {steps}")
+    targets = _check_targets(controls, targets)
+    dev = model.device
+    v0 = torch.as_tensor(v0, dtype=torch.float32, device=dev).reshape(1, -1, 2)
+    t0 = time.perf_counter()
+    arap = arap_terms(model, rest, v0).to("cpu", torch.float64)
+    A, B = _system_matrix(model, controls, alpha_1, alpha_2, damping)
+    L = torch.linalg.cholesky(A)
+    x = nmr_coordinates(v0[0].detach().cpu().double())  # (V, 2) NMR units
+    x0 = x.clone()
+    t_nmr = nmr_coordinates(targets.detach().cpu().double())  # (N, 2)
+    src, dst = arap.src, arap.dst
+    edge_rest = arap.rest[src] - arap.rest[dst]  # (2E, 2)
+    w = arap.weight * alpha_1
+    V = arap.num_vertices
+    it = 0
+    for it in range(1, steps + 1):
+        rot = optimal_rotations(arap, x[None])[0]  # (V, 2) cos, sin
+        c, s = rot[src, 0], rot[src, 1]
+        r = torch.stack([c * edge_rest[:, 0] - s * edge_rest[:, 1], s * edge_rest[:, 0] + c * edge_rest[:, 1]], -1)
+        wr = w[:, None] * r  # (2E, 2)
+        rhs = torch.zeros(V, 2, dtype=torch.float64).index_add_(0, src, wr).index_add_(0, dst, -wr)
+        rhs += B.T @ t_nmr + damping * x0
+        new = torch.cholesky_solve(rhs, L)
+        moved = float((new - x).abs().max())
+        x = new
+        if moved < tolerance:
+            break
+    verts = ((x + 1) / 2).to(dev, torch.float32)[None]
+    return _result(model, verts, None, controls, targets, arap_terms(model, rest, v0), alpha_1, alpha_2, it, t0)

@@ -1,0 +1,150 @@
+"""`neuralpuppet inbetween`: in-between frames from interpolated latents (paper 4.1, Figure 5)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+FORMATS = ("png", "gif", "mp4", "sheet")
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("inbetween", help="in-between frames of keyframes, from the learned pose manifold",
+                       description="Encode the keyframes, interpolate their latents linearly with uniform steps, "
+                       "decode, render and (when the run has a refinement stage) refine every frame. Writes a PNG "
+                       "sequence with alpha, an animated GIF, an MP4, a sprite sheet with its JSON, a contact sheet "
+                       "with each frame's nearest training frame (Figure 5), and inbetween.json.")
+    p.add_argument("run", type=Path, help="run folder from `neuralpuppet train`")
+    p.add_argument("keyframes", type=Path, nargs="+", help="two or more keyframe images, in order")
+    p.add_argument("--steps", type=int, default=8, help="in-between frames per pair of keyframes (default 8)")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--format", default="png,gif,mp4,sheet",
+                   help="comma-separated subset of png,gif,mp4,sheet (default all; the contact sheet is always written)")
+    p.add_argument("--fps", type=float, default=12.0, help="frame rate of the GIF, MP4 and sprite JSON (default 12)")
+    p.add_argument("--loop", choices=("repeat", "pingpong", "none"), default="pingpong",
+                   help="pingpong (default): A..B..A, looping; repeat: A..B, looping; none: A..B once")
+    p.add_argument("--size", type=int, default=None, help="output side in pixels (default the canvas), rendered from the vertices")
+    p.add_argument("--frames", choices=("auto", "rendered", "generated"), default="auto",
+                   help="export the refined frames (auto: when the run has a refinement stage) or the renderings")
+    p.add_argument("--no-nearest", action="store_true", help="skip the nearest-training-frame search")
+    p.add_argument("--device", default="cpu")
+    p.set_defaults(func=run)
+    return p
+
+
+def _formats(text: str, explicit: bool) -> list[str]:
+    from neuralpuppet.errors import InputError
+
+    wanted = [f.strip().lower() for f in text.split(",") if f.strip()]
+    bad = [f for f in wanted if f not in FORMATS]
+    if bad or not wanted:
+        raise InputError(f"--format {text!r}: choose from {','.join(FORMATS)}")
+    return wanted
+
+
+def run(args) -> int:
+    import numpy as np
+    import torch
+
+    from neuralpuppet.apps import export
+    from neuralpuppet.apps.images import load_run_image, upscale_factor
+    from neuralpuppet.apps.inbetween import inbetween, sequence_rgba
+    from neuralpuppet.data.contact import contact_sheet
+    from neuralpuppet.data.frames import to_tensor
+    from neuralpuppet.data.split import read_manifest
+    from neuralpuppet.deform.preview import to_uint8
+    from neuralpuppet.errors import InputError
+    from neuralpuppet.pipeline import Pipeline
+    from neuralpuppet.utils.io import write_image, write_json
+
+    formats = _formats(args.format, True)
+    if len(args.keyframes) < 2:
+        raise InputError("inbetween needs at least two keyframes")
+    if args.steps < 0:
+        raise InputError(f"--steps must be >= 0, got {args.steps}")
+    if not args.fps > 0:
+        raise InputError(f"--fps must be positive, got {args.fps}")
+    if args.size is not None and not 32 <= args.size <= 2048:
+        raise InputError(f"--size must lie in 32..2048, got {args.size}")
+    if "mp4" in formats and not export.ffmpeg_available():
+        if args.format != "png,gif,mp4,sheet":
+            raise InputError("--format mp4 needs ffmpeg: pip install imageio-ffmpeg")
+        formats.remove("mp4")
+        print("warning: ffmpeg not available (pip install imageio-ffmpeg): no MP4 written", file=sys.stderr)
+    pipe = Pipeline(args.run, device=args.device)
+    model = pipe.model
+    S = model.canvas_size
+    keys = [load_run_image(model, p) for p in args.keyframes]
+    x = torch.cat([k.image for k in keys])
+    train_x = train_idx = None
+    names: tuple[str, ...] = ()
+    if not args.no_nearest:
+        manifest = read_manifest(args.run)
+        frames = manifest.load_frames()
+        names = frames.names
+        images, _ = to_tensor(frames)
+        train_idx = torch.as_tensor(manifest.train, dtype=torch.long)
+        train_x = images[train_idx]
+    res = inbetween(pipe, x, args.steps, train_x, train_idx)
+    want_gen = {"auto": None, "rendered": False, "generated": True}[args.frames]
+    seq = sequence_rgba(model, res, args.size, want_gen)  # (T, H, W, 4)
+    T = len(seq)
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    bg255 = tuple(int(round(c * 255)) for c in model.background)
+    written = []
+    if "png" in formats:
+        export.write_png_sequence(out / "frames", seq)
+        written.append(str(out / "frames"))
+    if "gif" in formats:
+        written.append(str(export.write_gif(out / "inbetween.gif", seq, args.fps, args.loop, bg255)))
+    if "mp4" in formats:
+        written.append(str(export.write_mp4(out / "inbetween.mp4", seq, args.fps, args.loop, background=bg255)))
+    if "sheet" in formats:
+        png, js = export.write_sprite_sheet(out / "sprites.png", seq, fps=args.fps, loop=args.loop)
+        written += [str(png), str(js)]
+
+    # contact sheet as Figure 5: rows rendered / generated / nearest training frame, a column per frame
+    k = upscale_factor(S, 96)
+    up = lambda a: np.repeat(np.repeat(a, k, 0), k, 1)  # noqa: E731
+    rows = [("rendered", to_uint8(res.rendered))]
+    if res.generated is not None:
+        rows.append(("generated", to_uint8(res.generated)))
+    if res.nearest_train_index is not None:
+        with torch.no_grad():
+            nn_img = to_tensor(frames)[0][res.nearest_train_index]
+        rows.append(("nearest", to_uint8(nn_img)))
+    tiles, labels = [], []
+    band = 12
+    for b0 in range(0, T, band):
+        cols = list(range(b0, min(T, b0 + band)))
+        for name, imgs in rows:
+            for t in cols:
+                tiles.append(up(imgs[t]))
+                key = int(res.key_index[t])
+                if name == "rendered":
+                    labels.append(f"key {key + 1}" if key >= 0 else f"{t}")
+                elif name == "generated":
+                    labels.append("generated")
+                else:
+                    labels.append(f"#{int(res.nearest_train_index[t])} d={float(res.nearest_distance[t]):.1f}")
+    write_image(out / "contact.png", contact_sheet(tiles, columns=min(band, T), labels=labels))
+    written.append(str(out / "contact.png"))
+    seg = args.steps + 1
+    doc = {"run": str(args.run), "keyframes": [str(p) for p in args.keyframes], "steps": args.steps,
+           "fps": args.fps, "loop": args.loop, "size": int(seq.shape[1]),
+           "frames_exported": "generated" if (want_gen is not False and res.generated is not None) else "rendered",
+           "frames": []}
+    for t in range(T):
+        rec = {"index": t, "segment": min(t // seg, len(keys) - 2), "t": round((t % seg) / seg if t < T - 1 else 1.0, 6),
+               "keyframe": int(res.key_index[t]) if int(res.key_index[t]) >= 0 else None,
+               "vertices_canvas_px": (res.vertices[t].cpu().numpy() * S).round(4).tolist()}
+        if res.nearest_train_index is not None:
+            i = int(res.nearest_train_index[t])
+            rec.update(nearest_train_frame=i, nearest_train_name=names[i],
+                       nearest_distance=round(float(res.nearest_distance[t]), 4))
+        doc["frames"].append(rec)
+    write_json(out / "inbetween.json", doc)
+    print(f"{T} frames ({len(keys)} keyframes, {args.steps} in-betweens each): " + ", ".join(written), file=sys.stderr)
+    return 0
