@@ -1,0 +1,291 @@
+"""Applications (issue 8): in-betweening, exports, constrained deformation, correspondence, high-res, CLI."""
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from neuralpuppet.apps import export
+from neuralpuppet.apps.constrain import (constrained_deformation, control_positions, deform_energy, locate_controls,
+                                         vertex_space_deformation)
+from neuralpuppet.apps.correspond import correspond_frames
+from neuralpuppet.apps.highres import render_high_res
+from neuralpuppet.apps.inbetween import inbetween, interpolate_latents, sequence_rgba
+from neuralpuppet.cli import main
+from neuralpuppet.data.frames import load_frames, to_tensor
+from neuralpuppet.data.synth import SynthConfig, synthesize, write_character
+from neuralpuppet.deform.fit import fit_frames
+from neuralpuppet.deform.model import DeformConfig
+from neuralpuppet.deform.train import TrainConfig, train_deformation
+from neuralpuppet.errors import InputError
+from neuralpuppet.pipeline import Pipeline
+from neuralpuppet.puppet.build import BuildSettings, build_puppet_from_masks
+
+S = 32
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """A tiny trained run whose manifest points at frames on disk (the CLI reloads them)."""
+    root = tmp_path_factory.mktemp("apps")
+    char = synthesize(SynthConfig(frames=16, size=S, seed=3))
+    folder = write_character(char, root / "char")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        puppet = build_puppet_from_masks(char.reference, list(zip(char.part_names, char.part_masks)),
+                                         BuildSettings(target_edge_px=4.0))
+    frames = load_frames(folder / "frames", canvas_size=S)
+    mc = DeformConfig(canvas_size=S, latent_dim=16, encoder_base_channels=8, decoder_hidden=(64,))
+    tc = TrainConfig(steps=40, batch_size=8, lr=3e-3, warmup_steps=5, preview_every=40, checkpoint_every=40, seed=1)
+    train_deformation(puppet, frames, root / "run", mc, tc, frames_source=str(folder / "frames"),
+                      frames_load={"canvas_size": S}, progress=False)
+    pipe = Pipeline(root / "run")
+    x, m = to_tensor(frames)
+    return {"dir": root / "run", "pipe": pipe, "model": pipe.model, "x": x, "frames": folder / "frames", "root": root}
+
+
+def _inside_point(model, vertices, part=None):
+    """A point inside a face of the top-most part (canvas px) and that face."""
+    faces = model.puppet.faces
+    fp = model.puppet.face_part
+    k = int(fp.max()) if part is None else part
+    f = int(np.nonzero(fp == k)[0][0])
+    return (vertices.reshape(-1, 2)[faces[f]].mean(0) * model.canvas_size).numpy(), f
+
+
+# ---- in-betweening -------------------------------------------------------------------------
+def test_interpolate_latents_endpoints_and_uniform_spacing():
+    z = torch.tensor([[0.0, 0.0], [3.0, 6.0], [3.0, 0.0]])
+    out = interpolate_latents(z, steps=2)
+    assert out.shape == (7, 2)
+    torch.testing.assert_close(out[[0, 3, 6]], z)
+    d = out[1:] - out[:-1]
+    torch.testing.assert_close(d[:3], torch.tensor([[1.0, 2.0]]).expand(3, 2))
+    torch.testing.assert_close(d[3:], torch.tensor([[0.0, -2.0]]).expand(3, 2))
+    assert interpolate_latents(z[:2], 0).shape == (2, 2)
+    with pytest.raises(InputError, match="2 keyframes"):
+        interpolate_latents(z[:1], 3)
+
+
+def test_inbetween_ends_are_the_keyframe_fits_and_nearest_neighbours(run):
+    model, x = run["model"], run["x"]
+    keys = x[[0, 5]]
+    train = torch.arange(0, 16, 2)
+    res = inbetween(run["pipe"], keys, steps=3, train_images=x[train], train_indices=train)
+    assert res.vertices.shape[0] == 5 and res.generated is None
+    fit = fit_frames(model, keys).vertices
+    torch.testing.assert_close(res.vertices[[0, -1]], fit, atol=1e-5, rtol=0)
+    assert res.key_index.tolist() == [0, -1, -1, -1, 1]
+    assert set(res.nearest_train_index.tolist()) <= set(train.tolist())
+    # the distance is the true minimum over the candidates
+    d = (res.rendered[2:3].flatten(1) - x[train].flatten(1)).norm(dim=1)
+    assert float(res.nearest_distance[2]) == pytest.approx(float(d.min()), rel=1e-4)
+    rgba = sequence_rgba(model, res, size=48)
+    assert rgba.shape == (5, 48, 48, 4) and rgba[..., 3].max() == 255 and rgba[..., 3].min() == 0
+
+
+# ---- exports -------------------------------------------------------------------------------
+@pytest.fixture
+def clip():
+    rng = np.random.default_rng(0)
+    f = rng.integers(0, 256, (4, 15, 17, 4), dtype=np.uint8)
+    f[:, :3, :, 3] = 0  # a transparent band
+    return f
+
+
+def test_png_sequence_keeps_alpha(tmp_path, clip):
+    from PIL import Image
+
+    paths = export.write_png_sequence(tmp_path / "seq", clip)
+    assert [p.name for p in paths] == [f"frame_{i:04d}.png" for i in range(4)]
+    im = Image.open(paths[1])
+    assert im.mode == "RGBA"
+    np.testing.assert_array_equal(np.asarray(im), clip[1])
+
+
+def test_gif_frame_count_and_loops(tmp_path, clip):
+    import imageio.v3 as iio
+
+    export.write_gif(tmp_path / "a.gif", clip, fps=10, loop="repeat")
+    export.write_gif(tmp_path / "b.gif", clip, fps=10, loop="pingpong")
+    assert iio.imread(tmp_path / "a.gif", index=None).shape[0] == 4
+    assert iio.imread(tmp_path / "b.gif", index=None).shape[0] == 6  # 0 1 2 3 2 1
+    with pytest.raises(InputError, match="loop"):
+        export.write_gif(tmp_path / "c.gif", clip, loop="bounce")
+
+
+def test_sprite_sheet_layout_and_json(tmp_path, clip):
+    from PIL import Image
+
+    png, js = export.write_sprite_sheet(tmp_path / "s.png", clip, columns=3, fps=8)
+    sheet = np.asarray(Image.open(png))
+    assert sheet.shape == (2 * 15, 3 * 17, 4)
+    doc = json.loads(js.read_text())
+    assert doc["meta"]["cell"] == {"w": 17, "h": 15} and doc["meta"]["count"] == 4
+    assert doc["meta"]["columns"] == 3 and doc["meta"]["rows"] == 2 and doc["meta"]["fps"] == 8
+    fr = doc["frames"][3]["frame"]
+    assert (fr["x"], fr["y"]) == (0, 15)
+    np.testing.assert_array_equal(sheet[fr["y"]:fr["y"] + 15, fr["x"]:fr["x"] + 17], clip[3])
+
+
+def test_mp4_reads_back(tmp_path, clip):
+    if not export.ffmpeg_available():
+        pytest.skip("ffmpeg not available")
+    import imageio.v3 as iio
+
+    export.write_mp4(tmp_path / "a.mp4", clip, fps=12)
+    back = iio.imread(tmp_path / "a.mp4")
+    assert back.shape == (4, 16, 18, 3)  # padded to even sizes for yuv420p
+
+
+# ---- constrained deformation -------------------------------------------------------------
+def test_locate_controls_inside_and_outside(run):
+    model = run["model"]
+    with torch.no_grad():
+        v = model.network(run["x"][:1])[0]
+    p, f = _inside_point(model, v)
+    c = locate_controls(model, v, p[None])
+    assert int(c.face[0]) == f
+    torch.testing.assert_close(c.bary.sum(1), torch.ones(1))
+    torch.testing.assert_close(control_positions(model.renderer.faces, c, v[None])[0, 0] * S,
+                               torch.as_tensor(p, dtype=torch.float32), atol=1e-4, rtol=0)
+    with pytest.raises(InputError, match="control point 2 .*outside the character"):
+        locate_controls(model, v, np.array([p, [0.5, 0.5]]))
+
+
+def test_constrained_deformation_moves_towards_target_and_vertex_space_meets_it(run):
+    model = run["model"]
+    with torch.no_grad():
+        z0 = model.network.encode(run["x"][:1])
+        v0 = model.network.decode(z0)
+    p, _ = _inside_point(model, v0)
+    c = locate_controls(model, v0[0], p[None])
+    target = torch.as_tensor((p + np.array([3.0, -2.0])) / S, dtype=torch.float32)[None]
+    start = float((control_positions(model.renderer.faces, c, v0)[0] - target).norm() * S)
+    ours = constrained_deformation(model, z0, c, target, alpha_1=0.0, alpha_2=0.0, steps=40)
+    assert float(ours.distance_px[0]) < 0.8 * start, (float(ours.distance_px[0]), start)
+    assert ours.z.shape == z0.shape and ours.vertices.shape == v0.shape
+    paper = constrained_deformation(model, z0, c, target, steps=20)  # alpha 25, 50
+    assert paper.energy["total"] <= deform_energy(model, v0, c, target)["total"].item() + 1e-6
+    flat = vertex_space_deformation(model, v0, c, target)
+    assert float(flat.distance_px[0]) < 1.0
+    assert flat.energy["total"] < deform_energy(model, v0, c, target)["total"].item()
+    with pytest.raises(InputError, match="targets"):
+        constrained_deformation(model, z0, c, torch.zeros(2, 2))
+
+
+# ---- correspondence / high-res -------------------------------------------------------------
+def test_correspondence_of_identical_frames_is_identity(run):
+    model, x = run["model"], run["x"]
+    with torch.no_grad():
+        v = model.network(x[:1])[0]
+    p, _ = _inside_point(model, v)
+    pts = np.array([p, [0.5, 0.5]])
+    pb, inside = correspond_frames(model, x[0], x[0], pts)
+    assert inside.tolist() == [True, False]
+    np.testing.assert_allclose(pb[0], p, atol=1e-4)
+    assert np.isnan(pb[1]).all()
+
+
+def test_high_res_render_matches_canvas_render(run):
+    model = run["model"]
+    with torch.no_grad():
+        v = model.network(run["x"][:1])
+    big = render_high_res(model, v, 128)
+    small = render_high_res(model, v, S)
+    assert big.shape == (1, 128, 128, 4)
+    cov_big = (big[0, ..., 3] > 127).mean()
+    cov_small = (small[0, ..., 3] > 127).mean()
+    assert abs(cov_big - cov_small) < 0.05
+    with pytest.raises(InputError, match="size"):
+        render_high_res(model, v, 4096)
+
+
+# ---- command line --------------------------------------------------------------------------
+def _err_lines(capsys):
+    return [line for line in capsys.readouterr().err.splitlines() if line.startswith("error:")]
+
+
+def test_cli_inbetween(run, tmp_path, capsys):
+    f = run["frames"]
+    out = tmp_path / "ib"
+    rc = main(["inbetween", str(run["dir"]), str(f / "frame_0000.png"), str(f / "frame_0007.png"), "--steps", "2",
+               "--out", str(out), "--format", "png,gif,sheet", "--size", "48"])
+    assert rc == 0
+    assert len(list((out / "frames").glob("*.png"))) == 4
+    for name in ("inbetween.gif", "sprites.png", "sprites.json", "contact.png", "inbetween.json"):
+        assert (out / name).exists(), name
+    doc = json.loads((out / "inbetween.json").read_text())
+    assert len(doc["frames"]) == 4 and "nearest_train_name" in doc["frames"][1]
+    capsys.readouterr()
+    assert main(["inbetween", str(run["dir"]), str(f / "frame_0000.png"), str(f / "frame_0001.png"),
+                 "--out", str(out), "--format", "avi"]) == 2
+    assert len(_err_lines(capsys)) == 1
+
+
+def test_cli_deform(run, tmp_path, capsys):
+    model = run["model"]
+    img = run["frames"] / "frame_0000.png"
+    from neuralpuppet.apps.images import load_run_image
+
+    ri = load_run_image(model, img)
+    with torch.no_grad():
+        v = model.network(ri.image)[0]
+    p, _ = _inside_point(model, v)
+    q = ri.to_original(p[None])[0]
+    out = tmp_path / "df"
+    rc = main(["deform", str(run["dir"]), str(img), "--drag", f"{q[0]:.3f},{q[1]:.3f}:{q[0] + 2:.3f},{q[1]:.3f}",
+               "--out", str(out), "--steps", "10"])
+    assert rc == 0
+    for name in ("result.png", "vertex_space.png", "compare.png", "deform.json"):
+        assert (out / name).exists(), name
+    doc = json.loads((out / "deform.json").read_text())
+    assert doc["vertex_space"]["mean_distance_canvas_px"] < 1.0
+    capsys.readouterr()
+    for bad in ("1,2:3", "1,2", "999,999:1,1", "0.2,0.2:1,1"):
+        assert main(["deform", str(run["dir"]), str(img), "--drag", bad, "--out", str(out)]) == 2, bad
+        assert len(_err_lines(capsys)) == 1, bad
+    assert main(["deform", str(tmp_path), str(img), "--drag", "1,1:2,2", "--out", str(out)]) == 2
+    assert "not a training run" in _err_lines(capsys)[0]
+
+
+def test_cli_correspond_and_render(run, tmp_path, capsys):
+    model = run["model"]
+    f = run["frames"]
+    from neuralpuppet.apps.images import load_run_image
+
+    ri = load_run_image(model, f / "frame_0000.png")
+    with torch.no_grad():
+        v = model.network(ri.image)[0]
+    p, _ = _inside_point(model, v)
+    q = ri.to_original(p[None])[0]
+    capsys.readouterr()
+    rc = main(["correspond", str(run["dir"]), str(f / "frame_0000.png"), str(f / "frame_0000.png"),
+               "--points", f"{q[0]:.4f},{q[1]:.4f}", "0.2,0.2", "--out", str(tmp_path / "co"), "--json"])
+    assert rc == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert [r["inside"] for r in doc["points"]] == [True, False]
+    np.testing.assert_allclose(doc["points"][0]["b_image_px"], q, atol=1e-2)
+    assert (tmp_path / "co" / "correspond.png").exists()
+    assert main(["correspond", str(run["dir"]), str(f / "frame_0000.png"), str(f / "frame_0001.png"),
+                 "--points", "x,1", "--out", str(tmp_path / "co")]) == 2
+    assert len(_err_lines(capsys)) == 1
+    rc = main(["render", str(run["dir"]), str(f / "frame_0000.png"), "--size", "64", "--out", str(tmp_path / "hr")])
+    assert rc == 0
+    from PIL import Image
+
+    pngs = list((tmp_path / "hr").glob("*.png"))
+    assert len(pngs) == 1 and Image.open(pngs[0]).size == (64, 64) and Image.open(pngs[0]).mode == "RGBA"
+    capsys.readouterr()
+    assert main(["render", str(run["dir"]), str(f / "frame_0000.png"), "--size", "4096", "--out", str(tmp_path / "hr")]) == 2
+    assert len(_err_lines(capsys)) == 1
