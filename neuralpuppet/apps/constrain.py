@@ -19,12 +19,15 @@ the N control points in those units (1 canvas pixel at S = 128 is 2/128), L_reg 
 as in training) and L_joints is ``joints_energy(nmr(v), joints)`` (Eq. 3).
 
 Solver. Plain gradient descent with the paper's eta = 3e-4 and 2-5 iterations does not move
-the control points measurably with these units (the gradient of L_user for a 10-pixel drag is
-about 0.3 in z), so the default is Adam on z (lr 0.05) with an early stop once every control
-point is within ``tolerance_px`` of its target or the relative decrease of L_deform stalls.
-``optimizer="gd"`` runs Eq. 9 literally; ``"lbfgs"`` is also offered. The vertex-space
-solve uses ARAP's local-global iteration (exact linear solves). See
-``benchmarks/deform.py`` for the measured speed and accuracy of each.
+the control points measurably with these units (on the 128 px demo run the gradient of
+L_deform is about 0.3 in a z of norm 3, so 5 steps move z by ~5e-4: 0.00 px of the drag), so
+the default is Adam on z (lr 0.1, at most 50 iterations) with an early stop once every
+control point is within ``tolerance_px`` of its target or L_deform stalls. ``optimizer="gd"``
+runs Eq. 9 literally; ``"lbfgs"`` is offered and reaches the same minimum, more slowly. With
+alpha_1 = 25, alpha_2 = 50 the minimum of Eq. 8 on the learned manifold often does not meet
+the constraints (the regularisers of a whole fitted pose outweigh a drag of a few pixels);
+lower the alphas to follow the drags more closely. The vertex-space solve uses ARAP's
+local-global iteration (exact linear solves). ``benchmarks/deform.py`` measures both.
 
 Everything takes and returns tensors, so an interactive front end can call
 :func:`constrained_deformation` on every mouse move.
