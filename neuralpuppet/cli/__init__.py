@@ -23,6 +23,7 @@ COMMANDS: tuple[str, ...] = (
     "synth",
     "train",
     "fit",
+    "evaluate",
     "inbetween",
     "deform",
     "correspond",

@@ -9,7 +9,7 @@ with that grid::
 
     z_app, z_warp = E(x)
     T = D_tex(z_app)                       # (B, 3, S, S) in [0, 1], template space
-    d = softplus(D_warp(z_warp)) * 2/(S ln 2)   # (B, 2, S, S) > 0, identity = 2/S
+    d = (m + (1-m) softplus(D_warp(z_warp)) / ln 2) * 2/S   # (B, 2, S, S), m = MIN_DIFF; identity 2/S
     grid_x = -1 - 1/S + cumsum_x(d_x)      # normalised [-1, 1], align_corners=False
     grid_y = -1 - 1/S + cumsum_y(d_y)
     x_hat = grid_sample(T, grid)
@@ -99,6 +99,9 @@ class _Decoder(nn.Module):
         return self.net(h)
 
 
+MIN_DIFF = 0.05  # smallest grid spacing, pixels: the warp may compress at most 20x
+
+
 def integrate_warp(raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Positive differentials integrated into a sampling grid that cannot fold.
 
@@ -109,13 +112,14 @@ def integrate_warp(raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         grid: (B, S, S, 2) float, (x, y) normalised to [-1, 1] for ``grid_sample``
             (align_corners=False), strictly increasing in x along each row and in y down
             each column.
-        diff: (B, 2, S, S) the positive differentials, in pixels (identity = 1).
+        diff: (B, 2, S, S) the differentials, in pixels: at least ``MIN_DIFF``, 1 for raw = 0.
     """
     B, C, H, W = raw.shape
     if C != 2 or H != W:
         raise InputError(f"warp decoder output must be (B, 2, S, S), got {tuple(raw.shape)}")
     S = W
-    diff = F.softplus(raw) / math.log(2.0)  # (B, 2, S, S) > 0, 1 at raw = 0
+    # (B, 2, S, S) >= MIN_DIFF > 0 (a floor, since softplus underflows to 0 in float32), 1 at raw = 0
+    diff = MIN_DIFF + (1.0 - MIN_DIFF) * F.softplus(raw) / math.log(2.0)
     gx = -1.0 - 1.0 / S + torch.cumsum(diff[:, 0] * (2.0 / S), dim=2)  # along x (columns)
     gy = -1.0 - 1.0 / S + torch.cumsum(diff[:, 1] * (2.0 / S), dim=1)  # along y (rows)
     return torch.stack([gx, gy], dim=-1), diff

@@ -1,0 +1,58 @@
+"""`neuralpuppet evaluate`: the paper's Tables 1 and 2 for a trained run, with pictures."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("evaluate", help="reconstruction (Table 1) and correspondence (Table 2) against baselines",
+                       description="Evaluate RUN on its test split: L2 / MSE / PSNR of the test frames' "
+                       "reconstructions (ours rendered and generated, the unwarped reference frame, the reference "
+                       "warped by DIS and TV-L1 optical flow, a deforming autoencoder trained on the same frames), "
+                       "and, with ground truth, PCK of correspondences between test-frame pairs. Writes "
+                       "REPORT/report.md, a self-contained REPORT/report.html and REPORT/results.json.")
+    p.add_argument("run", type=Path, help="run folder from `neuralpuppet train`")
+    p.add_argument("--frames", type=Path, default=None, help="the run's frames, if they moved since training")
+    p.add_argument("--ground-truth", type=Path, default=None,
+                   help="folder with ground_truth.json (default: looked for in the frames folder and its parent)")
+    p.add_argument("--out", type=Path, required=True, help="report folder")
+    p.add_argument("--json", action="store_true", help="also print results.json to stdout")
+    p.add_argument("--dae-steps", type=int, default=None, help="DAE training steps (default: the run's deformation steps)")
+    p.add_argument("--dae-seconds", type=float, default=None, help="cap on DAE training time in seconds")
+    p.add_argument("--no-dae", action="store_true", help="skip the deforming-autoencoder baseline")
+    p.add_argument("--flow", default="dis,tvl1", help="flow baselines, comma-separated: dis, tvl1 (default both)")
+    p.add_argument("--pair-limit", type=int, default=100, help="at most this many test-frame pairs for Table 2 (default 100)")
+    p.add_argument("--refine-steps", type=int, default=0, help="test-time refinement steps for ours (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the DAE and of the pair sample")
+    p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    p.add_argument("--quiet", action="store_true", help="no progress messages")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args) -> int:
+    from neuralpuppet.cli.train import _check_device
+    from neuralpuppet.eval.report import EvalSettings, evaluate_run, write_report
+
+    _check_device(args.device)
+    flows = tuple(m.strip() for m in args.flow.split(",") if m.strip())
+    settings = EvalSettings(flow_methods=flows, dae=not args.no_dae, dae_steps=args.dae_steps,
+                            dae_seconds=args.dae_seconds, pair_limit=args.pair_limit, pair_seed=args.seed,
+                            refine_steps=args.refine_steps, seed=args.seed, device=args.device)
+    ev = evaluate_run(args.run, frames=args.frames, ground_truth=args.ground_truth, settings=settings,
+                      progress=not args.quiet)
+    paths = write_report(ev, args.out)
+    if args.json:
+        print(json.dumps(ev.results, indent=1))
+    s = ev.results["summary"]
+    msg = ", ".join(f"{k} {v:.0f}" for k, v in s["l2"].items())
+    print(f"L2 of the test frames: {msg}", file=sys.stderr)
+    if "pair_pck@0.05_dense" in s:
+        print("pair PCK@0.05 (dense): " + ", ".join(f"{k} {100 * v:.1f}%" for k, v in s["pair_pck@0.05_dense"].items()
+                                                    if v is not None), file=sys.stderr)
+    print(f"report: {paths['report.md']}, {paths['report.html']}, {paths['results.json']}", file=sys.stderr)
+    return 0
