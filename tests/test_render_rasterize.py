@@ -8,11 +8,14 @@ import torch
 
 from neuralpuppet.errors import InputError
 from neuralpuppet.render import rasterize
-from neuralpuppet.render._testing import FRAMES, make_cartoon_puppet, pose_vertices, tiny_scene
+from neuralpuppet.render._testing import _single_thread, FRAMES, make_cartoon_puppet, pose_vertices, tiny_scene
 from neuralpuppet.render.rasterize import barycentrics
 from neuralpuppet.render.reference import rasterize_reference
 
 BACKENDS = ["numba", "torch"]
+
+# one thread: the machine is shared, and a 2-thread region waits for a descheduled thread
+single_thread = pytest.fixture(autouse=True, scope="module")(_single_thread)
 
 
 def _soup(seed=0, n=25):

@@ -8,8 +8,11 @@ import torch
 
 from neuralpuppet.errors import InputError
 from neuralpuppet.render import PuppetRenderer, composite, rasterize, render
-from neuralpuppet.render._testing import FRAMES, make_cartoon_puppet, pose_vertices, tiny_scene
+from neuralpuppet.render._testing import _single_thread, FRAMES, make_cartoon_puppet, pose_vertices, tiny_scene
 from neuralpuppet.render.reference import antialias_reference, shade_reference
+
+# one thread: the machine is shared, and a 2-thread region waits for a descheduled thread
+single_thread = pytest.fixture(autouse=True, scope="module")(_single_thread)
 
 
 @pytest.fixture(scope="module")
@@ -205,7 +208,7 @@ def test_inverse_rendering_recovers_small_pose():
 
     p = make_cartoon_puppet(cell=8.0)
     gt = pose_vertices(p, {"arm_r": -25.0, "leg_l": 12.0}, (1.0, 0.0))
-    res = fit_vertices(p, gt, size=64, steps=120)
+    res = fit_vertices(p, gt, size=64, steps=100)
     assert res.mean_error_px < 1.0, res
 
 

@@ -8,10 +8,13 @@ import torch
 
 from neuralpuppet.errors import InputError
 from neuralpuppet.render import antialias, interpolate, rasterize, texture
-from neuralpuppet.render._testing import tiny_scene
+from neuralpuppet.render._testing import _single_thread, tiny_scene
 from neuralpuppet.render.reference import _bilinear, antialias_reference
 
 BACKENDS = ["numba", "torch"]
+
+# one thread: the machine is shared, and a 2-thread region waits for a descheduled thread
+single_thread = pytest.fixture(autouse=True, scope="module")(_single_thread)
 
 
 def _frags(s, H=10, W=12, backend="auto"):

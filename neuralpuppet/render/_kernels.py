@@ -9,10 +9,29 @@ for these and the path used on other devices.
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numba
 import numpy as np
+
+
+SERIAL_BELOW = 65536  # pixels: below this a parallel region costs more than it saves
+
+
+@contextlib.contextmanager
+def threads_for(num_pixels: int):
+    """Run the kernels inside on one thread when the work is small (numba's setting is
+    per calling thread, so this does not disturb other threads)."""
+    if num_pixels >= SERIAL_BELOW or numba.get_num_threads() == 1:
+        yield
+        return
+    old = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(old)
 
 
 def jobs_for(B: int, H: int) -> tuple[int, int]:

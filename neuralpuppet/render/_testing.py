@@ -299,3 +299,23 @@ def tiny_scene(dtype=None, seed: int = 0):
     rgb = torch.rand(3, 6, 6, generator=g, dtype=dtype) * 0.8 + 0.1
     atlas = torch.cat([rgb, torch.ones(1, 6, 6, dtype=dtype)], 0)
     return {"vertices": v, "faces": faces, "uvs": uvs, "face_layer": torch.tensor([0, 0, 1, 1]), "atlas": atlas}
+
+
+def _single_thread():
+    """Generator behind the tests' ``single_thread`` fixture: torch and numba on one thread.
+
+    On a machine shared with other jobs a two-thread parallel region waits for whichever
+    thread was descheduled, which made the tiny renders of the tests 10x slower; correctness
+    does not depend on the thread count (the job split into row bands still runs).
+    """
+    import numba
+    import torch
+
+    old_t, old_n = torch.get_num_threads(), numba.get_num_threads()
+    torch.set_num_threads(1)
+    numba.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old_t)
+        numba.set_num_threads(old_n)

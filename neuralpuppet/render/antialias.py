@@ -112,10 +112,12 @@ def _pairs_numba(vpx, faces, adj, face_id, rank, group) -> torch.Tensor:
     counts = np.zeros(B * nb, np.int64)
     dummy = np.zeros((0, 5), np.int64)
     ad = adj.numpy()
-    _kernels.aa_pairs(v, fc, ad, fid, rk, gr, band, counts, dummy, True)
+    with _kernels.threads_for(B * H * W):
+        _kernels.aa_pairs(v, fc, ad, fid, rk, gr, band, counts, dummy, True)
     offsets = np.cumsum(counts) - counts
     out = np.zeros((int(counts.sum()), 5), np.int64)
-    _kernels.aa_pairs(v, fc, ad, fid, rk, gr, band, offsets, out, False)
+    with _kernels.threads_for(B * H * W):
+        _kernels.aa_pairs(v, fc, ad, fid, rk, gr, band, offsets, out, False)
     return torch.from_numpy(out)
 
 

@@ -26,7 +26,8 @@ if _HAVE_NUMBA:
             t = np.ascontiguousarray(tex.detach().numpy())
             fid = face_id.numpy()
             out = np.empty((B, 5, H, W), t.dtype)
-            _kernels.comp_fwd(t, fid, bg, has_bg, band, out)
+            with _kernels.threads_for(B * H * W):
+                _kernels.comp_fwd(t, fid, bg, has_bg, band, out)
             ctx.np_saved = (fid, bg, has_bg, band, t.dtype)
             return torch.from_numpy(out)
 
@@ -37,7 +38,8 @@ if _HAVE_NUMBA:
             g = np.ascontiguousarray(grad.to(torch.from_numpy(np.zeros(0, dt)).dtype).numpy())
             B, _, H, W = g.shape
             gtex = np.empty((B, 4, H, W), dt)
-            _kernels.comp_bwd(fid, g, bg, has_bg, band, gtex)
+            with _kernels.threads_for(B * H * W):
+                _kernels.comp_bwd(fid, g, bg, has_bg, band, gtex)
             return torch.from_numpy(gtex), None, None, None
 
 

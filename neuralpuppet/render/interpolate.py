@@ -27,7 +27,8 @@ if _HAVE_NUMBA:
             w = np.ascontiguousarray(bary.detach().to(dt).numpy())
             fc, fid = faces.numpy(), face_id.numpy()
             out = np.empty((B, H, W, a.shape[2]), a.dtype)
-            _kernels.interp_fwd(a, fc, fid, w, band, out)
+            with _kernels.threads_for(B * H * W):
+                _kernels.interp_fwd(a, fc, fid, w, band, out)
             ctx.np_saved = (a, w, fc, fid, band, nb)
             ctx.dtypes = (attr.dtype, bary.dtype, dt)
             return torch.from_numpy(out)
@@ -41,7 +42,8 @@ if _HAVE_NUMBA:
             g = np.ascontiguousarray(grad.to(ctx.dtypes[2]).numpy())
             gbary = np.empty((B, H, W, 3), a.dtype)
             gattr = np.zeros((B * nb if need_attr else 0, a.shape[1], a.shape[2]), np.float64)
-            _kernels.interp_bwd(a, fc, fid, w, g, band, need_attr, gbary, gattr)
+            with _kernels.threads_for(B * H * W):
+                _kernels.interp_bwd(a, fc, fid, w, g, band, need_attr, gbary, gattr)
             ga = None
             if need_attr:
                 ga = gattr.reshape(B, nb, a.shape[1], a.shape[2]).sum(1)

@@ -151,7 +151,8 @@ def _face_ids_numba(vpx: torch.Tensor, faces: torch.Tensor, order: torch.Tensor,
     B = vpx.shape[0]
     verts = np.ascontiguousarray(vpx.detach().numpy(), dtype=np.float64)
     out = np.zeros((B, H, W), dtype=np.int64)
-    _raster_numba(verts, faces.numpy(), order.numpy(), H, W, _band_rows(B, H), out)
+    with _kernels.threads_for(B * H * W):
+        _raster_numba(verts, faces.numpy(), order.numpy(), H, W, _band_rows(B, H), out)
     return torch.from_numpy(out)
 
 
@@ -239,7 +240,8 @@ class _BaryNumba(torch.autograd.Function):
         v = np.ascontiguousarray(vpx.detach().numpy())
         fc, fid = faces.numpy(), face_id.numpy()
         out = np.empty((B, H, W, 3), v.dtype)
-        _kernels.bary_fwd(v, fc, fid, band, out)
+        with _kernels.threads_for(B * H * W):
+            _kernels.bary_fwd(v, fc, fid, band, out)
         ctx.np_saved = (v, fc, fid, out, band, nb)
         ctx.dtype = vpx.dtype
         return torch.from_numpy(out)
@@ -251,7 +253,8 @@ class _BaryNumba(torch.autograd.Function):
         B, V = v.shape[:2]
         g = np.ascontiguousarray(grad.to(ctx.dtype).numpy())
         gbuf = np.zeros((B * nb, V, 2), np.float64)
-        _kernels.bary_bwd(v, fc, fid, bary, g, band, gbuf)
+        with _kernels.threads_for(fid.size):
+            _kernels.bary_bwd(v, fc, fid, bary, g, band, gbuf)
         return torch.from_numpy(gbuf.reshape(B, nb, V, 2).sum(1)).to(ctx.dtype), None, None
 
 

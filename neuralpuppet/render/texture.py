@@ -26,7 +26,8 @@ if _HAVE_NUMBA:
             u = np.ascontiguousarray(uv.detach().numpy())
             m = np.zeros((1, 1, 1), np.bool_) if mask is None else np.ascontiguousarray(mask.numpy())
             out = np.empty((B, a.shape[0], H, W), a.dtype)
-            _kernels.tex_fwd(a, u, m, mask is not None, band, out)
+            with _kernels.threads_for(B * H * W):
+                _kernels.tex_fwd(a, u, m, mask is not None, band, out)
             ctx.np_saved = (a, u, m, mask is not None, band, nb)
             return torch.from_numpy(out)
 
@@ -39,7 +40,8 @@ if _HAVE_NUMBA:
             g = np.ascontiguousarray(grad.to(torch.from_numpy(a[:0]).dtype).numpy())
             guv = np.empty(u.shape, u.dtype)
             gatlas = np.zeros((B * nb if need_atlas else 0, *a.shape), np.float64)
-            _kernels.tex_bwd(a, u, m, use_mask, g, band, need_atlas, guv, gatlas)
+            with _kernels.threads_for(B * H * W):
+                _kernels.tex_bwd(a, u, m, use_mask, g, band, need_atlas, guv, gatlas)
             ga = torch.from_numpy(gatlas.sum(0)).to(grad.dtype) if need_atlas else None
             return ga, torch.from_numpy(guv), None
 
