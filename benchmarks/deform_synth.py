@@ -1,0 +1,140 @@
+"""Deformation network quality and training time (issue 5) on a procedural character.
+
+The issue names gbot; its data set is not on this machine, so the same figures are measured
+on a procedural character from ``neuralpuppet synth`` (exact per-part ground truth, limbs
+that move further than their own width, global translation / rotation / scale), at 128 x 128
+with the paper's 70/30 split. Reported on the test frames, against the ground truth:
+
+- ``vertex_error_pct``: mean distance of the template points (puppet vertices carried to each
+  frame by the true per-part maps) to the fitted vertices, in % of the image size;
+- ``pck_005``: fraction of template points within 0.05 * L (L = max(W, H));
+- ``iou``: IoU of the rendered coverage R(V, F, I^1) with the true mask;
+- ``train_seconds``: wall-clock training time;
+- ``pair_pck_005``: PCK of correspondences between pairs of test frames through the template;
+
+and the same for the rest pose (``rest_``, no deformation), for direct per-frame optimisation
+of the vertices with the same losses and schedule (``direct_``, no network), and for the
+network followed by test-time refinement of z (``ttr_``) and of the vertices (``ttrv_``).
+
+    .venv/bin/python benchmarks/deform_synth.py [--json] [--steps 3000] [--frames 80] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from neuralpuppet.data.frames import to_tensor
+from neuralpuppet.data.split import split_indices
+from neuralpuppet.data.synth import SynthConfig, parse_effects, synth_frameset, synthesize
+from neuralpuppet.deform.fit import fit_frames
+from neuralpuppet.deform.losses import LossWeights
+from neuralpuppet.deform.model import DeformConfig
+from neuralpuppet.deform.train import TrainConfig, train_deformation
+from neuralpuppet.eval.template import evaluate_template_fit, gt_vertices
+from neuralpuppet.puppet.build import BuildSettings, build_puppet_from_masks
+
+
+def direct_optimisation(model, x, m, steps: int, lr: float = 2e-3) -> torch.Tensor:
+    """Per-frame optimisation of the vertices from the rest pose, same losses and coarse-to-fine schedule."""
+    rest = model.network.decoder.rest.detach()
+    v = rest[None].repeat(len(x), 1, 1).clone().requires_grad_(True)
+    opt = torch.optim.Adam([v], lr=lr)
+    for i in range(steps):
+        terms = model.loss(v, x, m, progress=i / steps)
+        opt.zero_grad()
+        (terms.total * len(x)).backward()
+        opt.step()
+    return v.detach()
+
+
+def measure(model, verts: torch.Tensor, truth: np.ndarray, masks: torch.Tensor, S: int) -> dict:
+    with torch.no_grad():
+        cov = model.render(verts).mask[:, 0].numpy()
+    faces, part = model.puppet.faces, model.puppet.vertex_part
+    return evaluate_template_fit(verts.numpy() * S, truth, faces, part, S, cov, masks[:, 0].numpy())
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--size", type=int, default=128)
+    ap.add_argument("--frames", type=int, default=80)
+    ap.add_argument("--seed", type=int, default=0, help="character seed")
+    ap.add_argument("--effects", default="", help="synth effects (e.g. shading,redraw)")
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--batch-size", type=int, default=16)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--edge-length", type=float, default=8.0)
+    ap.add_argument("--no-part-rigid", action="store_true")
+    ap.add_argument("--mask-weight", type=float, default=1.0)
+    ap.add_argument("--direct-steps", type=int, default=400)
+    ap.add_argument("--ttr-steps", type=int, default=30)
+    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=None, help="keep the run here (default: a temporary folder)")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    S = args.size
+    char = synthesize(SynthConfig(frames=args.frames, size=S, seed=args.seed, effects=parse_effects(args.effects)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        puppet = build_puppet_from_masks(char.reference, list(zip(char.part_names, char.part_masks)),
+                                         BuildSettings(target_edge_px=args.edge_length))
+    frames = synth_frameset(char)
+    truth_all = gt_vertices(puppet.vertices, puppet.vertex_part, char.affines)  # (N, V, 2) canvas px
+    run_dir = args.out or Path(tempfile.mkdtemp(prefix="deform_synth_")) / "run"
+    tc = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, preview_every=max(1, args.steps // 6),
+                     checkpoint_every=max(1, args.steps // 6))
+    mc = DeformConfig(canvas_size=S, part_rigid=not args.no_part_rigid)
+    res = train_deformation(puppet, frames, run_dir, mc, tc, LossWeights(mask=args.mask_weight),
+                            progress=not args.json)
+    model = res.model
+    _, test = split_indices(len(frames), seed=tc.seed)
+    x, m = to_tensor(frames)
+    x, m = x[test], m[test]
+    truth = truth_all[test]
+    out = {"character": f"synth seed {args.seed}, {args.frames} frames, {S} px, effects: {args.effects or 'none'}",
+           "vertices": puppet.num_vertices, "triangles": puppet.num_faces, "test_frames": int(len(test)),
+           "steps": args.steps, "train_seconds": res.train_seconds}
+    rows = {}
+    rest = model.network.decoder.rest.detach()[None].repeat(len(x), 1, 1)
+    rows["rest_"] = measure(model, rest, truth, m, S)
+    rows[""] = measure(model, fit_frames(model, x, m).vertices, truth, m, S)
+    t = time.perf_counter()
+    rows["ttr_"] = measure(model, fit_frames(model, x, m, refine_steps=args.ttr_steps, refine="z").vertices, truth, m, S)
+    out["ttr_seconds_per_frame"] = (time.perf_counter() - t) / len(x)
+    rows["ttrv_"] = measure(model, fit_frames(model, x, m, refine_steps=args.ttr_steps, refine="vertices").vertices, truth, m, S)
+    t = time.perf_counter()
+    rows["direct_"] = measure(model, direct_optimisation(model, x, m, args.direct_steps), truth, m, S)
+    out["direct_seconds_per_frame"] = (time.perf_counter() - t) / len(x)
+    for prefix, r in rows.items():
+        for k in ("vertex_error_pct", "pck_005", "iou", "pair_pck_005", "pck_01", "pck_0025", "pair_pck_01", "pair_pck_0025"):
+            if k in r:
+                out[prefix + k] = r[k]
+    out["run_dir"] = str(run_dir)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"{out['character']}; {out['vertices']} vertices; {out['test_frames']} test frames; "
+              f"{args.steps} steps in {res.train_seconds:.0f} s")
+        print(f"{'method':<28}{'vertex err %':>13}{'PCK@0.05':>10}{'IoU':>8}{'pair PCK@0.05':>15}")
+        names = {"rest_": "rest pose", "": "network", "ttr_": f"network + {args.ttr_steps} z steps",
+                 "ttrv_": f"network + {args.ttr_steps} vertex steps", "direct_": f"direct ({args.direct_steps} steps)"}
+        for prefix, name in names.items():
+            print(f"{name:<28}{out[prefix + 'vertex_error_pct']:>13.2f}{out[prefix + 'pck_005']:>10.3f}"
+                  f"{out[prefix + 'iou']:>8.3f}{out.get(prefix + 'pair_pck_005', float('nan')):>15.3f}")
+        print(f"run folder (previews, losses.png): {run_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
