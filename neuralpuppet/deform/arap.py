@@ -23,6 +23,7 @@ vertices of the same part, so "within each part" is automatic.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -72,7 +73,7 @@ def cotangent_weights(vertices: np.ndarray, faces: np.ndarray, clamp_min: float 
     return edges, weights
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ArapTerms:
     """What ARAP needs of the rest mesh, as tensors.
 
@@ -82,6 +83,7 @@ class ArapTerms:
         dst: (2E,) int64 vertex j.
         weight: (2E,) cotangent weight w_ij.
         num_vertices: V.
+        rest_edges: (2E, 2) rest edge vectors \\hat v_i - \\hat v_j (derived, cached).
     """
 
     rest: torch.Tensor
@@ -89,6 +91,10 @@ class ArapTerms:
     dst: torch.Tensor
     weight: torch.Tensor
     num_vertices: int
+
+    @functools.cached_property
+    def rest_edges(self) -> torch.Tensor:
+        return self.rest[self.src] - self.rest[self.dst]
 
     @staticmethod
     def from_mesh(rest: np.ndarray, faces: np.ndarray, device="cpu", dtype=torch.float32, clamp_min: float | None = 0.0) -> "ArapTerms":
@@ -119,7 +125,7 @@ def optimal_rotations(terms: ArapTerms, vertices: torch.Tensor, eps: float = 1e-
     Returns:
         (B, V, 2) the (cos, sin) of each R_i; an isolated vertex gets the identity.
     """
-    a = terms.rest[terms.src] - terms.rest[terms.dst]  # (2E, 2) rest edges
+    a = terms.rest_edges  # (2E, 2)
     b = vertices[:, terms.src] - vertices[:, terms.dst]  # (B, 2E, 2) deformed edges
     w = terms.weight
     dot = w * (a * b).sum(-1)  # (B, 2E)
@@ -149,7 +155,7 @@ def arap_energy(terms: ArapTerms, vertices: torch.Tensor, reduction: str = "mean
         raise InputError(f"vertices must be (B, {terms.num_vertices}, 2), got {tuple(vertices.shape)}")
     rot = optimal_rotations(terms, vertices)  # (B, V, 2)
     c, s = rot[..., 0][:, terms.src], rot[..., 1][:, terms.src]  # (B, 2E)
-    a = terms.rest[terms.src] - terms.rest[terms.dst]  # (2E, 2)
+    a = terms.rest_edges  # (2E, 2)
     ra = torch.stack([c * a[:, 0] - s * a[:, 1], s * a[:, 0] + c * a[:, 1]], -1)  # (B, 2E, 2)
     b = vertices[:, terms.src] - vertices[:, terms.dst]
     per_edge = terms.weight * ((b - ra) ** 2).sum(-1)  # (B, 2E)

@@ -19,6 +19,7 @@ an L2 term on the coverage mask R(V, F, I^1) against the frame's foreground mask
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass
 
 import torch
@@ -58,8 +59,9 @@ def nmr_coordinates(vertices: torch.Tensor) -> torch.Tensor:
     return vertices * 2 - 1
 
 
+@functools.lru_cache(maxsize=32)
 def _gauss_matrix(n: int, sigma: float, dtype, device) -> torch.Tensor:
-    """(n, n) Gaussian blur matrix with the rows renormalised at the borders."""
+    """(n, n) Gaussian blur matrix with the rows renormalised at the borders (cached)."""
     t = torch.arange(n, dtype=dtype, device=device)
     g = torch.exp(-0.5 * ((t[:, None] - t[None, :]) / sigma) ** 2)
     g = torch.where(g > 1e-4, g, torch.zeros_like(g))
@@ -78,15 +80,21 @@ def _gauss_blur(x: torch.Tensor, sigma: float = 1.0) -> torch.Tensor:
     return gh @ x @ gw.T
 
 
-def pyramid(x: torch.Tensor, levels: int) -> list[torch.Tensor]:
-    """[x, blur(down2(x)), blur(down4(x)), ...]: ``levels`` coarser copies after x itself."""
-    out = [x]
+def pyramid(x: torch.Tensor, levels: int, needed: list[bool] | None = None) -> list[torch.Tensor | None]:
+    """[x, blur(down2(x)), blur(down4(x)), ...]: ``levels`` coarser copies after x itself.
+
+    ``needed[l]`` False skips the blur of level l (returned as None); levels past the last
+    needed one are not computed at all.
+    """
+    needed = needed if needed is not None else [True] * (levels + 1)
+    last = max((i for i, n in enumerate(needed) if n), default=0)
+    out: list[torch.Tensor | None] = [x if needed[0] else None]
     cur = x
-    for _ in range(levels):
+    for level in range(1, min(levels, last) + 1):
         if min(cur.shape[-2:]) < 8:
             break
         cur = F.avg_pool2d(cur, 2)
-        out.append(_gauss_blur(cur, 1.0))
+        out.append(_gauss_blur(cur, 1.0) if needed[level] else None)
     return out
 
 
@@ -118,9 +126,10 @@ def reconstruction_loss(rendered: torch.Tensor, target: torch.Tensor, weights: l
     scale = rendered.shape[1] * REFERENCE_PIXELS
     levels = len(weights) - 1
     total = rendered.new_zeros(())
-    pr, pt = pyramid(rendered, levels), pyramid(target, levels)
+    needed = [w > 0 for w in weights]
+    pr, pt = pyramid(rendered, levels, needed), pyramid(target, levels, needed)
     for w, r, t in zip(weights, pr, pt):
-        if w > 0:
+        if w > 0 and r is not None:
             total = total + w * scale * F.mse_loss(r, t)
     return total
 
