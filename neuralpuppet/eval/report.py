@@ -639,7 +639,7 @@ def _md_to_html(md: str, images: dict[str, tuple[str, np.ndarray]]) -> str:
         t = html.escape(t, quote=False)
         t = re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", t)
         t = re.sub(r"`(.+?)`", r"<code>\1</code>", t)
-        t = re.sub(r"(?<![\w*])\*(.+?)\*(?![\w*])", r"<i>\1</i>", t)
+        t = re.sub(r"(?<![\w*])\*(\S(?:.*?\S)?)\*(?![\w*])", r"<i>\1</i>", t)
         return t
 
     out, lines, i = [], md.split("\n"), 0
