@@ -28,6 +28,7 @@ COMMANDS: tuple[str, ...] = (
     "deform",
     "correspond",
     "render",
+    "serve",
 )
 
 

@@ -1,0 +1,85 @@
+"""`neuralpuppet serve`: the interactive page (drag to pose, in-betweens, correspondences, exports)."""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import sys
+from pathlib import Path
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("serve", help="a local web page to pose the puppet by hand, in-between and export",
+                       description="Start a local web server over RUN: pick or upload a frame, drag points of the "
+                       "character (constrained deformation on the learned pose space, with the vertex-space solve "
+                       "beside it), scrub in-betweens of two keyframes, click correspondences, and export PNG, "
+                       "GIF, MP4 or a sprite sheet. Binds to 127.0.0.1 unless --host says otherwise.")
+    p.add_argument("run", type=Path, help="run folder from `neuralpuppet train`")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to bind (default 127.0.0.1, this machine only; anything else exposes the run)")
+    p.add_argument("--port", type=int, default=8765, help="port (default 8765; 0 picks a free one)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default torch's choice)")
+    p.set_defaults(func=run)
+    return p
+
+
+def is_loopback(host: str) -> bool:
+    """True for localhost and loopback addresses (127.0.0.0/8, ::1)."""
+    if host.strip().lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def _banner(host: str) -> str:
+    line = "!" * 78
+    return (f"{line}\n!! WARNING: serving on {host}, not on 127.0.0.1: anyone who can reach this machine\n"
+            f"!! can use the page, upload images and run solves. There is no login. Use --host 127.0.0.1\n"
+            f"!! unless you mean it.\n{line}")
+
+
+def run(args) -> int:
+    import socket
+
+    from neuralpuppet.errors import InputError
+
+    if not 0 <= args.port <= 65535:
+        raise InputError(f"--port must lie in 0..65535, got {args.port}")
+    if args.threads is not None:
+        if args.threads < 1:
+            raise InputError(f"--threads must be >= 1, got {args.threads}")
+        import torch
+
+        torch.set_num_threads(args.threads)
+    try:
+        import uvicorn
+
+        from neuralpuppet.serve.app import MAX_UPLOAD_BYTES, create_app
+    except ImportError as exc:
+        raise InputError(f"serve needs the web server packages: pip install fastapi uvicorn ({exc})") from None
+    loopback = is_loopback(args.host)
+    if not loopback:
+        print(_banner(args.host), file=sys.stderr)
+    print(f"loading {args.run} ...", file=sys.stderr)
+    app = create_app(args.run, device=args.device)
+    family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((args.host.strip("[]"), args.port))
+    except OSError as exc:
+        sock.close()
+        raise InputError(f"cannot listen on {args.host}:{args.port}: {exc.strerror or exc}") from None
+    port = sock.getsockname()[1]
+    shown = f"[{args.host}]" if family == socket.AF_INET6 else args.host
+    print(f"neuralpuppet serve: open http://{shown}:{port}/  (uploads up to {MAX_UPLOAD_BYTES // (1024 * 1024)} MiB; "
+          f"Ctrl-C stops)", file=sys.stderr, flush=True)
+    if not loopback:
+        print(f"!! reachable from other machines on {args.host}:{port}", file=sys.stderr, flush=True)
+    config = uvicorn.Config(app, log_level="warning", access_log=False)
+    server = uvicorn.Server(config)
+    server.run(sockets=[sock])
+    return 0

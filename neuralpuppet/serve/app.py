@@ -1,0 +1,720 @@
+"""The web application behind ``neuralpuppet serve``: a trained run, posed by hand.
+
+State is small and in memory. A *session* is one image on the run's canvas (a run frame
+or an upload) with its fit z_0 = E(x), v_0 = D(z_0), the user's pins and the current pose
+(z, v). Every solve calls the applications: :func:`~neuralpuppet.apps.constrain.
+constrained_deformation` (warm-started from the previous z, iterations capped while
+dragging), :func:`~neuralpuppet.apps.constrain.vertex_space_deformation` for the side by
+side comparison, :func:`~neuralpuppet.apps.inbetween.inbetween` /
+:func:`~neuralpuppet.apps.inbetween.interpolate_latents`,
+:func:`~neuralpuppet.apps.correspond.correspond_frames` and the writers of
+:mod:`neuralpuppet.apps.export`.
+
+Coordinates on the wire are canvas pixels (x right, y down, 0..S), images are PNGs
+(base64 in JSON, or ``image/png`` bodies). Errors are JSON ``{"error": "..."}`` with a 4xx
+status (5xx only for a bug).
+
+Safety: frames are addressed by index, sessions and sequences by server-made ids, never by
+path; uploads are raw image bodies of at most :data:`MAX_UPLOAD_BYTES`, decoded by Pillow
+only (PNG, JPEG, WebP, BMP, GIF; at most :data:`MAX_UPLOAD_PIXELS`), and re-encoded as PNG
+under a server-made name in the server's temporary folder; exports are written there and
+deleted once sent. The run's frames are read once, at start-up, from its manifest.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import math
+import shutil
+import tempfile
+import threading
+import time
+import uuid
+import warnings
+import zipfile
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from fastapi import FastAPI, HTTPException, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, Field
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from neuralpuppet.errors import InputError, NeuralPuppetError
+
+STATIC_DIR = Path(__file__).with_name("static")
+#: largest upload accepted, bytes (8 MiB)
+MAX_UPLOAD_BYTES = 8 * 1024 * 1024
+#: largest upload accepted, pixels (W * H), against decompression bombs
+MAX_UPLOAD_PIXELS = 4096 * 4096
+UPLOAD_FORMATS = ("PNG", "JPEG", "WEBP", "BMP", "GIF")
+#: largest JSON body accepted, bytes
+MAX_JSON_BYTES = 1024 * 1024
+#: iterations of the latent solve per drag update (about 6 ms each at 128 px on a laptop core)
+DRAG_STEPS = 10
+#: iterations of the vertex-space solve per drag update (it restarts from the fit each time)
+DRAG_VERTEX_STEPS = 20
+MAX_SESSIONS, MAX_SEQUENCES, MAX_PINS, MAX_INBETWEEN_FRAMES = 64, 8, 32, 129
+
+
+# ---------------------------------------------------------------------------------------------
+# request bodies
+# ---------------------------------------------------------------------------------------------
+class NewSession(BaseModel):
+    frame: int = Field(ge=0, description="index of a run frame")
+
+
+class NewPin(BaseModel):
+    x: float
+    y: float
+
+
+class Drag(BaseModel):
+    targets: dict[str, tuple[float, float]] = Field(default_factory=dict,
+                                                    description="pin id -> target (canvas px); others keep theirs")
+    steps: int = Field(DRAG_STEPS, ge=0, le=500)
+    vertex_space: bool = False
+    vertex_steps: int = Field(DRAG_VERTEX_STEPS, ge=1, le=500)
+    image: str = Field("rendered", pattern="^(rendered|none)$")
+    alpha_reg: float = Field(25.0, ge=0, le=1e4)
+    alpha_joints: float = Field(50.0, ge=0, le=1e4)
+
+
+class Inbetween(BaseModel):
+    keys: list[str] = Field(min_length=2, max_length=8, description="session ids of the keyframes, in order")
+    steps: int = Field(8, ge=0, le=64)
+    pose: str = Field("fit", pattern="^(fit|current)$",
+                      description="fit: z = E(x) of each keyframe image; current: each session's posed z")
+
+
+class Correspond(BaseModel):
+    a: str
+    b: str
+    points: list[tuple[float, float]] = Field(min_length=1, max_length=64, description="points of A, canvas px")
+
+
+# ---------------------------------------------------------------------------------------------
+# state
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class Pin:
+    """A control point: face and barycentric coordinates on the mesh, and its target (canvas px)."""
+
+    face: torch.Tensor  # (1,) int64
+    bary: torch.Tensor  # (1, 3) float32
+    target: tuple[float, float]
+
+
+@dataclass
+class Session:
+    """One image on the canvas and its pose.
+
+    image (1, 3, S, S), mask (1, 1, S, S); z0 (1, Z), v0 (1, V, 2) the fit; z, vertices the
+    current (dragged) pose; vertex_space (1, V, 2) the latest vertex-space solve or None.
+    """
+
+    id: str
+    name: str
+    frame: int | None
+    image: torch.Tensor
+    mask: torch.Tensor
+    z0: torch.Tensor
+    v0: torch.Tensor
+    z: torch.Tensor
+    vertices: torch.Tensor
+    vertex_space: torch.Tensor | None = None
+    pins: OrderedDict = field(default_factory=OrderedDict)
+    next_pin: int = 1
+
+
+class _Store(OrderedDict):
+    """Least recently used first; the oldest entry goes past ``limit``."""
+
+    def __init__(self, limit: int, what: str):
+        super().__init__()
+        self.limit, self.what = limit, what
+
+    def put(self, key, value):
+        self[key] = value
+        self.move_to_end(key)
+        while len(self) > self.limit:
+            self.popitem(last=False)
+
+    def get_or_404(self, key):
+        if key not in self:
+            raise HTTPException(404, f"no {self.what} {key!r} (the server keeps the latest {self.limit}; "
+                                     f"it may have restarted)")
+        self.move_to_end(key)
+        return self[key]
+
+
+def _png(array: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(array)).save(buf, "PNG", compress_level=1)
+    return buf.getvalue()
+
+
+def _b64(array: np.ndarray) -> str:
+    return "data:image/png;base64," + base64.b64encode(_png(array)).decode("ascii")
+
+
+def _px(vertices: torch.Tensor, S: int) -> list:
+    """(1, V, 2) or (V, 2) normalised -> nested list of canvas px, 2 decimals."""
+    return np.round(vertices.detach().reshape(-1, 2).cpu().numpy().astype(np.float64) * S, 2).tolist()
+
+
+def _error(status: int, message: str) -> JSONResponse:
+    return JSONResponse({"error": message}, status_code=status)
+
+
+class Server:
+    """The run, its frames, the sessions and sequences, and one lock around the model."""
+
+    def __init__(self, run_dir, tmp_dir: Path, device: str = "cpu"):
+        from neuralpuppet.pipeline import Pipeline
+
+        self.run_dir = Path(run_dir)
+        self.pipe = Pipeline(self.run_dir, device=device)
+        self.model = self.pipe.model
+        self.S = self.model.canvas_size
+        self.tmp = Path(tmp_dir)
+        self.lock = threading.Lock()
+        self.sessions = _Store(MAX_SESSIONS, "session")
+        self.sequences = _Store(MAX_SEQUENCES, "in-between sequence")
+        self._frame_png: dict[int, bytes] = {}
+        self.frames = None
+        self.frames_error = None
+        self.train = np.zeros(0, np.int64)
+        try:
+            from neuralpuppet.data.frames import to_tensor
+            from neuralpuppet.data.split import read_manifest
+
+            manifest = read_manifest(self.run_dir)
+            fs = manifest.load_frames()
+            if fs.canvas_size != self.S:
+                raise InputError(f"the run's frames are on a {fs.canvas_size} canvas, the model on {self.S}")
+            self.frames = fs
+            self.images, self.masks = to_tensor(fs, device=self.model.device)
+            self.train = np.asarray(manifest.train, np.int64)
+        except NeuralPuppetError as exc:  # uploads still work; the page says why there are no frames
+            self.frames_error = str(exc)
+
+    # -- model work (call with the lock held) ---------------------------------------------------
+    def warm_up(self) -> None:
+        """Compile the renderer's kernels and run each solve once, so the first drag is not slow (~1.5 s)."""
+        from neuralpuppet.apps.constrain import constrained_deformation, locate_controls, vertex_space_deformation
+
+        m = self.model
+        with self.lock:
+            z = torch.zeros(1, m.model_config.latent_dim, device=m.device)
+            with torch.no_grad():
+                v = m.network.decode(z)
+                self.rendered(v)
+            faces = np.asarray(m.puppet.faces)
+            top = int(np.argmax(np.asarray(m.puppet.face_part)))  # a face of the front-most part
+            p = v[0, faces[top]].mean(0).cpu().numpy() * self.S
+            try:
+                c = locate_controls(m, v[0], p[None])
+            except InputError:  # the centroid of a sliver can miss: no warm solve then
+                return
+            t = torch.as_tensor(p[None] / self.S, dtype=torch.float32, device=m.device)
+            constrained_deformation(m, z, c, t, steps=2)
+            vertex_space_deformation(m, v, c, t, steps=2)
+
+    def rendered(self, vertices: torch.Tensor) -> np.ndarray:
+        """(1, V, 2) -> (S, S, 3) uint8 over the run's background."""
+        from neuralpuppet.deform.preview import to_uint8
+
+        with torch.no_grad():
+            return to_uint8(self.model.render(vertices).rgb)[0]
+
+    def generated(self, vertices: torch.Tensor) -> np.ndarray | None:
+        from neuralpuppet.deform.preview import to_uint8
+
+        if self.pipe.generator is None:
+            return None
+        return to_uint8(self.pipe.from_vertices(vertices).generated)[0]
+
+    def new_session(self, name: str, frame: int | None, image: torch.Tensor, mask: torch.Tensor) -> Session:
+        from neuralpuppet.deform.fit import fit_frames
+
+        fit = fit_frames(self.model, image, mask)
+        sid = uuid.uuid4().hex[:12]
+        s = Session(sid, name, frame, image, mask, fit.z, fit.vertices, fit.z.clone(), fit.vertices.clone())
+        self.sessions.put(sid, s)
+        return s
+
+    def session_doc(self, s: Session, images: bool = True) -> dict:
+        from neuralpuppet.deform.preview import to_uint8
+
+        doc = {"id": s.id, "name": s.name, "frame": s.frame, "fit_vertices": _px(s.v0, self.S),
+               "vertices": _px(s.vertices, self.S), "pins": self.pins_doc(s),
+               "vertex_space": None if s.vertex_space is None else _px(s.vertex_space, self.S)}
+        if images:
+            doc["input"] = _b64(to_uint8(s.image)[0])
+            doc["rendered"] = _b64(self.rendered(s.vertices))
+        return doc
+
+    def pins_doc(self, s: Session) -> list[dict]:
+        from neuralpuppet.apps.constrain import Controls, control_positions
+
+        out = []
+        for pid, p in s.pins.items():
+            c = Controls(p.face, p.bary)
+            at = control_positions(self.model.renderer.faces, c, s.vertices)[0, 0] * self.S
+            out.append({"id": pid, "target": [round(p.target[0], 2), round(p.target[1], 2)],
+                        "at": [round(float(at[0]), 2), round(float(at[1]), 2)]})
+        return out
+
+
+# ---------------------------------------------------------------------------------------------
+# upload checks
+# ---------------------------------------------------------------------------------------------
+async def read_limited(request: Request, limit: int) -> bytes:
+    """The request body, refusing (413) as soon as it passes ``limit`` bytes."""
+    declared = request.headers.get("content-length")
+    if declared is not None:
+        try:
+            if int(declared) > limit:
+                raise HTTPException(413, f"upload of {int(declared)} bytes is over the limit of {limit} bytes "
+                                         f"({limit // (1024 * 1024)} MiB)")
+        except ValueError:
+            raise HTTPException(400, "bad Content-Length header") from None
+    chunks, n = [], 0
+    async for chunk in request.stream():
+        n += len(chunk)
+        if n > limit:
+            raise HTTPException(413, f"upload is over the limit of {limit} bytes ({limit // (1024 * 1024)} MiB)")
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
+def decode_upload(data: bytes) -> np.ndarray:
+    """Bytes of an uploaded image -> (H, W, 3|4) uint8, Pillow only (no code-executing loads).
+
+    Raises:
+        HTTPException: 400 empty body, 415 not an image of an accepted format, 413 too many pixels.
+    """
+    from PIL import Image, UnidentifiedImageError
+
+    if not data:
+        raise HTTPException(400, "empty upload: send the image file as the request body")
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            if im.format not in UPLOAD_FORMATS:
+                raise HTTPException(415, f"{im.format} images are not accepted: upload "
+                                         f"{', '.join(UPLOAD_FORMATS)}")
+            W, H = im.size
+            if W * H > MAX_UPLOAD_PIXELS or W < 8 or H < 8:
+                raise HTTPException(413 if W * H > MAX_UPLOAD_PIXELS else 400,
+                                    f"image of {W} x {H} pixels: accepted 8 x 8 up to {MAX_UPLOAD_PIXELS} pixels")
+            with warnings.catch_warnings():
+                warnings.simplefilter("error", Image.DecompressionBombWarning)
+                im.seek(0)
+                im.load()
+                alpha = im.mode in ("RGBA", "LA", "PA") or "transparency" in im.info
+                return np.array(im.convert("RGBA" if alpha else "RGB"))
+    except HTTPException:
+        raise
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombError,
+            Image.DecompressionBombWarning) as exc:
+        raise HTTPException(415, f"not a readable image ({exc.__class__.__name__}): upload "
+                                 f"{', '.join(UPLOAD_FORMATS)}") from None
+
+
+def _safe_label(text: str | None) -> str:
+    """A display name from the client (never used as a path)."""
+    keep = "".join(ch for ch in (text or "") if ch.isalnum() or ch in " ._-()")[:60].strip()
+    return keep or "upload"
+
+
+# ---------------------------------------------------------------------------------------------
+# the application
+# ---------------------------------------------------------------------------------------------
+def create_app(run_dir, device: str = "cpu", tmp_dir=None, warm_up: bool = True,
+               max_upload_bytes: int = MAX_UPLOAD_BYTES) -> FastAPI:
+    """The FastAPI application serving ``run_dir``.
+
+    Args:
+        run_dir: a trained run (``neuralpuppet train``).
+        tmp_dir: folder for uploads and exports; default a fresh temporary folder, removed
+            when the application shuts down.
+        warm_up: render once at start-up (compiles the renderer's kernels).
+        max_upload_bytes: upload size limit.
+    """
+    own_tmp = tmp_dir is None
+    tmp = Path(tempfile.mkdtemp(prefix="neuralpuppet-serve-")) if own_tmp else Path(tmp_dir)
+    tmp.mkdir(parents=True, exist_ok=True)
+    srv = Server(run_dir, tmp, device)
+    if warm_up:
+        srv.warm_up()
+    S = srv.S
+    model = srv.model
+
+    from contextlib import asynccontextmanager
+
+    @asynccontextmanager
+    async def lifespan(_app):
+        yield
+        if own_tmp:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    app = FastAPI(title="neuralpuppet", docs_url=None, redoc_url=None, openapi_url=None, lifespan=lifespan)
+    app.state.server = srv
+
+    # -- errors as {"error": message} ---------------------------------------------------------
+    @app.exception_handler(NeuralPuppetError)
+    async def _np_error(_req, exc):
+        return _error(400, str(exc))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(_req, exc):
+        msg = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
+        if exc.status_code == 404 and msg == "Not Found":
+            msg = "not found"
+        return _error(exc.status_code, msg)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(_req, exc):
+        parts = []
+        for e in exc.errors()[:3]:
+            loc = ".".join(str(x) for x in e.get("loc", ()) if x != "body")
+            parts.append(f"{loc or 'body'}: {e.get('msg', 'invalid')}")
+        return _error(422, "bad request: " + "; ".join(parts))
+
+    @app.middleware("http")
+    async def _limit_json(request: Request, call_next):
+        n = request.headers.get("content-length")
+        limit = max_upload_bytes if request.url.path.endswith("/upload") else MAX_JSON_BYTES
+        if n is not None and n.isdigit() and int(n) > limit:
+            return _error(413, f"request body of {n} bytes is over the limit of {limit} bytes "
+                               f"({limit / (1024 * 1024):g} MiB)")
+        try:
+            return await call_next(request)
+        except Exception as exc:  # noqa: BLE001 (a bug: still one JSON line for the page)
+            return _error(500, f"internal error: {exc.__class__.__name__}: {exc}")
+
+    # -- page ---------------------------------------------------------------------------------
+    @app.get("/", include_in_schema=False)
+    def index():
+        return FileResponse(STATIC_DIR / "index.html", media_type="text/html")
+
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+
+    # -- run ----------------------------------------------------------------------------------
+    @app.get("/api/info")
+    def info():
+        from neuralpuppet.apps.export import ffmpeg_available
+        from neuralpuppet.puppet.show import part_colours
+
+        pz = model.puppet
+        frames = []
+        if srv.frames is not None:
+            train = set(srv.train.tolist())
+            frames = [{"index": i, "name": n, "split": "train" if i in train else "test"}
+                      for i, n in enumerate(srv.frames.names)]
+        return {"run": srv.run_dir.name, "canvas_size": S, "num_vertices": int(pz.num_vertices),
+                "faces": np.asarray(pz.faces).tolist(), "vertex_part": np.asarray(pz.vertex_part).tolist(),
+                "part_names": list(pz.part_names), "part_colours": part_colours(len(pz.part_names)).tolist(),
+                "joints": np.asarray(pz.joints).tolist(), "has_generator": srv.pipe.generator is not None,
+                "frames": frames, "frames_error": srv.frames_error, "max_upload_bytes": max_upload_bytes,
+                "upload_formats": list(UPLOAD_FORMATS), "ffmpeg": ffmpeg_available(),
+                "defaults": {"drag_steps": DRAG_STEPS, "settle_steps": 50, "vertex_steps": DRAG_VERTEX_STEPS,
+                             "alpha_reg": 25.0, "alpha_joints": 50.0}}
+
+    @app.get("/api/frames/{index}.png")
+    def frame_png(index: int):
+        if srv.frames is None:
+            raise HTTPException(404, f"the run's frames are not available: {srv.frames_error}")
+        if not 0 <= index < len(srv.frames):
+            raise HTTPException(404, f"no frame {index}: the run has frames 0..{len(srv.frames) - 1}")
+        if index not in srv._frame_png:
+            srv._frame_png[index] = _png(srv.frames.images[index])
+        return Response(srv._frame_png[index], media_type="image/png")
+
+    # -- sessions -----------------------------------------------------------------------------
+    @app.post("/api/sessions")
+    def new_session(body: NewSession):
+        if srv.frames is None:
+            raise HTTPException(409, f"the run's frames are not available ({srv.frames_error}); upload an image")
+        if body.frame >= len(srv.frames):
+            raise HTTPException(404, f"no frame {body.frame}: the run has frames 0..{len(srv.frames) - 1}")
+        i = body.frame
+        with srv.lock:
+            s = srv.new_session(srv.frames.names[i], i, srv.images[i:i + 1], srv.masks[i:i + 1])
+            return srv.session_doc(s)
+
+    @app.post("/api/sessions/upload")
+    async def upload(request: Request):
+        from starlette.concurrency import run_in_threadpool
+
+        data = await read_limited(request, max_upload_bytes)
+        pixels = decode_upload(data)
+        name = _safe_label(request.headers.get("x-filename"))
+
+        def work():
+            from neuralpuppet.apps.images import load_run_image
+            from neuralpuppet.utils.io import write_image
+
+            folder = srv.tmp / "uploads"
+            folder.mkdir(exist_ok=True)
+            path = write_image(folder / f"{uuid.uuid4().hex}.png", pixels)
+            try:
+                with srv.lock:
+                    img = load_run_image(model, path)
+                    s = srv.new_session(name, None, img.image, img.mask)
+                    doc = srv.session_doc(s)
+            finally:
+                path.unlink(missing_ok=True)
+            doc["same_footage"] = img.same_footage
+            return doc
+
+        return await run_in_threadpool(work)
+
+    @app.get("/api/sessions/{sid}")
+    def get_session(sid: str):
+        with srv.lock:
+            return srv.session_doc(srv.sessions.get_or_404(sid))
+
+    @app.delete("/api/sessions/{sid}")
+    def delete_session(sid: str):
+        with srv.lock:
+            srv.sessions.get_or_404(sid)
+            del srv.sessions[sid]
+        return {"deleted": sid}
+
+    @app.post("/api/sessions/{sid}/reset")
+    def reset(sid: str):
+        with srv.lock:
+            s = srv.sessions.get_or_404(sid)
+            s.pins.clear()
+            s.z, s.vertices, s.vertex_space = s.z0.clone(), s.v0.clone(), None
+            return srv.session_doc(s, images=False) | {"rendered": _b64(srv.rendered(s.vertices))}
+
+    @app.post("/api/sessions/{sid}/pins")
+    def add_pin(sid: str, body: NewPin):
+        from neuralpuppet.apps.constrain import locate_controls
+
+        with srv.lock:
+            s = srv.sessions.get_or_404(sid)
+            if len(s.pins) >= MAX_PINS:
+                raise HTTPException(409, f"at most {MAX_PINS} pins: remove one first")
+            if not (0 <= body.x <= S and 0 <= body.y <= S):
+                raise HTTPException(422, f"point ({body.x:g}, {body.y:g}) is outside the {S} x {S} canvas")
+            # on the pose shown: the pin keeps its place on the mesh from now on
+            c = locate_controls(model, s.vertices[0], [[body.x, body.y]], [f"at ({body.x:.1f}, {body.y:.1f})"])
+            pid = str(s.next_pin)
+            s.next_pin += 1
+            s.pins[pid] = Pin(c.face, c.bary, (float(body.x), float(body.y)))
+            return {"id": pid, "pins": srv.pins_doc(s)}
+
+    @app.delete("/api/sessions/{sid}/pins/{pid}")
+    def remove_pin(sid: str, pid: str):
+        with srv.lock:
+            s = srv.sessions.get_or_404(sid)
+            if pid not in s.pins:
+                raise HTTPException(404, f"no pin {pid!r} in this session")
+            del s.pins[pid]
+            return {"pins": srv.pins_doc(s)}
+
+    @app.post("/api/sessions/{sid}/drag")
+    def drag(sid: str, body: Drag):
+        from neuralpuppet.apps.constrain import Controls, constrained_deformation, vertex_space_deformation
+
+        t0 = time.perf_counter()
+        with srv.lock:
+            s = srv.sessions.get_or_404(sid)
+            for pid, (x, y) in body.targets.items():
+                if pid not in s.pins:
+                    raise HTTPException(404, f"no pin {pid!r} in this session (add it first)")
+                if not (math.isfinite(x) and math.isfinite(y)):
+                    raise HTTPException(422, f"pin {pid}: target must be finite")
+                s.pins[pid].target = (float(x), float(y))
+            out = {"iterations": 0, "solve_ms": 0.0, "vertex_space": None}
+            if s.pins:
+                pins = list(s.pins.values())
+                controls = Controls(torch.cat([p.face for p in pins]), torch.cat([p.bary for p in pins]))
+                targets = torch.tensor([p.target for p in pins], dtype=torch.float32, device=model.device) / S
+                # warm start: the previous pose's z; the energy (ARAP against the rest pose) does not
+                # depend on where the solve starts, only how long it takes
+                r = constrained_deformation(model, s.z, controls, targets, body.alpha_reg, body.alpha_joints,
+                                            steps=body.steps)
+                s.z, s.vertices = r.z, r.vertices
+                out.update(iterations=r.iterations, solve_ms=round(1000 * r.seconds, 2),
+                           distance_px=np.round(r.distance_px.cpu().numpy(), 2).tolist())
+                if body.vertex_space:
+                    f = vertex_space_deformation(model, s.v0, controls, targets, body.alpha_reg, body.alpha_joints,
+                                                 steps=body.vertex_steps)
+                    s.vertex_space = f.vertices
+                    out["vertex_space"] = {"vertices": _px(f.vertices, S), "iterations": f.iterations,
+                                           "solve_ms": round(1000 * f.seconds, 2),
+                                           "at": np.round(f.positions.cpu().numpy() * S, 2).tolist(),
+                                           "distance_px": np.round(f.distance_px.cpu().numpy(), 2).tolist()}
+            out["vertices"] = _px(s.vertices, S)
+            out["pins"] = srv.pins_doc(s)
+            if body.image == "rendered":
+                out["rendered"] = _b64(srv.rendered(s.vertices))
+                if out["vertex_space"] is not None:
+                    out["vertex_space"]["rendered"] = _b64(srv.rendered(s.vertex_space))
+        out["server_ms"] = round(1000 * (time.perf_counter() - t0), 2)
+        return out
+
+    def _pose(s: Session, which: str) -> torch.Tensor:
+        if which == "current":
+            return s.vertices
+        if which == "fit":
+            return s.v0
+        if which == "vertex":
+            if s.vertex_space is None:
+                raise HTTPException(409, "no vertex-space solve yet: drag with the comparison on")
+            return s.vertex_space
+        raise HTTPException(422, f"which must be current, fit or vertex, got {which!r}")
+
+    @app.get("/api/sessions/{sid}/image.png")
+    def session_image(sid: str, which: str = "current", kind: str = "rendered"):
+        """The pose rendered or generated (refinement stage), over the run's background."""
+        with srv.lock:
+            s = srv.sessions.get_or_404(sid)
+            v = _pose(s, which)
+            if kind == "rendered":
+                return Response(_png(srv.rendered(v)), media_type="image/png")
+            if kind == "generated":
+                g = srv.generated(v)
+                if g is None:
+                    raise HTTPException(409, "this run has no refinement stage: no generated frames "
+                                             "(train with --stage refine)")
+                return Response(_png(g), media_type="image/png")
+            raise HTTPException(422, f"kind must be rendered or generated, got {kind!r}")
+
+    @app.get("/api/sessions/{sid}/export.png")
+    def session_export(sid: str, which: str = "current", kind: str = "rendered", size: int = 0):
+        """PNG with alpha (straight) at ``size`` (default the canvas) of the pose on screen."""
+        from neuralpuppet.apps.highres import MAX_SIZE, MIN_SIZE, render_high_res
+        from neuralpuppet.apps.inbetween import InbetweenResult, sequence_rgba
+
+        if kind not in ("rendered", "generated"):
+            raise HTTPException(422, f"kind must be rendered or generated, got {kind!r}")
+        if size and not MIN_SIZE <= size <= MAX_SIZE:
+            raise HTTPException(422, f"size must lie in {MIN_SIZE}..{MAX_SIZE}, got {size}")
+        with srv.lock:
+            s = srv.sessions.get_or_404(sid)
+            v = _pose(s, which)
+            if kind == "rendered":
+                rgba = render_high_res(model, v, size or S)[0]
+            else:
+                if srv.pipe.generator is None:
+                    raise HTTPException(409, "this run has no refinement stage: no generated frames "
+                                             "(train with --stage refine)")
+                out = srv.pipe.from_vertices(v)
+                one = InbetweenResult(s.z, v, out.rendered, out.generated, torch.zeros(1, dtype=torch.long), None, None)
+                rgba = sequence_rgba(model, one, size or None, generated=True)[0]
+        name = f"{_safe_label(s.name).rsplit('.', 1)[0].replace(' ', '_')}_{which}_{kind}.png"
+        return Response(_png(rgba), media_type="image/png",
+                        headers={"Content-Disposition": f'attachment; filename="{name}"'})
+
+    # -- in-betweening ------------------------------------------------------------------------
+    @app.post("/api/inbetween")
+    def make_inbetween(body: Inbetween):
+        from neuralpuppet.apps.inbetween import InbetweenResult, inbetween, interpolate_latents, nearest_frames
+        from neuralpuppet.deform.preview import to_uint8
+
+        if (len(body.keys) - 1) * (body.steps + 1) + 1 > MAX_INBETWEEN_FRAMES:
+            raise HTTPException(422, f"at most {MAX_INBETWEEN_FRAMES} frames: fewer keyframes or steps")
+        with srv.lock:
+            keys = [srv.sessions.get_or_404(k) for k in body.keys]
+            train_x = train_idx = None
+            if srv.frames is not None and len(srv.train):
+                train_idx = torch.as_tensor(srv.train, dtype=torch.long)
+                train_x = srv.images[train_idx]
+            if body.pose == "fit":
+                res = inbetween(srv.pipe, torch.cat([k.image for k in keys]), body.steps, train_x, train_idx)
+            else:  # the posed latents, through the same interpolation and nearest-frame search
+                z = interpolate_latents(torch.cat([k.z for k in keys]), body.steps)
+                with torch.no_grad():
+                    verts = model.network.decode(z)
+                o = srv.pipe.from_vertices(verts)
+                key = torch.full((len(z),), -1, dtype=torch.long)
+                key[torch.arange(0, len(z), body.steps + 1)] = torch.arange(len(keys))
+                nn_i = nn_d = None
+                if train_x is not None:
+                    nn_i, nn_d = nearest_frames(o.generated if o.generated is not None else o.rendered,
+                                                train_x, train_idx)
+                res = InbetweenResult(z, verts, o.rendered, o.generated, key, nn_i, nn_d)
+        qid = uuid.uuid4().hex[:12]
+        srv.sequences.put(qid, res)
+        rendered = to_uint8(res.rendered)
+        generated = to_uint8(res.generated) if res.generated is not None else None
+        frames = []
+        for t in range(len(rendered)):
+            rec = {"index": t, "keyframe": int(res.key_index[t]) if int(res.key_index[t]) >= 0 else None,
+                   "rendered": _b64(rendered[t]), "generated": None if generated is None else _b64(generated[t]),
+                   "vertices": _px(res.vertices[t], S), "nearest": None}
+            if res.nearest_train_index is not None:
+                i = int(res.nearest_train_index[t])
+                rec["nearest"] = {"index": i, "name": srv.frames.names[i],
+                                  "distance": round(float(res.nearest_distance[t]), 3)}
+            frames.append(rec)
+        return {"id": qid, "count": len(frames), "steps": body.steps, "pose": body.pose, "frames": frames}
+
+    @app.get("/api/inbetween/{qid}/export")
+    def export_inbetween(qid: str, format: str = "gif", fps: float = 12.0, loop: str = "pingpong", size: int = 0,
+                         frames: str = "auto", index: int = -1):
+        """The sequence as gif, mp4, sheet (zip: sprites.png + sprites.json) or png (one frame, alpha)."""
+        from neuralpuppet.apps import export
+        from neuralpuppet.apps.inbetween import sequence_rgba
+
+        if format not in ("gif", "mp4", "sheet", "png"):
+            raise HTTPException(422, f"format must be gif, mp4, sheet or png, got {format!r}")
+        if frames not in ("auto", "rendered", "generated"):
+            raise HTTPException(422, f"frames must be auto, rendered or generated, got {frames!r}")
+        if not (0 < fps <= 60):
+            raise HTTPException(422, f"fps must lie in (0, 60], got {fps:g}")
+        if size and not 32 <= size <= 1024:
+            raise HTTPException(422, f"size must lie in 32..1024, got {size}")
+        with srv.lock:
+            res = srv.sequences.get_or_404(qid)
+            want = {"auto": None, "rendered": False, "generated": True}[frames]
+            seq = sequence_rgba(model, res, size or None, want)  # (T, H, W, 4)
+        bg = tuple(int(round(c * 255)) for c in model.background)
+        if format == "png":
+            if not 0 <= index < len(seq):
+                raise HTTPException(422, f"index must lie in 0..{len(seq) - 1}, got {index}")
+            return Response(_png(seq[index]), media_type="image/png",
+                            headers={"Content-Disposition": f'attachment; filename="inbetween_{index:03d}.png"'})
+        work = Path(tempfile.mkdtemp(prefix="export-", dir=srv.tmp))
+        try:
+            if format == "gif":
+                path, media = export.write_gif(work / "inbetween.gif", seq, fps, loop, bg), "image/gif"
+            elif format == "mp4":
+                path, media = export.write_mp4(work / "inbetween.mp4", seq, fps, loop, background=bg), "video/mp4"
+            else:
+                png, js = export.write_sprite_sheet(work / "sprites.png", seq, fps=fps, loop=loop)
+                path, media = work / "sprites.zip", "application/zip"
+                with zipfile.ZipFile(path, "w") as zf:
+                    zf.write(png, png.name)
+                    zf.write(js, js.name)
+            data = path.read_bytes()
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+        return Response(data, media_type=media, headers={"Content-Disposition": f'attachment; filename="{path.name}"'})
+
+    # -- correspondence -----------------------------------------------------------------------
+    @app.post("/api/correspond")
+    def correspond(body: Correspond):
+        from neuralpuppet.apps.correspond import correspond_frames
+
+        with srv.lock:
+            a, b = srv.sessions.get_or_404(body.a), srv.sessions.get_or_404(body.b)
+            pb, inside = correspond_frames(model, a.image, b.image, np.asarray(body.points, np.float64))
+        return {"points": [[round(float(x), 2), round(float(y), 2)] if ok else None
+                           for (x, y), ok in zip(pb, inside)], "inside": [bool(v) for v in inside]}
+
+    return app
