@@ -332,7 +332,8 @@ def decode_upload(data: bytes) -> np.ndarray:
 
 def _safe_label(text: str | None) -> str:
     """A display name from the client (never used as a path)."""
-    keep = "".join(ch for ch in (text or "") if ch.isalnum() or ch in " ._-()")[:60].strip()
+    base = (text or "").replace("\\", "/").rsplit("/", 1)[-1]
+    keep = "".join(ch for ch in base if ch.isalnum() or ch in " ._-()")[:60].strip(" .")
     return keep or "upload"
 
 
