@@ -66,13 +66,16 @@ def run(args) -> int:
     print(f"loading {args.run} ...", file=sys.stderr)
     app = create_app(args.run, device=args.device)
     family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM)
+    # proto IPPROTO_TCP, not 0: asyncio sets TCP_NODELAY only on sockets that say they are TCP,
+    # and without it every response waits ~40 ms for a delayed ACK (Nagle)
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
         sock.bind((args.host.strip("[]"), args.port))
     except OSError as exc:
         sock.close()
         raise InputError(f"cannot listen on {args.host}:{args.port}: {exc.strerror or exc}") from None
+    sock.listen(128)  # connections wait in the backlog from now on, so the printed URL works at once
     port = sock.getsockname()[1]
     shown = f"[{args.host}]" if family == socket.AF_INET6 else args.host
     print(f"neuralpuppet serve: open http://{shown}:{port}/  (uploads up to {MAX_UPLOAD_BYTES // (1024 * 1024)} MiB; "

@@ -171,6 +171,14 @@ def _px(vertices: torch.Tensor, S: int) -> list:
     return np.round(vertices.detach().reshape(-1, 2).cpu().numpy().astype(np.float64) * S, 2).tolist()
 
 
+def _json(obj) -> Response:
+    """A JSON response of plain lists, dicts and numbers, serialised directly (FastAPI's
+    ``jsonable_encoder`` walks every float of a vertex list: ~10 ms of a drag's budget)."""
+    import json
+
+    return Response(json.dumps(obj, separators=(",", ":"), allow_nan=False), media_type="application/json")
+
+
 def _error(status: int, message: str) -> JSONResponse:
     return JSONResponse({"error": message}, status_code=status)
 
@@ -566,7 +574,7 @@ def create_app(run_dir, device: str = "cpu", tmp_dir=None, warm_up: bool = True,
                 if out["vertex_space"] is not None:
                     out["vertex_space"]["rendered"] = _b64(srv.rendered(s.vertex_space))
         out["server_ms"] = round(1000 * (time.perf_counter() - t0), 2)
-        return out
+        return _json(out)
 
     def _pose(s: Session, which: str) -> torch.Tensor:
         if which == "current":
@@ -663,7 +671,7 @@ def create_app(run_dir, device: str = "cpu", tmp_dir=None, warm_up: bool = True,
                 rec["nearest"] = {"index": i, "name": srv.frames.names[i],
                                   "distance": round(float(res.nearest_distance[t]), 3)}
             frames.append(rec)
-        return {"id": qid, "count": len(frames), "steps": body.steps, "pose": body.pose, "frames": frames}
+        return _json({"id": qid, "count": len(frames), "steps": body.steps, "pose": body.pose, "frames": frames})
 
     @app.get("/api/inbetween/{qid}/export")
     def export_inbetween(qid: str, format: str = "gif", fps: float = 12.0, loop: str = "pingpong", size: int = 0,
