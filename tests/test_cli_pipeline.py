@@ -1,0 +1,57 @@
+"""The whole pipeline driven as a user drives it: `neuralpuppet demo`, then train / fit on its run."""
+
+import json
+
+import pytest
+
+from neuralpuppet.cli import build_parser, main
+from neuralpuppet.data.assets import demo_character_dir
+
+
+@pytest.fixture(scope="module")
+def demo_out(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo") / "out"
+    rc = main(["demo", "--out", str(out), "--steps", "4", "--refine-steps", "2", "--size", "32", "--quiet"])
+    assert rc == 0
+    return out
+
+
+def test_parsers_without_running():
+    p = build_parser()
+    a = p.parse_args(["train", "--puppet", "p", "--frames", "f", "--out", "r", "--stage", "all", "--steps", "5"])
+    assert (a.stage, a.steps, a.size, a.device) == ("all", 5, 128, "cpu")
+    a = p.parse_args(["fit", "run", "a.png", "b.png", "--out", "o", "--refine-steps", "3"])
+    assert [str(x) for x in a.images] == ["a.png", "b.png"] and a.refine_steps == 3
+
+
+def test_demo_runs_the_whole_pipeline(demo_out):
+    for rel in ("puppet/puppet.json", "puppet_preview.png", "run/config.json", "run/checkpoint.pt",
+                "run/preview_latest.png", "run/losses.png", "run/refine/checkpoint.pt", "run/refine/preview.png",
+                "fit/sheet.png", "fit/fit.json"):
+        assert (demo_out / rel).exists(), rel
+    fit = json.loads((demo_out / "fit" / "fit.json").read_text())
+    manifest = json.loads((demo_out / "run" / "manifest.json").read_text())
+    assert len(fit["frames"]) == len(manifest["split"]["test"]) > 0
+    puppet = json.loads((demo_out / "puppet" / "puppet.json").read_text())
+    assert len(fit["frames"][0]["vertices_image_px"]) == len(puppet["vertices"])
+    # a test frame fitted by the generated stage too
+    assert list((demo_out / "fit").glob("*_generated.png"))
+
+
+def test_train_resume_and_bad_inputs(demo_out, capsys):
+    run = demo_out / "run"
+    frames = demo_character_dir() / "frames"
+    rc = main(["train", "--puppet", str(demo_out / "puppet"), "--frames", str(frames), "--out", str(run), "--size", "32", "--quiet"])
+    assert rc == 2 and "exists" in capsys.readouterr().err
+    rc = main(["train", "--out", str(run), "--resume", "--steps", "6", "--quiet"])
+    assert rc == 0
+    capsys.readouterr()
+    hist_steps = json.loads(__import__("torch").load(run / "checkpoint.pt", weights_only=True)["history"])
+    assert [h["step"] for h in hist_steps] == [1, 2, 3, 4, 5, 6]
+    rc = main(["fit", str(run), str(demo_out / "missing.png"), "--out", str(demo_out / "fit2")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "missing.png" in err[0] and err[0].startswith("error:")
+    rc = main(["fit", str(demo_out / "puppet"), str(frames / "frame_0000.png"), "--out", str(demo_out / "fit3")])
+    assert rc == 2 and "not a training run" in capsys.readouterr().err
+    rc = main(["train", "--puppet", str(demo_out / "nope"), "--frames", str(frames), "--out", str(demo_out / "r2")])
+    assert rc == 2 and "nope" in capsys.readouterr().err
