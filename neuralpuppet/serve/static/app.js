@@ -302,24 +302,25 @@ poseCanvas.addEventListener("pointerdown", async (ev) => {
   if (ev.button !== 0 || !state.pose) return;
   const pt = canvasPoint(poseCanvas, ev);
   poseCanvas.setPointerCapture(ev.pointerId);
+  state.down = true;
   const near = nearestPin(pt);
   if (near) { state.dragPin = near.id; return; }
   try {
     const r = await api("POST", `/api/sessions/${state.pose.id}/pins`, {x: pt[0], y: pt[1]}, {label: "pinning…"});
     state.pose.pins = r.pins;
-    state.dragPin = r.id;
+    if (state.down) state.dragPin = r.id;  // still held: drag the new pin
     redrawPose();
   } catch (e) { /* e.g. outside the character: shown */ }
 });
 poseCanvas.addEventListener("pointermove", (ev) => {
-  if (!state.dragPin) return;
+  if (!state.dragPin || !state.down) return;
   const pt = canvasPoint(poseCanvas, ev).map((v) => Math.min(state.S, Math.max(0, v)));
   state.pending = {[state.dragPin]: pt};
   const p = state.pose.pins.find((q) => q.id === state.dragPin);
   if (p) { p.target = pt; redrawPose(); }
   pumpDrag();
 });
-const endDrag = () => { if (state.dragPin) { state.dragPin = null; state.settleAfter = true; pumpDrag(); } };
+const endDrag = () => { state.down = false; if (state.dragPin) { state.dragPin = null; state.settleAfter = true; pumpDrag(); } };
 poseCanvas.addEventListener("pointerup", endDrag);
 poseCanvas.addEventListener("pointercancel", endDrag);
 
