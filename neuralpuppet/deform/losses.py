@@ -15,6 +15,18 @@ Beyond the paper, two optional terms help large articulations converge (see
 :class:`LossWeights`): a coarse-to-fine image pyramid, whose blurred coarse levels give a
 limb that moved far from its rest place a gradient towards where it is in the frame, and
 an L2 term on the coverage mask R(V, F, I^1) against the frame's foreground mask.
+
+Characters in the wild (section 4.4, ``LossWeights.masked``): the frames' masks are unknown and
+the background is busy, so L_rec is replaced by the masked reconstruction of Eq. 10 and the
+area penalty of Eq. 11 is added (:func:`masked_reconstruction_loss`, :func:`area_loss`). Units:
+
+- Eq. 10 divides the per-image squared error inside the rendered mask by the mask's area,
+  a per-character-pixel error. It is multiplied by the rest pose's coverage area A_init
+  (pixels of the 128 x 128 reference canvas), so at the rest area it *is* a per-image sum
+  over the character's pixels, the unit of L_rec, and lambda_1, lambda_2 keep their meaning.
+- areas in Eq. 11 are sums of coverage in pixels of the 128 x 128 reference canvas (at
+  canvas S, times 128^2 / S^2), so the weight 2e-3 means the same at every size: a 10 %
+  change of a 3000-pixel character costs 2e-3 * 300^2 = 180.
 """
 
 from __future__ import annotations
@@ -26,6 +38,7 @@ import torch
 import torch.nn.functional as F
 
 from neuralpuppet.deform.arap import ArapTerms, arap_energy, joints_energy
+from neuralpuppet.errors import InputError
 
 REFERENCE_PIXELS = 128 * 128  # L_rec is a sum over a 128 x 128 image (see module doc)
 
@@ -42,6 +55,8 @@ class LossWeights:
             the size and is blurred with a 1-pixel Gaussian at its own scale).
         coarse_fraction: fraction of training during which the weight moves from the
             coarsest level to full resolution; afterwards only full resolution counts.
+        masked: characters in the wild (section 4.4): Eq. 10 instead of Eq. 1, plus Eq. 11.
+        area: weight of the area loss (Eq. 11), 2e-3 as in the paper; used only when masked.
     """
 
     reg: float = 2500.0
@@ -49,6 +64,13 @@ class LossWeights:
     mask: float = 1.0
     pyramid_levels: int = 3
     coarse_fraction: float = 0.4
+    masked: bool = False
+    area: float = 2e-3
+
+    def __post_init__(self) -> None:
+        if self.masked and self.mask > 0:
+            raise InputError("masked (in-the-wild) loss: the frames' foreground masks are unknown there, "
+                             f"so the mask term must be off (mask=0, got {self.mask})")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -134,6 +156,57 @@ def reconstruction_loss(rendered: torch.Tensor, target: torch.Tensor, weights: l
     return total
 
 
+def coverage_area(mask: torch.Tensor) -> torch.Tensor:
+    """(B,) coverage sum R(V, F, I^1) of (B, 1, H, W) masks, in pixels of the 128 x 128 reference canvas."""
+    H, W = mask.shape[-2:]
+    return mask.sum(dim=(1, 2, 3)) * (REFERENCE_PIXELS / (H * W))
+
+
+def masked_reconstruction_loss(rendered_black: torch.Tensor, mask: torch.Tensor, target: torch.Tensor,
+                               rest_area: torch.Tensor | float, weights: list[float] | None = None,
+                               min_area: float = 1.0) -> torch.Tensor:
+    """L_rec^masked of Eq. 10, scaled to L_rec's units, averaged over the batch.
+
+    Per image: ``rest_area * ||x * m - r||^2 / sum(m)``, the squared error summed over pixels
+    and channels divided by the mask's area (both at the same canvas, so the ratio does not
+    depend on the resolution), times the rest pose's area ``rest_area`` in reference-canvas
+    pixels (see the module doc). With pyramid ``weights``, level l compares the blurred
+    ``x * m`` with the blurred ``r`` and is normalised by the same full-resolution area.
+
+    Args:
+        rendered_black: (B, C, H, W) rendering R(V, F, I_uv) over BLACK (premultiplied colour).
+        mask: (B, 1, H, W) coverage R(V, F, I^1) in [0, 1].
+        target: (B, C, H, W) frames x in [0, 1].
+        rest_area: A_init, scalar, reference-canvas pixels.
+        min_area: the denominator is clamped to this many reference pixels (a mesh that
+            left the canvas gives an area of 0).
+
+    Returns:
+        scalar tensor.
+    """
+    weights = weights or [1.0]
+    B, C, H, W = rendered_black.shape
+    frac = coverage_area(mask).clamp(min=min_area) / REFERENCE_PIXELS  # (B,) area fraction of the canvas
+    levels = len(weights) - 1
+    needed = [w > 0 for w in weights]
+    pr, pt = pyramid(rendered_black, levels, needed), pyramid(target * mask, levels, needed)
+    per_image = rendered_black.new_zeros(B)
+    for w, r, t in zip(weights, pr, pt):
+        if w > 0 and r is not None:
+            per_image = per_image + w * C * ((r - t) ** 2).mean(dim=(1, 2, 3))
+    return (per_image * rest_area / frac).mean()
+
+
+def area_loss(mask: torch.Tensor, rest_area: torch.Tensor | float) -> torch.Tensor:
+    """L_area of Eq. 11: ``|sum R(V_pred, F, I^1) - A_init|^2``, areas in reference-canvas pixels, batch mean.
+
+    Args:
+        mask: (B, 1, H, W) coverage R(V_pred, F, I^1).
+        rest_area: A_init = sum R(V_init, F, I^1), scalar, reference-canvas pixels.
+    """
+    return ((coverage_area(mask) - rest_area) ** 2).mean()
+
+
 @dataclass
 class LossTerms:
     """The terms of Eq. 4 for one batch (each a scalar tensor)."""
@@ -143,9 +216,13 @@ class LossTerms:
     reg: torch.Tensor
     joints: torch.Tensor
     mask: torch.Tensor
+    area: torch.Tensor | None = None
 
     def items(self) -> dict[str, float]:
-        return {k: float(getattr(self, k).detach()) for k in ("total", "rec", "reg", "joints", "mask")}
+        out = {k: float(getattr(self, k).detach()) for k in ("total", "rec", "reg", "joints", "mask")}
+        if self.area is not None:
+            out["area"] = float(self.area.detach())
+        return out
 
 
 def deformation_loss(
@@ -158,11 +235,13 @@ def deformation_loss(
     joints: torch.Tensor,
     weights: LossWeights,
     progress: float = 1.0,
+    rest_area: torch.Tensor | float | None = None,
 ) -> LossTerms:
-    """L_total of Eq. 4 (plus the optional mask term).
+    """L_total of Eq. 4 (plus the optional mask term), or with ``weights.masked`` Eq. 10 + Eq. 11.
 
     Args:
-        rendered_rgb: (B, 3, S, S) rendering R(V_pred, F, I_uv) over the frames' background.
+        rendered_rgb: (B, 3, S, S) rendering R(V_pred, F, I_uv) over the frames' background;
+            over BLACK when ``weights.masked``.
         rendered_mask: (B, 1, S, S) coverage R(V_pred, F, I^1).
         frames: (B, 3, S, S) input frames x.
         frame_masks: (B, 1, S, S) foreground masks of the frames, or None.
@@ -170,15 +249,25 @@ def deformation_loss(
         arap: rest-mesh terms with ``rest`` in NMR [-1, 1] coordinates.
         joints: (J, 2) int64 joint vertex pairs.
         progress: training progress in [0, 1] (drives the coarse-to-fine schedule).
+        rest_area: A_init of Eq. 11 in reference-canvas pixels (needed when masked).
     """
     lw = level_weights(progress, weights.pyramid_levels + 1, weights.coarse_fraction)
-    rec = reconstruction_loss(rendered_rgb, frames, lw)
+    if weights.masked:
+        if rest_area is None:
+            raise InputError("masked (in-the-wild) loss needs rest_area, the rest pose's coverage area")
+        rec = masked_reconstruction_loss(rendered_rgb, rendered_mask, frames, rest_area, lw)
+        area = area_loss(rendered_mask, rest_area)
+    else:
+        rec = reconstruction_loss(rendered_rgb, frames, lw)
+        area = None
     v_nmr = nmr_coordinates(vertices)
     reg = arap_energy(arap, v_nmr, reduction="sum").mean()
     jl = joints_energy(v_nmr, joints).mean()
-    if frame_masks is not None and weights.mask > 0:
+    if frame_masks is not None and weights.mask > 0 and not weights.masked:
         mk = reconstruction_loss(rendered_mask, frame_masks, lw)
     else:
         mk = rec.new_zeros(())
     total = rec + weights.reg * reg + weights.joints * jl + weights.mask * mk
-    return LossTerms(total=total, rec=rec, reg=reg, joints=jl, mask=mk)
+    if area is not None:
+        total = total + weights.area * area
+    return LossTerms(total=total, rec=rec, reg=reg, joints=jl, mask=mk, area=area)
