@@ -28,7 +28,7 @@ import torch
 from neuralpuppet.data.frames import CanvasTransform, FrameSet, to_tensor
 from neuralpuppet.data.split import split_indices, write_manifest
 from neuralpuppet.deform.arap import ArapTerms
-from neuralpuppet.deform.losses import LossTerms, LossWeights, deformation_loss, nmr_coordinates
+from neuralpuppet.deform.losses import LossTerms, LossWeights, coverage_area, deformation_loss, nmr_coordinates
 from neuralpuppet.deform.model import DeformationNetwork, DeformConfig
 from neuralpuppet.errors import CheckpointError, InputError, TrainingError
 from neuralpuppet.puppet.model import Puppet, load_puppet, save_puppet
@@ -120,6 +120,7 @@ class DeformationModel:
     background: tuple[float, float, float]
     device: torch.device
     source_size: tuple[int, int] | None = None  # (W, H) of the original frames the transform is for
+    rest_area: float | None = None  # A_init of Eq. 11 (reference-canvas pixels), for masked losses only
 
     @property
     def canvas_size(self) -> int:
@@ -130,9 +131,11 @@ class DeformationModel:
         return self.renderer(vertices, size or self.canvas_size, background=self.background)
 
     def loss(self, vertices, frames, masks, progress: float = 1.0) -> LossTerms:
-        out = self.render(vertices)
+        # Eq. 10 compares x * mask with the rendering over black
+        bg = (0.0, 0.0, 0.0) if self.loss_weights.masked else self.background
+        out = self.renderer(vertices, self.canvas_size, background=bg)
         return deformation_loss(out.rgba[:, :3], out.mask, frames, masks, vertices, self.arap,
-                                self.joints, self.loss_weights, progress)
+                                self.joints, self.loss_weights, progress, rest_area=self.rest_area)
 
 
 def build_model(puppet: Puppet, transform: CanvasTransform, source_size, model_config: DeformConfig,
@@ -144,9 +147,15 @@ def build_model(puppet: Puppet, transform: CanvasTransform, source_size, model_c
     net = DeformationNetwork(model_config, rest, puppet.vertex_part, len(puppet.part_names)).to(device)
     arap = ArapTerms.from_mesh(nmr_coordinates(torch.as_tensor(rest)).numpy(), puppet.faces, device=device)
     joints = torch.as_tensor(puppet.joints, dtype=torch.long, device=device)
-    return DeformationModel(puppet, net, PuppetRenderer(puppet, device=device), arap, joints, transform,
+    renderer = PuppetRenderer(puppet, device=device)
+    rest_area = None
+    if loss_weights.masked:  # A_init = sum R(V_init, F, I^1), once
+        with torch.no_grad():
+            v0 = torch.as_tensor(rest, dtype=torch.float32, device=device)[None]
+            rest_area = float(coverage_area(renderer(v0, model_config.canvas_size, background=None).mask)[0])
+    return DeformationModel(puppet, net, renderer, arap, joints, transform,
                             model_config, loss_weights, tuple(float(c) for c in background), device,
-                            tuple(source_size) if source_size else None)
+                            tuple(source_size) if source_size else None, rest_area)
 
 
 @dataclass
@@ -229,6 +238,8 @@ def train_deformation(
     progress: bool = True,
     stop_after: int | None = None,
     on_preview: Callable[[DeformationModel, int], None] | None = None,
+    wild: dict | None = None,
+    on_created: Callable[[Path], None] | None = None,
 ) -> TrainResult:
     """Train the deformation network on the training split of ``frames``.
 
@@ -240,6 +251,10 @@ def train_deformation(
         frames_load: the ``load_frames`` settings to reload them (default: canvas, background).
         stop_after: stop (with a checkpoint) after this many steps of this call: used by the
             tests to simulate a killed run.
+        wild: settings of a run on characters in the wild (crops, boxes source), recorded in
+            config.json under ``"wild"``; such runs use the masked losses (``loss_weights.masked``).
+        on_created: called once with the run folder after it is first written (not on
+            resume), e.g. to store the crops the manifest points to.
 
     Raises:
         TrainingError: the run folder exists without ``resume``, or a loss became NaN/inf
@@ -311,7 +326,10 @@ def train_deformation(
             "model": model_config.to_dict(),
             "train": asdict(train_config),
             "loss": loss_weights.to_dict(),
+            **({"wild": wild} if wild is not None else {}),
         })
+        if on_created is not None:
+            on_created(run_dir)
 
     writer = None
     if train_config.tensorboard:
