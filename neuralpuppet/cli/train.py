@@ -32,6 +32,18 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue a run from its last checkpoint")
     p.add_argument("--tensorboard", action="store_true", help="also log to RUN/tensorboard")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    w = p.add_argument_group("characters in the wild (paper 4.4)")
+    w.add_argument("--in-the-wild", action="store_true",
+                   help="the character moves over a busy background: crop every frame around a box (--boxes or "
+                   "--track), train with the masked reconstruction (Eq. 10) and the area loss (Eq. 11), no mask term")
+    w.add_argument("--boxes", type=Path, default=None,
+                   help="per-frame boxes x,y,w,h in original pixels, one line per frame (text/CSV) or a JSON list")
+    w.add_argument("--track", default=None, metavar="X,Y,W,H",
+                   help="a box around the character on the first frame, tracked through the frames (OpenCV)")
+    w.add_argument("--tracker", choices=("csrt", "mil", "kcf"), default="csrt")
+    w.add_argument("--on-lost", choices=("stop", "last"), default="stop",
+                   help="when the track is lost: stop with an error naming the frame (default), or keep the last box")
+    w.add_argument("--crop-margin", type=float, default=0.05, help="free border around the box in the canvas, fraction of S")
     p.set_defaults(func=run)
     return p
 
@@ -60,8 +72,12 @@ def run_deform_stage(args) -> None:
 
     run_dir: Path = args.out
     frames_src = args.frames
-    if args.resume and (run_dir / CONFIG).exists():
-        saved = json.loads((run_dir / CONFIG).read_text())
+    if not args.in_the_wild and (args.boxes is not None or args.track is not None):
+        raise InputError("--boxes and --track need --in-the-wild")
+    saved = json.loads((run_dir / CONFIG).read_text()) if args.resume and (run_dir / CONFIG).exists() else None
+    if args.in_the_wild or (saved is not None and "wild" in saved):
+        return _run_wild_deform_stage(args, saved)
+    if saved is not None:
         frames_src = frames_src or Path(saved["frames_source"])
         puppet = load_puppet(args.puppet or run_dir / "puppet")
         size = saved["model"]["canvas_size"]
@@ -88,6 +104,52 @@ def run_deform_stage(args) -> None:
                                progress=not args.quiet)
     last = result.history[-1] if result.history else {}
     print(f"deformation stage: {result.steps} steps in {result.train_seconds:.0f} s, final loss "
+          f"{last.get('total', float('nan')):.2f}; previews and checkpoint in {run_dir}", file=sys.stderr)
+
+
+def _run_wild_deform_stage(args, saved) -> None:
+    """--in-the-wild: crop the frames around their boxes, train on the crops with the masked losses."""
+    from neuralpuppet.data.split import read_manifest
+    from neuralpuppet.deform.losses import LossWeights
+    from neuralpuppet.deform.model import DeformConfig
+    from neuralpuppet.deform.train import TrainConfig, train_deformation
+    from neuralpuppet.errors import InputError
+    from neuralpuppet.puppet.model import load_puppet
+    from neuralpuppet.wild import data as wild
+
+    run_dir: Path = args.out
+    wild_record, store = None, None
+    if saved is not None:  # resume: the crops are in the run
+        frames = read_manifest(run_dir).load_frames()
+        puppet = load_puppet(run_dir / "puppet")
+        size = saved["model"]["canvas_size"]
+    else:
+        if args.puppet is None or args.frames is None:
+            raise InputError("train --in-the-wild needs --puppet DIR and --frames FRAMES")
+        size = args.size
+        raw = wild.read_raw_frames(args.frames)
+        crops = wild.make_crops(raw, size, boxes=args.boxes, track=args.track, on_lost=args.on_lost,
+                                tracker=args.tracker, margin=args.crop_margin)
+        frames, store = wild.prepare_wild_frames(raw, crops)
+        puppet = wild.puppet_for_crops(load_puppet(args.puppet), crops)
+        wild_record = {"source": str(args.frames), **crops.settings, "method": crops.method,
+                       "lost_frames": list(crops.lost), "crops": f"{wild.WILD_DIR}/{wild.CROPS_JSON}"}
+        lost = f"; track lost in {len(crops.lost)} frame(s), last box kept" if crops.lost else ""
+        print(f"in the wild: {len(frames)} frames from {args.frames} cropped around their boxes "
+              f"({crops.method}) into the {size}x{size} canvas{lost}", file=sys.stderr)
+    steps = args.steps if args.steps is not None else (None if args.resume else 3000)
+    tc = TrainConfig(steps=steps or 3000, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
+                     preview_every=args.preview_every, checkpoint_every=args.checkpoint_every,
+                     tensorboard=args.tensorboard)
+    mc = DeformConfig(canvas_size=size, latent_dim=args.latent_dim, part_rigid=not args.no_part_rigid)
+    lw = LossWeights(mask=0.0, masked=True)
+    result = train_deformation(puppet, frames, run_dir, mc, tc if (steps or not args.resume) else None, lw,
+                               device=args.device, resume=args.resume,
+                               frames_source=str(run_dir / wild.WILD_DIR / wild.CROPS_DIR),
+                               frames_load=wild.crops_load_settings(size), progress=not args.quiet,
+                               wild=wild_record, on_created=store)
+    last = result.history[-1] if result.history else {}
+    print(f"deformation stage (in the wild): {result.steps} steps in {result.train_seconds:.0f} s, final loss "
           f"{last.get('total', float('nan')):.2f}; previews and checkpoint in {run_dir}", file=sys.stderr)
 
 
