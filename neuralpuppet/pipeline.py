@@ -47,7 +47,8 @@ def train_refine_stage(run_dir: str | Path, config, device: str = "cpu", resume:
 
     The fitted puppet is rendered once for every training frame (the deformation network is
     frozen); those renderings are G's inputs, the frames its L1 targets and the critic's
-    real samples. Results go to ``RUN/refine/``.
+    real samples. Results go to ``RUN/refine/``. In a run in the wild (masked losses) the
+    rendered coverage R(V, F, I^1) masks the critic's inputs and the L1 term (supplementary).
     """
     from neuralpuppet.refine.train import train_refinement
 
@@ -57,10 +58,14 @@ def train_refine_stage(run_dir: str | Path, config, device: str = "cpu", resume:
     frames = manifest.load_frames()
     images, masks = to_tensor(frames)
     train = torch.as_tensor(manifest.train, dtype=torch.long)
-    rendered, _ = render_fits(model, images[train])
+    rendered, verts = render_fits(model, images[train])
     targets = images[train]
+    cover = None
+    if model.loss_weights.masked:  # in the wild: the critic sees frames masked by the rendered coverage
+        with torch.no_grad():
+            cover = torch.cat([model.render(verts[i:i + 16]).mask for i in range(0, len(verts), 16)]).cpu()
     return train_refinement(rendered.cpu(), targets, targets, config, run_dir / REFINE_DIR,
-                            device=device, resume=resume, progress=progress)
+                            device=device, resume=resume, progress=progress, masks=cover)
 
 
 @dataclass
