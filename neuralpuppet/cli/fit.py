@@ -20,6 +20,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--refine-steps", type=int, default=0, help="test-time refinement steps (0: network only)")
     p.add_argument("--refine", choices=("z", "vertices"), default="z", help="what test-time refinement optimises")
     p.add_argument("--device", default="cpu")
+    w = p.add_argument_group("runs in the wild (train --in-the-wild): IMAGES are original frames")
+    w.add_argument("--boxes", type=Path, default=None, help="one box x,y,w,h per image (default: the recorded box "
+                   "of a training frame of the same name)")
+    w.add_argument("--track", default=None, metavar="X,Y,W,H", help="track this box from the first image")
+    w.add_argument("--on-lost", choices=("stop", "last"), default="stop")
     p.set_defaults(func=run)
     return p
 
@@ -39,7 +44,13 @@ def run(args) -> int:
     from neuralpuppet.pipeline import Pipeline
     from neuralpuppet.utils.io import write_image, write_json
 
+    from neuralpuppet.wild.data import is_wild_run
+
     pipe = Pipeline(args.run, device=args.device)
+    if is_wild_run(args.run):
+        return _run_wild(args, pipe)
+    if args.boxes is not None or args.track is not None:
+        raise InputError(f"{args.run}: --boxes / --track are for runs trained --in-the-wild")
     model = pipe.model
     S = model.canvas_size
     src_size = tuple(model.puppet.image_size)
@@ -86,4 +97,59 @@ def run(args) -> int:
     write_json(args.out / "fit.json", {"run": str(args.run), "refine_steps": args.refine_steps, "frames": records})
     write_image(args.out / "sheet.png", contact_sheet(tiles, columns=3, labels=labels))
     print(f"fitted {len(records)} frame(s): {args.out / 'fit.json'}, {args.out / 'sheet.png'}", file=sys.stderr)
+    return 0
+
+
+def _run_wild(args, pipe) -> int:
+    """Fit a run in the wild: crop each original frame, fit, composite the result back into the frame."""
+    import numpy as np
+    import torch
+
+    from neuralpuppet.data.contact import contact_sheet
+    from neuralpuppet.deform.preview import to_uint8
+    from neuralpuppet.utils.io import write_image, write_json
+    from neuralpuppet.wild.crops import composite_into
+    from neuralpuppet.wild.data import crops_for_images
+
+    model = pipe.model
+    S = model.canvas_size
+    frames, transforms, crops = crops_for_images(args.run, list(args.images), boxes=args.boxes, track=args.track,
+                                                 on_lost=args.on_lost)
+    args.out.mkdir(parents=True, exist_ok=True)
+    x = torch.from_numpy(crops).permute(0, 3, 1, 2).float().div(255.0).to(model.device)
+    records, tiles, labels = [], [], []
+    for i, path in enumerate(args.images):
+        out = pipe(x[i:i + 1], None, refine_steps=args.refine_steps) if args.refine_steps else pipe(x[i:i + 1])
+        verts = out.vertices
+        with torch.no_grad():
+            r = model.renderer(verts, S, background=None)
+        rgba = r.rgba[0].permute(1, 2, 0).cpu().numpy()  # premultiplied
+        name = _safe_name(path, i)
+        comp = composite_into(frames[i], rgba, transforms[i])
+        write_image(args.out / f"{name}_composite.png", comp)
+        row = [frames[i], comp]
+        labels_i = [path.name, "rendered, in the frame"]
+        if out.generated is not None:
+            gen = out.generated[0].permute(1, 2, 0).cpu().numpy() * r.mask[0, 0].cpu().numpy()[..., None]
+            gen_rgba = np.concatenate([gen, r.mask[0, 0].cpu().numpy()[..., None]], axis=2)
+            gcomp = composite_into(frames[i], gen_rgba, transforms[i])
+            write_image(args.out / f"{name}_generated_composite.png", gcomp)
+            write_image(args.out / f"{name}_generated.png", to_uint8(out.generated)[0])
+            row.append(gcomp)
+            labels_i.append("generated, in the frame")
+        tiles += row
+        labels += labels_i
+        px = verts[0].detach().cpu().numpy().astype(np.float64) * S
+        records.append({
+            "image": str(path),
+            "vertices_canvas_px": px.round(4).tolist(),
+            "vertices_image_px": transforms[i].to_original(px).round(4).tolist(),
+            "canvas_size": S,
+            "transform": transforms[i].to_dict(),
+        })
+    write_json(args.out / "fit.json", {"run": str(args.run), "refine_steps": args.refine_steps, "in_the_wild": True,
+                                       "frames": records})
+    write_image(args.out / "sheet.png", contact_sheet(tiles, columns=len(tiles) // len(args.images), labels=labels))
+    print(f"fitted {len(records)} frame(s) in the wild: {args.out / 'fit.json'}, composites and {args.out / 'sheet.png'}",
+          file=sys.stderr)
     return 0
