@@ -70,6 +70,9 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=80)
     ap.add_argument("--seed", type=int, default=0, help="character seed")
     ap.add_argument("--effects", default="", help="synth effects (e.g. shading,redraw)")
+    ap.add_argument("--no-global-motion", action="store_true",
+                    help="strictly rigid parts (a rigged puppet like gbot); by default each frame also gets a small "
+                    "global translation, rotation and scale, and scale is not a rigid motion of the puppet")
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--lr", type=float, default=1e-3)
@@ -84,7 +87,8 @@ def main(argv=None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     S = args.size
-    char = synthesize(SynthConfig(frames=args.frames, size=S, seed=args.seed, effects=parse_effects(args.effects)))
+    char = synthesize(SynthConfig(frames=args.frames, size=S, seed=args.seed, effects=parse_effects(args.effects),
+                                  global_motion=not args.no_global_motion))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         puppet = build_puppet_from_masks(char.reference, list(zip(char.part_names, char.part_masks)),
@@ -102,7 +106,8 @@ def main(argv=None) -> int:
     x, m = to_tensor(frames)
     x, m = x[test], m[test]
     truth = truth_all[test]
-    out = {"character": f"synth seed {args.seed}, {args.frames} frames, {S} px, effects: {args.effects or 'none'}",
+    out = {"character": f"synth seed {args.seed}, {args.frames} frames, {S} px, effects: {args.effects or 'none'}, "
+                        f"global motion: {'off' if args.no_global_motion else 'on'}",
            "vertices": puppet.num_vertices, "triangles": puppet.num_faces, "test_frames": int(len(test)),
            "steps": args.steps, "train_seconds": res.train_seconds}
     rows = {}

@@ -18,8 +18,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
                        description="Build the shipped character's puppet, train the deformation and refinement "
                        "networks briefly, and fit the test frames; pictures go to --out.")
     p.add_argument("--out", type=Path, default=Path("demo-output"), help="output folder (default demo-output)")
-    p.add_argument("--steps", type=int, default=1500, help="deformation training steps (default 1500)")
-    p.add_argument("--refine-steps", type=int, default=150, help="refinement training steps (default 150; 0 skips the stage)")
+    p.add_argument("--steps", type=int, default=1000, help="deformation training steps (default 1000)")
+    p.add_argument("--refine-steps", type=int, default=100, help="refinement training steps (default 100; 0 skips the stage)")
     p.add_argument("--size", type=int, default=128, help="training canvas (default 128)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
