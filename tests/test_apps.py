@@ -1,7 +1,6 @@
 """Applications (issue 8): in-betweening, exports, constrained deformation, correspondence, high-res, CLI."""
 
 import json
-import warnings
 
 import numpy as np
 import pytest
@@ -15,13 +14,9 @@ from neuralpuppet.apps.highres import render_high_res
 from neuralpuppet.apps.inbetween import inbetween, interpolate_latents, sequence_rgba
 from neuralpuppet.cli import main
 from neuralpuppet.data.frames import load_frames, to_tensor
-from neuralpuppet.data.synth import SynthConfig, synthesize, write_character
 from neuralpuppet.deform.fit import fit_frames
-from neuralpuppet.deform.model import DeformConfig
-from neuralpuppet.deform.train import TrainConfig, train_deformation
 from neuralpuppet.errors import InputError
 from neuralpuppet.pipeline import Pipeline
-from neuralpuppet.puppet.build import BuildSettings, build_puppet_from_masks
 
 S = 32
 
@@ -35,23 +30,13 @@ def one_thread():
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    """A tiny trained run whose manifest points at frames on disk (the CLI reloads them)."""
-    root = tmp_path_factory.mktemp("apps")
-    char = synthesize(SynthConfig(frames=16, size=S, seed=3))
-    folder = write_character(char, root / "char")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        puppet = build_puppet_from_masks(char.reference, list(zip(char.part_names, char.part_masks)),
-                                         BuildSettings(target_edge_px=4.0))
-    frames = load_frames(folder / "frames", canvas_size=S)
-    mc = DeformConfig(canvas_size=S, latent_dim=16, encoder_base_channels=8, decoder_hidden=(64,))
-    tc = TrainConfig(steps=40, batch_size=8, lr=3e-3, warmup_steps=5, preview_every=40, checkpoint_every=40, seed=1)
-    train_deformation(puppet, frames, root / "run", mc, tc, frames_source=str(folder / "frames"),
-                      frames_load={"canvas_size": S}, progress=False)
-    pipe = Pipeline(root / "run")
-    x, m = to_tensor(frames)
-    return {"dir": root / "run", "pipe": pipe, "model": pipe.model, "x": x, "frames": folder / "frames", "root": root}
+def run(tiny_run):
+    """The shared tiny trained run (tests/conftest.py), with its pipeline and frames loaded."""
+    pipe = Pipeline(tiny_run["dir"])
+    frames = load_frames(tiny_run["frames"], canvas_size=S)
+    x, _ = to_tensor(frames)
+    return {"dir": tiny_run["dir"], "pipe": pipe, "model": pipe.model, "x": x, "frames": tiny_run["frames"],
+            "root": tiny_run["root"]}
 
 
 def _inside_point(model, vertices, part=None):

@@ -1,6 +1,5 @@
 """End-to-end training of the deformation network on a tiny procedural character."""
 
-import json
 import warnings
 
 import numpy as np

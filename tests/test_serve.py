@@ -24,11 +24,6 @@ with warnings.catch_warnings():
 from neuralpuppet.apps.export import ffmpeg_available
 from neuralpuppet.cli import build_parser, main
 from neuralpuppet.cli.serve import is_loopback
-from neuralpuppet.data.frames import load_frames
-from neuralpuppet.data.synth import SynthConfig, synthesize, write_character
-from neuralpuppet.deform.model import DeformConfig
-from neuralpuppet.deform.train import TrainConfig, train_deformation
-from neuralpuppet.puppet.build import BuildSettings, build_puppet_from_masks
 from neuralpuppet.serve.app import STATIC_DIR, create_app
 
 S = 32
@@ -44,21 +39,9 @@ def one_thread():
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    """A tiny trained run whose manifest points at frames on disk (the server reloads them)."""
-    root = tmp_path_factory.mktemp("serve")
-    char = synthesize(SynthConfig(frames=16, size=S, seed=3))
-    folder = write_character(char, root / "char")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        puppet = build_puppet_from_masks(char.reference, list(zip(char.part_names, char.part_masks)),
-                                         BuildSettings(target_edge_px=4.0))
-    frames = load_frames(folder / "frames", canvas_size=S)
-    mc = DeformConfig(canvas_size=S, latent_dim=16, encoder_base_channels=8, decoder_hidden=(64,))
-    tc = TrainConfig(steps=40, batch_size=8, lr=3e-3, warmup_steps=5, preview_every=40, checkpoint_every=40, seed=1)
-    train_deformation(puppet, frames, root / "run", mc, tc, frames_source=str(folder / "frames"),
-                      frames_load={"canvas_size": S}, progress=False)
-    return {"dir": root / "run", "frames": folder / "frames", "root": root}
+def run(tiny_run):
+    """The shared tiny trained run (tests/conftest.py)."""
+    return tiny_run
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 import torch
 
-from neuralpuppet.data.frames import CanvasTransform
 from neuralpuppet.deform.losses import (REFERENCE_PIXELS, LossWeights, area_loss, coverage_area,
                                         masked_reconstruction_loss)
 from neuralpuppet.errors import InputError

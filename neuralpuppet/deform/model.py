@@ -21,7 +21,7 @@ Beyond the paper (both optional, on by default, see :class:`DeformConfig`):
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
