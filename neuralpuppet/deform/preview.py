@@ -67,15 +67,26 @@ def write_loss_plot(history: list[dict], path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    steps = [h["step"] for h in history]
+    steps = np.asarray([h["step"] for h in history])
     fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
     terms = (("total", "L_total (Eq. 4)"), ("rec", "L_rec (Eq. 1)"), ("mask", "mask term"),
              ("reg", "L_reg (Eq. 2, unweighted)"), ("joints", "L_joints (Eq. 3, unweighted)"))
+    window = max(1, len(history) // 50)
+    floor = np.inf  # lower y limit: below the smallest typical value, not the first steps' near-zeros
     for key, label in terms:
-        vals = [h[key] for h in history]
-        if any(v > 0 for v in vals):
-            ax.plot(steps, vals, label=label, lw=1)
+        vals = np.asarray([h.get(key, 0.0) for h in history], dtype=float)
+        if not (vals > 0).any():
+            continue
+        floor = min(floor, 0.2 * float(np.percentile(vals[vals > 0], 5)))
+        line, = ax.plot(steps, np.where(vals > 0, vals, np.nan), lw=0.5, alpha=0.25)
+        if window > 1:  # a moving average over 2 % of the run, drawn over the raw values
+            smooth = np.convolve(vals, np.ones(window) / window, mode="valid")
+            ax.plot(steps[window - 1:], np.where(smooth > 0, smooth, np.nan), lw=1.2, color=line.get_color(), label=label)
+        else:
+            line.set_label(label)
     ax.set_yscale("log")
+    if np.isfinite(floor):
+        ax.set_ylim(bottom=floor)
     ax.set_xlabel("step")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
