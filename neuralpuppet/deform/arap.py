@@ -116,6 +116,23 @@ class ArapTerms:
                          self.weight.to(device, dtype), self.num_vertices)
 
 
+def _deformed_edges(terms: ArapTerms, vertices: torch.Tensor) -> torch.Tensor:
+    """(B, 2E, 2) deformed edge vectors v_i - v_j of every directed edge."""
+    return vertices.index_select(1, terms.src) - vertices.index_select(1, terms.dst)
+
+
+def _rotations_from_edges(terms: ArapTerms, b: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+    a = terms.rest_edges  # (2E, 2) rest edges
+    w = terms.weight
+    dot = w * (a * b).sum(-1)  # (B, 2E)
+    cross = w * (a[:, 0] * b[..., 1] - a[:, 1] * b[..., 0])  # (B, 2E)
+    B, V = b.shape[0], terms.num_vertices
+    cs = b.new_zeros(B, V, 2).index_add(1, terms.src, torch.stack([dot, cross], -1))
+    norm = torch.sqrt((cs * cs).sum(-1, keepdim=True) + eps)
+    ident = cs.new_tensor([1.0, 0.0])
+    return torch.where(norm > 1e-5, cs / norm, ident)
+
+
 def optimal_rotations(terms: ArapTerms, vertices: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     """Per-vertex optimal rotations R_i of Eq. 2 in closed form.
 
@@ -125,17 +142,7 @@ def optimal_rotations(terms: ArapTerms, vertices: torch.Tensor, eps: float = 1e-
     Returns:
         (B, V, 2) the (cos, sin) of each R_i; an isolated vertex gets the identity.
     """
-    a = terms.rest_edges  # (2E, 2)
-    b = vertices[:, terms.src] - vertices[:, terms.dst]  # (B, 2E, 2) deformed edges
-    w = terms.weight
-    dot = w * (a * b).sum(-1)  # (B, 2E)
-    cross = w * (a[:, 0] * b[..., 1] - a[:, 1] * b[..., 0])  # (B, 2E)
-    B, V = vertices.shape[0], terms.num_vertices
-    cs = vertices.new_zeros(B, V, 2)
-    cs = cs.index_add(1, terms.src, torch.stack([dot, cross], -1))
-    norm = torch.sqrt((cs * cs).sum(-1, keepdim=True) + eps)
-    ident = cs.new_tensor([1.0, 0.0])
-    return torch.where(norm > 1e-5, cs / norm, ident)
+    return _rotations_from_edges(terms, _deformed_edges(terms, vertices), eps)
 
 
 def arap_energy(terms: ArapTerms, vertices: torch.Tensor, reduction: str = "mean_vertex") -> torch.Tensor:
@@ -153,21 +160,18 @@ def arap_energy(terms: ArapTerms, vertices: torch.Tensor, reduction: str = "mean
     """
     if vertices.ndim != 3 or vertices.shape[1:] != (terms.num_vertices, 2):
         raise InputError(f"vertices must be (B, {terms.num_vertices}, 2), got {tuple(vertices.shape)}")
-    rot = optimal_rotations(terms, vertices)  # (B, V, 2)
-    c, s = rot[..., 0][:, terms.src], rot[..., 1][:, terms.src]  # (B, 2E)
+    if reduction not in ("sum", "mean_vertex", "none"):
+        raise InputError(f"unknown reduction {reduction!r} (sum, mean_vertex or none)")
+    b = _deformed_edges(terms, vertices)  # (B, 2E, 2)
+    rot = _rotations_from_edges(terms, b).index_select(1, terms.src)  # (B, 2E, 2) R_i of each edge's i
+    c, s = rot[..., 0], rot[..., 1]
     a = terms.rest_edges  # (2E, 2)
     ra = torch.stack([c * a[:, 0] - s * a[:, 1], s * a[:, 0] + c * a[:, 1]], -1)  # (B, 2E, 2)
-    b = vertices[:, terms.src] - vertices[:, terms.dst]
     per_edge = terms.weight * ((b - ra) ** 2).sum(-1)  # (B, 2E)
-    per_vertex = vertices.new_zeros(vertices.shape[0], terms.num_vertices).index_add(1, terms.src, per_edge)
     if reduction == "none":
-        return per_vertex
-    total = per_vertex.sum(1)
-    if reduction == "sum":
-        return total
-    if reduction == "mean_vertex":
-        return total / terms.num_vertices
-    raise InputError(f"unknown reduction {reduction!r} (sum, mean_vertex or none)")
+        return vertices.new_zeros(vertices.shape[0], terms.num_vertices).index_add(1, terms.src, per_edge)
+    total = per_edge.sum(1)
+    return total if reduction == "sum" else total / terms.num_vertices
 
 
 def joints_energy(vertices: torch.Tensor, joints: torch.Tensor) -> torch.Tensor:
