@@ -16,9 +16,9 @@ from pathlib import Path
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="run the whole pipeline on the shipped demo character",
                        description="Build the shipped character's puppet, train the deformation and refinement "
-                       "networks briefly, and fit the test frames; pictures go to --out.")
+                       "networks briefly, fit the test frames and in-between two of them; pictures go to --out.")
     p.add_argument("--out", type=Path, default=Path("demo-output"), help="output folder (default demo-output)")
-    p.add_argument("--steps", type=int, default=1000, help="deformation training steps (default 1000)")
+    p.add_argument("--steps", type=int, default=2000, help="deformation training steps (default 2000)")
     p.add_argument("--refine-steps", type=int, default=100, help="refinement training steps (default 100; 0 skips the stage)")
     p.add_argument("--size", type=int, default=128, help="training canvas (default 128)")
     p.add_argument("--device", default="cpu")
@@ -51,12 +51,12 @@ def run(args) -> int:
         if rc != 0:
             raise NeuralPuppetError(f"demo step failed: neuralpuppet {' '.join(argv)} (exit {rc})")
 
-    _step("1/4 build the layered puppet from the reference frame and its part masks (paper 3.1)")
+    _step("1/5 build the layered puppet from the reference frame and its part masks (paper 3.1)")
     call(["puppet", "build", "--image", str(char / "reference.png"), "--parts", str(char / "parts"),
           "--out", str(out / "puppet")])
     call(["puppet", "show", str(out / "puppet"), "--out", str(out / "puppet_preview.png")])
 
-    _step("2/4 train the deformation network through the differentiable renderer (paper 3.2)")
+    _step("2/5 train the deformation network through the differentiable renderer (paper 3.2)")
     stage = "all" if args.refine_steps > 0 else "deform"
     train = ["train", "--puppet", str(out / "puppet"), "--frames", str(char / "frames"), "--out", str(out / "run"),
              "--stage", stage, "--size", str(args.size), "--steps", str(args.steps),
@@ -67,16 +67,22 @@ def run(args) -> int:
         train += ["--refine-steps", str(args.refine_steps)]
     call(train)
 
-    _step("3/4 fit the held-out test frames")
+    _step("3/5 fit the held-out test frames")
     manifest = read_manifest(out / "run")
     test_files = [str(char / "frames" / manifest.names[i]) for i in manifest.test]
     call(["fit", str(out / "run"), *test_files, "--out", str(out / "fit"), "--device", args.device])
 
-    _step("4/4 done")
+    _step("4/5 in-between two test frames by interpolating their latent codes (paper 4.1)")
+    call(["inbetween", str(out / "run"), test_files[0], test_files[-1], "--steps", "8", "--out", str(out / "inbetween"),
+          "--format", "png,gif,sheet", "--device", args.device])
+
+    _step("5/5 done")
     print(f"demo finished in {time.perf_counter() - t0:.0f} s. Look at:\n"
           f"  {out / 'puppet_preview.png'}   the puppet: parts, mesh, joints, atlas\n"
           f"  {out / 'run' / 'preview_latest.png'}   training preview: input | rendering | wireframe\n"
           f"  {out / 'run' / 'losses.png'}   loss curves\n"
           + (f"  {out / 'run' / 'refine' / 'preview.png'}   refinement: input | rendered | generated\n" if args.refine_steps > 0 else "")
-          + f"  {out / 'fit' / 'sheet.png'}   fits of the test frames", file=sys.stderr)
+          + f"  {out / 'fit' / 'sheet.png'}   fits of the test frames\n"
+          f"  {out / 'inbetween' / 'inbetween.gif'}   an in-between animation (contact.png: with nearest training frames)",
+          file=sys.stderr)
     return 0
