@@ -32,9 +32,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from neuralpuppet.data.frames import to_tensor
+from neuralpuppet.data.frames import load_frames, to_tensor
 from neuralpuppet.data.split import split_indices
-from neuralpuppet.data.synth import SynthConfig, parse_effects, synth_frameset, synthesize
+from neuralpuppet.data.synth import SynthConfig, parse_effects, synthesize, write_character
 from neuralpuppet.deform.fit import fit_frames
 from neuralpuppet.deform.losses import LossWeights
 from neuralpuppet.deform.model import DeformConfig
@@ -93,13 +93,18 @@ def main(argv=None) -> int:
         warnings.simplefilter("ignore")
         puppet = build_puppet_from_masks(char.reference, list(zip(char.part_names, char.part_masks)),
                                          BuildSettings(target_edge_px=args.edge_length))
-    frames = synth_frameset(char)
-    truth_all = gt_vertices(puppet.vertices, puppet.vertex_part, char.affines)  # (N, V, 2) canvas px
     run_dir = args.out or Path(tempfile.mkdtemp(prefix="deform_synth_")) / "run"
+    # the character goes to disk beside the run, so the run's manifest points at real frames and
+    # `neuralpuppet evaluate RUN` (Tables 1 and 2, ground truth found beside the frames) works on it
+    char_dir = write_character(char, run_dir.parent / "character", force=True)
+    frames = load_frames(char_dir / "frames", canvas_size=S)
+    # (N, V, 2) true vertices in canvas pixels (frames are fitted into the canvas by one transform)
+    truth_all = gt_vertices(puppet.vertices, puppet.vertex_part, char.affines, frames.transform)
     tc = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, preview_every=max(1, args.steps // 6),
                      checkpoint_every=max(1, args.steps // 6))
     mc = DeformConfig(canvas_size=S, part_rigid=not args.no_part_rigid)
     res = train_deformation(puppet, frames, run_dir, mc, tc, LossWeights(mask=args.mask_weight),
+                            frames_source=str(char_dir / "frames"), frames_load={"canvas_size": S},
                             progress=not args.json)
     model = res.model
     _, test = split_indices(len(frames), seed=tc.seed)
