@@ -60,13 +60,29 @@ def _check_device(device: str) -> str:
     return device
 
 
+def _model_and_train_config(args, size: int):
+    """DeformConfig and TrainConfig from the command line.
+
+    On --resume without --steps the TrainConfig is None: the run's saved settings apply.
+    """
+    from neuralpuppet.deform.model import DeformConfig
+    from neuralpuppet.deform.train import TrainConfig
+
+    mc = DeformConfig(canvas_size=size, latent_dim=args.latent_dim, part_rigid=not args.no_part_rigid)
+    if args.resume and args.steps is None:
+        return mc, None
+    tc = TrainConfig(steps=args.steps if args.steps is not None else 3000, batch_size=args.batch_size, lr=args.lr,
+                     seed=args.seed, preview_every=args.preview_every, checkpoint_every=args.checkpoint_every,
+                     tensorboard=args.tensorboard)
+    return mc, tc
+
+
 def run_deform_stage(args) -> None:
     import json
 
     from neuralpuppet.data.frames import load_frames
     from neuralpuppet.deform.losses import LossWeights
-    from neuralpuppet.deform.model import DeformConfig
-    from neuralpuppet.deform.train import CONFIG, TrainConfig, train_deformation
+    from neuralpuppet.deform.train import CONFIG, train_deformation
     from neuralpuppet.errors import InputError
     from neuralpuppet.puppet.model import load_puppet
 
@@ -92,13 +108,8 @@ def run_deform_stage(args) -> None:
     sizes = ", ".join(f"{w}x{h}" for w, h in summary["source_sizes"])
     print(f"frames: {len(frames)} from {frames_src} ({sizes}) fitted into the {size}x{size} canvas "
           f"(scale {t.scale:.3f}, offset {t.offset[0]:.1f},{t.offset[1]:.1f})", file=sys.stderr)
-    steps = args.steps if args.steps is not None else (None if args.resume else 3000)
-    tc = TrainConfig(steps=steps or 3000, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
-                     preview_every=args.preview_every, checkpoint_every=args.checkpoint_every,
-                     tensorboard=args.tensorboard)
-    mc = DeformConfig(canvas_size=size, latent_dim=args.latent_dim, part_rigid=not args.no_part_rigid)
-    lw = LossWeights(mask=args.mask_weight)
-    result = train_deformation(puppet, frames, run_dir, mc, tc if (steps or not args.resume) else None, lw,
+    mc, tc = _model_and_train_config(args, size)
+    result = train_deformation(puppet, frames, run_dir, mc, tc, LossWeights(mask=args.mask_weight),
                                device=args.device, resume=args.resume, frames_source=str(frames_src),
                                frames_load={"canvas_size": size, "sheet_grid": args.sheet_grid},
                                progress=not args.quiet)
@@ -111,8 +122,7 @@ def _run_wild_deform_stage(args, saved) -> None:
     """--in-the-wild: crop the frames around their boxes, train on the crops with the masked losses."""
     from neuralpuppet.data.split import read_manifest
     from neuralpuppet.deform.losses import LossWeights
-    from neuralpuppet.deform.model import DeformConfig
-    from neuralpuppet.deform.train import TrainConfig, train_deformation
+    from neuralpuppet.deform.train import train_deformation
     from neuralpuppet.errors import InputError
     from neuralpuppet.puppet.model import load_puppet
     from neuralpuppet.wild import data as wild
@@ -137,13 +147,8 @@ def _run_wild_deform_stage(args, saved) -> None:
         lost = f"; track lost in {len(crops.lost)} frame(s), last box kept" if crops.lost else ""
         print(f"in the wild: {len(frames)} frames from {args.frames} cropped around their boxes "
               f"({crops.method}) into the {size}x{size} canvas{lost}", file=sys.stderr)
-    steps = args.steps if args.steps is not None else (None if args.resume else 3000)
-    tc = TrainConfig(steps=steps or 3000, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
-                     preview_every=args.preview_every, checkpoint_every=args.checkpoint_every,
-                     tensorboard=args.tensorboard)
-    mc = DeformConfig(canvas_size=size, latent_dim=args.latent_dim, part_rigid=not args.no_part_rigid)
-    lw = LossWeights(mask=0.0, masked=True)
-    result = train_deformation(puppet, frames, run_dir, mc, tc if (steps or not args.resume) else None, lw,
+    mc, tc = _model_and_train_config(args, size)
+    result = train_deformation(puppet, frames, run_dir, mc, tc, LossWeights(mask=0.0, masked=True),
                                device=args.device, resume=args.resume,
                                frames_source=str(run_dir / wild.WILD_DIR / wild.CROPS_DIR),
                                frames_load=wild.crops_load_settings(size), progress=not args.quiet,
