@@ -16,6 +16,15 @@ from neuralpuppet.puppet.build import BuildSettings, build_puppet_from_masks
 TINY_SIZE = 32
 
 
+@pytest.fixture(scope="module")
+def one_thread():
+    """Run a module's tests on one torch thread (steadier on a shared 2-core machine), then restore."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory):
     """{"dir": run folder, "frames": frames folder, "root": parent folder}; the manifest
