@@ -122,6 +122,10 @@ def render(vertices: torch.Tensor, faces: torch.Tensor, uvs: torch.Tensor, face_
     img = composite(tex, frags, bg, backend)  # (B, 5, H, W) rgb, a, coverage
     if antialias:
         img = antialias_stage(img, frags, vertices, faces, face_layer, face_group, backend, face_adjacency)
+        # A pixel next to several edges (slivers, folded triangles of a poor fit) takes one blend
+        # per edge pair; their weights can add up past 1 and extrapolate out of [0, 1] (seen: up to
+        # 1.12 after 20 training steps). Images, alpha and coverage are bounded: clamp them.
+        img = img.clamp(0.0, 1.0)
     rgba, mask = img.split([4, 1], dim=1)  # one backward node (cat), not two zero-filled slices
     return RenderOutput(rgba=rgba, mask=mask, fragments=frags)
 
