@@ -3,10 +3,11 @@
 Trains a short run at 128 x 128 on the shipped demo character (or loads one with --run),
 then, for each of several control-point sets on held-out frames, times one constrained solve
 over the latent z (:func:`neuralpuppet.apps.constrain.constrained_deformation`, defaults:
-Adam, lr 0.1, <= 50 iterations, early stop) and the paper's comparison, the same energy
+Gauss-Newton, <= 20 iterations, early stop) and the paper's comparison, the same energy
 solved over the vertices (:func:`vertex_space_deformation`, ARAP local-global). Reports the
 median solve time and the mean distance of the control points to their targets (canvas
-pixels at 128), plus the paper's plain gradient descent (eta = 3e-4, 5 iterations).
+pixels at 128), plus, on the same cases, Adam on z (lr 0.1, <= 50 iterations) and the paper's
+plain gradient descent (eta = 3e-4, 5 iterations).
 
     .venv/bin/python benchmarks/deform.py [--json] [--run RUN] [--steps 800] [--threads 1]
 
@@ -125,6 +126,7 @@ def main(argv=None) -> int:
 
     start_px = [float(((control_positions(faces, c, v0)[0] - t).norm(dim=-1) * S).mean()) for _, v0, c, t in cases]
     ours = measure(lambda z0, v0, c, t: constrained_deformation(model, z0, c, t))
+    adam = measure(lambda z0, v0, c, t: constrained_deformation(model, z0, c, t, optimizer="adam", steps=50))
     paper = measure(lambda z0, v0, c, t: constrained_deformation(model, z0, c, t, optimizer="gd", steps=5,
                                                                  min_improvement=0))
     user_only = measure(lambda z0, v0, c, t: constrained_deformation(model, z0, c, t, alpha_1=0, alpha_2=0))
@@ -134,10 +136,12 @@ def main(argv=None) -> int:
         "vertex_solve_ms": round(flat[0], 2), "vertex_constraint_px": round(flat[1], 3),
         "speedup": round(flat[0] / ours[0], 3),
         "start_px": round(float(np.mean(start_px)), 3),
+        "adam_ms": round(adam[0], 2), "adam_constraint_px": round(adam[1], 3),
         "paper_gd_ms": round(paper[0], 2), "paper_gd_constraint_px": round(paper[1], 3),
         "user_only_constraint_px": round(user_only[1], 3),
         "per_case": {"start_px": np.round(start_px, 2).tolist(), "latent_px": np.round(ours[3], 2).tolist(),
                      "latent_ms": np.round(ours[2], 1).tolist(), "latent_iterations": ours[4],
+                     "adam_px": np.round(adam[3], 2).tolist(), "adam_iterations": adam[4],
                      "vertex_px": np.round(flat[3], 2).tolist(), "vertex_ms": np.round(flat[2], 1).tolist(),
                      "vertex_iterations": flat[4], "user_only_px": np.round(user_only[3], 2).tolist()},
         "canvas": S, "vertices": model.puppet.num_vertices, "latent_dim": model.model_config.latent_dim,
@@ -148,7 +152,8 @@ def main(argv=None) -> int:
     else:
         print(f"{len(cases)} control-point sets at {S} x {S}, {model.puppet.num_vertices} vertices; start "
               f"{res['start_px']:.2f} px from the targets (mean)")
-        print(f"latent z (Adam, early stop):  {res['solve_ms']:7.1f} ms  {res['constraint_px']:6.2f} px")
+        print(f"latent z (Gauss-Newton):      {res['solve_ms']:7.1f} ms  {res['constraint_px']:6.2f} px")
+        print(f"latent z (Adam, 50 it):       {res['adam_ms']:7.1f} ms  {res['adam_constraint_px']:6.2f} px")
         print(f"paper Eq. 9 (gd 3e-4, 5 it):  {res['paper_gd_ms']:7.1f} ms  {res['paper_gd_constraint_px']:6.2f} px")
         print(f"latent, alpha_1 = alpha_2 = 0: {'':7s}     {res['user_only_constraint_px']:6.2f} px (manifold reach)")
         print(f"vertex space (local-global):  {res['vertex_solve_ms']:7.1f} ms  {res['vertex_constraint_px']:6.2f} px")

@@ -143,25 +143,71 @@ def test_locate_controls_inside_and_outside(run):
         locate_controls(model, v, np.array([p, [0.5, 0.5]]))
 
 
-def test_constrained_deformation_moves_towards_target_and_vertex_space_meets_it(run):
-    model = run["model"]
+def _fit_and_drag(model, x, shifts_px, parts):
     with torch.no_grad():
-        z0 = model.network.encode(run["x"][:1])
+        z0 = model.network.encode(x)
         v0 = model.network.decode(z0)
-    p, _ = _inside_point(model, v0)
-    c = locate_controls(model, v0[0], p[None])
-    target = torch.as_tensor((p + np.array([3.0, -2.0])) / S, dtype=torch.float32)[None]
-    start = float((control_positions(model.renderer.faces, c, v0)[0] - target).norm() * S)
-    ours = constrained_deformation(model, z0, c, target, alpha_1=0.0, alpha_2=0.0, steps=40)
-    assert float(ours.distance_px[0]) < 0.8 * start, (float(ours.distance_px[0]), start)
+    pts = np.array([_inside_point(model, v0, part)[0] for part in parts])
+    c = locate_controls(model, v0[0], pts)
+    target = torch.as_tensor((pts + np.asarray(shifts_px, float)) / S, dtype=torch.float32)
+    start = (control_positions(model.renderer.faces, c, v0)[0] - target).norm(dim=-1) * S
+    return z0, v0, c, target, start
+
+
+def test_constrained_deformation_moves_every_point_half_way_and_vertex_space_meets_it(run):
+    model = run["model"]
+    top = int(model.puppet.face_part.max())
+    # two parts (the top-most and the back-most), dragged apart from each other
+    z0, v0, c, target, start = _fit_and_drag(model, run["x"][:1], [[3.0, -2.0], [-2.0, 2.0]], [top, 0])
+    ours = constrained_deformation(model, z0, c, target)  # the paper's alphas 25, 50; Gauss-Newton
+    assert bool((ours.distance_px <= 0.5 * start).all()), (ours.distance_px, start)
     assert ours.z.shape == z0.shape and ours.vertices.shape == v0.shape
-    paper = constrained_deformation(model, z0, c, target, steps=20)  # alpha 25, 50
-    assert paper.energy["total"] <= deform_energy(model, v0, c, target)["total"].item() + 1e-6
+    e0 = deform_energy(model, v0, c, target)["total"].item()
+    assert ours.energy["total"] < e0
+    adam = constrained_deformation(model, z0, c, target, optimizer="adam", steps=20)
+    assert adam.energy["total"] <= e0 + 1e-6
     flat = vertex_space_deformation(model, v0, c, target)
-    assert float(flat.distance_px[0]) < 1.0
-    assert flat.energy["total"] < deform_energy(model, v0, c, target)["total"].item()
+    assert bool((flat.distance_px < 1.0).all())
+    assert flat.energy["total"] < e0
     with pytest.raises(InputError, match="targets"):
-        constrained_deformation(model, z0, c, torch.zeros(2, 2))
+        constrained_deformation(model, z0, c, torch.zeros(3, 2))
+    with pytest.raises(InputError, match="optimizer"):
+        constrained_deformation(model, z0, c, target, optimizer="newton")
+
+
+def test_eq8_quadratic_form_equals_deform_energy(run):
+    # the Gauss-Newton and local-global solvers minimise _Eq8; it must be Eq. 8 itself
+    from neuralpuppet.apps.constrain import _Eq8, arap_terms
+    from neuralpuppet.deform.losses import nmr_coordinates
+
+    model = run["model"]
+    z0, v0, c, target, _ = _fit_and_drag(model, run["x"][:1], [[3.0, -2.0]], [int(model.puppet.face_part.max())])
+    g = torch.Generator().manual_seed(0)
+    for rest in ("rest", "start"):
+        arap = arap_terms(model, rest, v0)
+        eq = _Eq8(model, c, target, arap, 25.0, 50.0)
+        for scale in (0.0, 0.01, 0.05):
+            v = v0 + scale * torch.randn(v0.shape, generator=g)
+            want = deform_energy(model, v.double(), c, target.double(),
+                                 arap=arap.to("cpu", torch.float64))["total"].item()
+            got, _ = eq.energy(nmr_coordinates(v[0].double()))
+            assert got == pytest.approx(want, rel=1e-6, abs=1e-9)
+
+
+def test_decoder_jacobian_matches_autodiff():
+    from neuralpuppet.deform.model import DeformConfig, Decoder
+
+    rng = np.random.default_rng(0)
+    rest = rng.uniform(0.2, 0.8, (30, 2))
+    part = np.repeat(np.arange(3), 10)
+    for rigid in (True, False):
+        dec = Decoder(DeformConfig(latent_dim=8, decoder_hidden=(16, 12), part_rigid=rigid), rest, part, 3).double()
+        torch.manual_seed(0)
+        for prm in dec.parameters():  # the last layers start at zero: give them values
+            prm.data.normal_(0, 0.3)
+        z = torch.randn(8, dtype=torch.float64)
+        want = torch.func.jacfwd(lambda zz: dec(zz[None])[0])(z)
+        torch.testing.assert_close(dec.jacobian(z), want)
 
 
 # ---- correspondence / high-res -------------------------------------------------------------

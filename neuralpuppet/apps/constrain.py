@@ -11,23 +11,31 @@ is minimised over the latent z, v = D(z), starting from z_0 = E(x) (Eq. 9 uses p
 gradient descent). The comparison of the paper's Figure 6 (right) minimises the same energy
 directly over the vertices, with no learned prior.
 
-Units (stated so alpha_1 = 25 and alpha_2 = 50 mean one thing): every term is measured in
-the Neural Mesh Renderer's [-1, 1] image coordinates, as in training
-(:func:`neuralpuppet.deform.losses.nmr_coordinates`): L_user sums the squared distances of
-the N control points in those units (1 canvas pixel at S = 128 is 2/128), L_reg is
-``arap_energy(model.arap, nmr(v), reduction="sum")`` (Eq. 2 against the puppet's rest pose,
-as in training) and L_joints is ``joints_energy(nmr(v), joints)`` (Eq. 3).
+Units (stated so alpha_1 = 25 and alpha_2 = 50 mean one thing): L_user is measured in the
+unit the user drags in, squared pixels, of the 128 x 128 reference canvas that L_rec is also
+measured at (:data:`~neuralpuppet.deform.losses.REFERENCE_PIXELS`; a control point 3 px from
+its target on a 128 px canvas adds 9, the same relative miss on a 64 px canvas adds 36), so
+the balance of the terms does not change with the canvas size;
+L_reg and L_joints are measured in the Neural Mesh Renderer's [-1, 1] image coordinates, as in
+training (:func:`neuralpuppet.deform.losses.nmr_coordinates`): L_reg is
+``arap_energy(model.arap, nmr(v), reduction="sum")`` (Eq. 2 against the puppet's rest pose, as
+in training) and L_joints is ``joints_energy(nmr(v), joints)`` (Eq. 3). With all three terms in
+NMR units (an earlier version) the paper's weights outweighed any drag: on the 128 px demo run
+the minimum of Eq. 8 left the control points 8.3 of their 11 px from the targets; with L_user in
+pixels, the same alphas meet them to about 0.4 px and still pick, among the poses of the
+learned manifold that meet them, the most rigid one.
 
-Solver. Plain gradient descent with the paper's eta = 3e-4 and 2-5 iterations does not move
-the control points measurably with these units (on the 128 px demo run the gradient of
-L_deform is about 0.3 in a z of norm 3, so 5 steps move z by ~5e-4: 0.00 px of the drag), so
-the default is Adam on z (lr 0.1, at most 50 iterations) with an early stop once every
-control point is within ``tolerance_px`` of its target or L_deform stalls. ``optimizer="gd"``
-runs Eq. 9 literally; ``"lbfgs"`` is offered and reaches the same minimum, more slowly. With
-alpha_1 = 25, alpha_2 = 50 the minimum of Eq. 8 on the learned manifold often does not meet
-the constraints (the regularisers of a whole fitted pose outweigh a drag of a few pixels);
-lower the alphas to follow the drags more closely. The vertex-space solve uses ARAP's
-local-global iteration (exact linear solves). ``benchmarks/deform.py`` measures both.
+Solver. Gauss-Newton (Levenberg-Marquardt) on z, the default: with the rotations R_i held,
+Eq. 8 is quadratic in the vertices, v = D(z) is linearised with the decoder's closed-form
+Jacobian (:meth:`~neuralpuppet.deform.model.Decoder.jacobian`), and each iteration solves a
+(Z, Z) system; the rotations are then refitted (the local step of ARAP), which can only lower
+the energy. A step that does not lower Eq. 8 is retried with more damping. It stops when every
+control point is within ``tolerance_px`` of its target, when Eq. 8 drops by less than
+``min_improvement`` (relative), or after ``steps`` iterations. Plain gradient descent with the
+paper's eta = 3e-4 and 2-5 iterations (``optimizer="gd"``, Eq. 9 literally) does not move the
+control points measurably; Adam (``"adam"``, lr 0.1) and L-BFGS (``"lbfgs"``) are offered and
+reach the same minima more slowly. The vertex-space solve uses ARAP's local-global iteration
+(exact linear solves) on the same energy. ``benchmarks/deform.py`` measures them all.
 
 Everything takes and returns tensors, so an interactive front end can call
 :func:`constrained_deformation` on every mouse move.
@@ -35,6 +43,7 @@ Everything takes and returns tensors, so an interactive front end can call
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -43,13 +52,15 @@ import numpy as np
 import torch
 
 from neuralpuppet.deform.arap import ArapTerms, arap_energy, joints_energy
-from neuralpuppet.deform.losses import nmr_coordinates
+from neuralpuppet.deform.losses import REFERENCE_PIXELS, nmr_coordinates
 from neuralpuppet.deform.metrics import locate_points
 from neuralpuppet.errors import InputError
 
 #: the paper's weights of Eq. 8
 ALPHA_REG = 25.0
 ALPHA_JOINTS = 50.0
+#: L_user's unit: pixels of the 128 x 128 reference canvas (see the module doc)
+USER_UNIT = math.sqrt(REFERENCE_PIXELS)
 
 
 class Controls(NamedTuple):
@@ -148,13 +159,12 @@ def deform_energy(model, vertices: torch.Tensor, controls: Controls, targets: to
     ``arap`` defaults to ``model.arap`` (Eq. 2 against the rest pose); see :func:`arap_terms`.
 
     Returns:
-        dict of (B,) tensors: user (Eq. 7), reg (Eq. 2), joints (Eq. 3), total (Eq. 8), all in
-        NMR [-1, 1] units (see the module doc).
+        dict of (B,) tensors: user (Eq. 7, squared pixels of the 128 px reference canvas), reg (Eq. 2) and joints
+        (Eq. 3) in NMR [-1, 1] units, total (Eq. 8); see the module doc.
     """
     faces = model.renderer.faces
-    p = nmr_coordinates(control_positions(faces, controls, vertices))  # (B, N, 2)
-    t = nmr_coordinates(targets)[None]  # (1, N, 2)
-    user = ((p - t) ** 2).sum((1, 2))
+    p = control_positions(faces, controls, vertices)  # (B, N, 2) normalised
+    user = (((p - targets[None]) * USER_UNIT) ** 2).sum((1, 2))
     v = nmr_coordinates(vertices)
     reg = arap_energy(arap if arap is not None else model.arap, v, reduction="sum")
     jl = joints_energy(v, model.joints)
@@ -255,8 +265,8 @@ def _result(model, vertices, z, controls, targets, arap, alpha_1, alpha_2, itera
 
 
 def constrained_deformation(model, z0: torch.Tensor, controls: Controls, targets, alpha_1: float = ALPHA_REG,
-                            alpha_2: float = ALPHA_JOINTS, steps: int = 50, lr: float | None = None,
-                            optimizer: str = "adam", tolerance_px: float = 0.5,
+                            alpha_2: float = ALPHA_JOINTS, steps: int = 20, lr: float | None = None,
+                            optimizer: str = "gauss-newton", tolerance_px: float = 0.25,
                             min_improvement: float = 1e-3, rest: str = "rest") -> ConstrainedResult:
     """Minimise L_deform (Eq. 8) over the latent z, starting from z_0 = E(x) (Eq. 9).
 
@@ -265,13 +275,15 @@ def constrained_deformation(model, z0: torch.Tensor, controls: Controls, targets
         z0: (1, Z) float32 starting latent (``model.network.encode(x)``).
         controls: from :func:`locate_controls` on ``D(z0)``.
         targets: (N, 2) target positions, normalised canvas coordinates (pixels / S).
-        alpha_1, alpha_2: weights of L_reg and L_joints (the paper's 25 and 50).
-        steps: most optimiser iterations.
-        lr: step size; default 0.1 for Adam, the paper's 3e-4 for "gd", 1 for L-BFGS.
-        optimizer: "adam" (default), "gd" (Eq. 9 literally) or "lbfgs".
+        alpha_1, alpha_2: weights of L_reg and L_joints (the paper's 25 and 50; units in the
+            module doc).
+        steps: most iterations (default 20 for Gauss-Newton, which needs 2-8; give Adam 50+).
+        lr: step size of the first-order methods; default 0.1 for Adam, the paper's 3e-4 for
+            "gd", 1 for L-BFGS. Gauss-Newton has none (its damping adapts).
+        optimizer: "gauss-newton" (default), "adam", "gd" (Eq. 9 literally) or "lbfgs".
         tolerance_px: stop once every control point is this close to its target (canvas px).
-        min_improvement: stop when L_deform has not dropped by this fraction below its best
-            for 5 iterations (0 disables; the constraints may be unreachable on the manifold).
+        min_improvement: stop when L_deform drops by less than this fraction (Gauss-Newton: in
+            one iteration; first-order methods: below their best for 5 iterations); 0 disables.
         rest: what L_reg measures rigidity against: "rest" (the puppet's rest pose, as in
             training; default) or "start" (the fit D(z0)); see :func:`arap_terms`.
 
@@ -280,6 +292,9 @@ def constrained_deformation(model, z0: torch.Tensor, controls: Controls, targets
     """
     if steps < 0:
         raise InputError(f"steps must be >= 0, got {steps}")
+    optimizers = ("gauss-newton", "adam", "gd", "lbfgs")
+    if optimizer not in optimizers:
+        raise InputError(f"optimizer must be one of {', '.join(optimizers)}, got {optimizer!r}")
     targets = _check_targets(controls, targets)
     net = model.network
     z0 = torch.as_tensor(z0, dtype=torch.float32, device=model.device).reshape(1, -1)
@@ -289,11 +304,15 @@ def constrained_deformation(model, z0: torch.Tensor, controls: Controls, targets
     net.eval()
     try:
         with _frozen(net):
-            z = z0.detach().clone().requires_grad_(True)
+            z = z0.detach().clone().requires_grad_(optimizer != "gauss-newton")
             with torch.no_grad():
                 arap = arap_terms(model, rest, net.decode(z) if rest == "start" else None)
             it = 0
-            if steps:
+            if steps and optimizer == "gauss-newton":
+                with torch.no_grad():
+                    eq = _Eq8(model, controls, targets, arap, alpha_1, alpha_2)
+                    z, it = _gauss_newton(model, z, eq, controls, targets, steps, tolerance_px, min_improvement)
+            elif steps:
                 z, it = _solve(z, net.decode, model, controls, targets, arap, alpha_1, alpha_2, steps, lr, optimizer,
                                tolerance_px, min_improvement)
             with torch.no_grad():
@@ -303,34 +322,115 @@ def constrained_deformation(model, z0: torch.Tensor, controls: Controls, targets
     return _result(model, v, z, controls, targets, arap, alpha_1, alpha_2, it, t0)
 
 
-def _system_matrix(model, controls: Controls, alpha_1: float, alpha_2: float, damping: float) -> torch.Tensor:
-    """(V, V) float64 matrix of the quadratic part of Eq. 8 in v (rotations fixed).
+class _Eq8:
+    """Eq. 8 as a quadratic in the NMR vertices x (V, 2) once the rotations R_i are held.
 
-    sum_e alpha_1 w_e (e_i - e_j)(e_i - e_j)^T + alpha_2 sum_joints (e_p - e_q)(...)^T
-    + sum_n b_n b_n^T + damping I, with b_n the control point's barycentric row.
+    E(x) = sum_c x_c^T A x_c - 2 b_c^T x_c + const  (c = x, y), with
+
+    A = alpha_1 sum_e w_e (e_i - e_j)(e_i - e_j)^T + alpha_2 sum_joints (e_p - e_q)(e_p - e_q)^T
+        + u B^T B,
+    b = alpha_1 sum_e w_e (e_i - e_j) (R_i r_ij)^T + u B^T t,
+
+    B (N, V) the control points' barycentric rows, t (N, 2) the targets (NMR), r_ij the rest
+    edges and u = (USER_UNIT / 2)^2 converting L_user to squared reference pixels. With R_i the optimal rotations of
+    x, E(x) is exactly ``deform_energy(...)["total"]`` (tested). float64 on the CPU.
     """
-    a = model.arap
-    V = a.num_vertices
-    src, dst = a.src.cpu(), a.dst.cpu()
-    w = a.weight.detach().cpu().double() * alpha_1
-    A = torch.zeros(V, V, dtype=torch.float64)
-    A.index_put_((src, src), w, accumulate=True)
-    A.index_put_((dst, dst), w, accumulate=True)
-    A.index_put_((src, dst), -w, accumulate=True)
-    A.index_put_((dst, src), -w, accumulate=True)
-    j = model.joints.cpu()
-    if j.numel():
-        wj = torch.full((len(j),), float(alpha_2), dtype=torch.float64)
-        p, q = j[:, 0], j[:, 1]
-        A.index_put_((p, p), wj, accumulate=True)
-        A.index_put_((q, q), wj, accumulate=True)
-        A.index_put_((p, q), -wj, accumulate=True)
-        A.index_put_((q, p), -wj, accumulate=True)
-    B = torch.zeros(len(controls.face), V, dtype=torch.float64)  # (N, V)
-    B.scatter_(1, model.renderer.faces.cpu()[controls.face.cpu()], controls.bary.cpu().double())
-    A += B.T @ B
-    A += damping * torch.eye(V, dtype=torch.float64)
-    return A, B
+
+    def __init__(self, model, controls: Controls, targets: torch.Tensor, arap: ArapTerms,
+                 alpha_1: float, alpha_2: float):
+        a = arap.to("cpu", torch.float64)
+        V = a.num_vertices
+        self.arap, self.alpha_1 = a, float(alpha_1)
+        self.user_weight = (USER_UNIT / 2.0) ** 2
+        w = a.weight * self.alpha_1
+        src, dst = a.src, a.dst
+        A = torch.zeros(V, V, dtype=torch.float64)
+        A.index_put_((src, src), w, accumulate=True)
+        A.index_put_((dst, dst), w, accumulate=True)
+        A.index_put_((src, dst), -w, accumulate=True)
+        A.index_put_((dst, src), -w, accumulate=True)
+        j = model.joints.cpu()
+        if j.numel():
+            wj = torch.full((len(j),), float(alpha_2), dtype=torch.float64)
+            p, q = j[:, 0], j[:, 1]
+            A.index_put_((p, p), wj, accumulate=True)
+            A.index_put_((q, q), wj, accumulate=True)
+            A.index_put_((p, q), -wj, accumulate=True)
+            A.index_put_((q, p), -wj, accumulate=True)
+        B = torch.zeros(len(controls.face), V, dtype=torch.float64)  # (N, V)
+        B.scatter_(1, model.renderer.faces.cpu()[controls.face.cpu()], controls.bary.cpu().double())
+        t = nmr_coordinates(targets.detach().cpu().double())  # (N, 2)
+        self.A = A + self.user_weight * (B.T @ B)
+        self.b_user = self.user_weight * (B.T @ t)  # (V, 2)
+        self.c_user = self.user_weight * float((t * t).sum())
+        self._w = w
+        self._rest_edges = a.rest[src] - a.rest[dst]  # (2E, 2)
+
+    def rhs(self, x: torch.Tensor) -> tuple[torch.Tensor, float]:
+        """b (V, 2) and the constant of E for the rotations fitted to x (V, 2)."""
+        from neuralpuppet.deform.arap import optimal_rotations
+
+        a, er = self.arap, self._rest_edges
+        rot = optimal_rotations(a, x[None])[0]  # (V, 2) cos, sin
+        c, s = rot[a.src, 0], rot[a.src, 1]
+        r = torch.stack([c * er[:, 0] - s * er[:, 1], s * er[:, 0] + c * er[:, 1]], -1)  # R_i r_ij (2E, 2)
+        wr = self._w[:, None] * r
+        b = torch.zeros_like(x).index_add_(0, a.src, wr).index_add_(0, a.dst, -wr) + self.b_user
+        return b, float((self._w * (r * r).sum(1)).sum()) + self.c_user
+
+    def energy(self, x: torch.Tensor) -> tuple[float, torch.Tensor]:
+        """E(x) with the optimal rotations of x, and its b."""
+        b, const = self.rhs(x)
+        return float((x * (self.A @ x)).sum() - 2.0 * (b * x).sum()) + const, b
+
+
+def _gauss_newton(model, z0: torch.Tensor, eq: _Eq8, controls: Controls, targets: torch.Tensor, steps: int,
+                  tolerance_px: float, min_improvement: float, damping: float = 1e-4) -> tuple[torch.Tensor, int]:
+    """Levenberg-Marquardt on z for Eq. 8; see the module doc. Returns z (1, Z) and iterations."""
+    dec = model.network.decoder
+    S = model.canvas_size
+    faces = model.renderer.faces
+    dev = z0.device
+
+    def vertices(z):  # (Z,) float64 -> NMR (V, 2) float64 on the CPU
+        return nmr_coordinates(dec(z.to(dev, torch.float32)[None])[0].double().cpu())
+
+    def met(x) -> bool:
+        v = ((x + 1) / 2).to(dev, torch.float32)[None]
+        d = (control_positions(faces, controls, v)[0] - targets).norm(dim=-1) * S
+        return float(d.max()) <= tolerance_px
+
+    z = z0.detach().reshape(-1).double().cpu()
+    x = vertices(z)
+    e, b = eq.energy(x)
+    mu, it = damping, 0
+    for it in range(1, steps + 1):
+        if met(x):
+            return z[None].float().to(dev), it - 1
+        J = 2.0 * dec.jacobian(z.to(dev, torch.float32)).double().cpu()  # d x / d z (V, 2, Z)
+        Jc = J.permute(1, 0, 2)  # (2, V, Z)
+        AJ = eq.A @ Jc  # (2, V, Z)
+        H = (Jc.transpose(1, 2) @ AJ).sum(0)  # (Z, Z)
+        g = (AJ.transpose(1, 2) @ x.T[:, :, None]).sum(0)[:, 0] - (Jc.transpose(1, 2) @ b.T[:, :, None]).sum(0)[:, 0]
+        diag = H.diagonal().clamp(min=1e-12)
+        accepted = False
+        for _ in range(8):  # raise the damping until the step lowers Eq. 8
+            dz = torch.linalg.solve(H + mu * torch.diag(diag), -g)
+            zn = z + dz
+            xn = vertices(zn)
+            en, bn = eq.energy(xn)
+            if en < e:
+                accepted = True
+                break
+            mu *= 10.0
+        if not accepted:
+            break
+        improvement = (e - en) / max(abs(e), 1e-30)
+        z, x, e, b = zn, xn, en, bn
+        mu = max(mu / 10.0, 1e-9)
+        if improvement < min_improvement:
+            break
+    return z[None].float().to(dev), it
 
 
 def vertex_space_deformation(model, v0: torch.Tensor, controls: Controls, targets, alpha_1: float = ALPHA_REG,
@@ -356,36 +456,25 @@ def vertex_space_deformation(model, v0: torch.Tensor, controls: Controls, target
     Returns:
         :class:`ConstrainedResult` with z None.
     """
-    from neuralpuppet.deform.arap import optimal_rotations
-
     if steps < 0:
         raise InputError(f"steps must be >= 0, got {steps}")
     targets = _check_targets(controls, targets)
     dev = model.device
     v0 = torch.as_tensor(v0, dtype=torch.float32, device=dev).reshape(1, -1, 2)
     t0 = time.perf_counter()
-    arap = arap_terms(model, rest, v0).to("cpu", torch.float64)
-    A, B = _system_matrix(model, controls, alpha_1, alpha_2, damping)
-    L = torch.linalg.cholesky(A)
+    arap = arap_terms(model, rest, v0)
+    eq = _Eq8(model, controls, targets, arap, alpha_1, alpha_2)
+    V = eq.A.shape[0]
+    L = torch.linalg.cholesky(eq.A + damping * torch.eye(V, dtype=torch.float64))
     x = nmr_coordinates(v0[0].detach().cpu().double())  # (V, 2) NMR units
     x0 = x.clone()
-    t_nmr = nmr_coordinates(targets.detach().cpu().double())  # (N, 2)
-    src, dst = arap.src, arap.dst
-    edge_rest = arap.rest[src] - arap.rest[dst]  # (2E, 2)
-    w = arap.weight * alpha_1
-    V = arap.num_vertices
     it = 0
     for it in range(1, steps + 1):
-        rot = optimal_rotations(arap, x[None])[0]  # (V, 2) cos, sin
-        c, s = rot[src, 0], rot[src, 1]
-        r = torch.stack([c * edge_rest[:, 0] - s * edge_rest[:, 1], s * edge_rest[:, 0] + c * edge_rest[:, 1]], -1)
-        wr = w[:, None] * r  # (2E, 2)
-        rhs = torch.zeros(V, 2, dtype=torch.float64).index_add_(0, src, wr).index_add_(0, dst, -wr)
-        rhs += B.T @ t_nmr + damping * x0
-        new = torch.cholesky_solve(rhs, L)
+        b, _ = eq.rhs(x)  # local step: rotations fitted to x
+        new = torch.cholesky_solve(b + damping * x0, L)  # global step
         moved = float((new - x).abs().max())
         x = new
         if moved < tolerance:
             break
     verts = ((x + 1) / 2).to(dev, torch.float32)[None]
-    return _result(model, verts, None, controls, targets, arap_terms(model, rest, v0), alpha_1, alpha_2, it, t0)
+    return _result(model, verts, None, controls, targets, arap, alpha_1, alpha_2, it, t0)

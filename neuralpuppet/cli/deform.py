@@ -42,9 +42,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--drag", action="append", required=True, metavar="X,Y:X2,Y2",
                    help="move the point X,Y of the image to X2,Y2 (image pixels); repeat for several points")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--steps", type=int, default=50, help="most iterations of the latent solve (default 50)")
-    p.add_argument("--optimizer", choices=("adam", "gd", "lbfgs"), default="adam",
-                   help="latent solver: adam (default), gd (Eq. 9 as printed), lbfgs")
+    p.add_argument("--steps", type=int, default=20,
+                   help="most iterations of the latent solve (default 20; Gauss-Newton needs 2-8, give adam 50+)")
+    p.add_argument("--optimizer", choices=("gauss-newton", "adam", "gd", "lbfgs"), default="gauss-newton",
+                   help="latent solver: gauss-newton (default), adam, gd (Eq. 9 as printed), lbfgs")
     p.add_argument("--lr", type=float, default=None, help="step size (default 0.1 adam, 3e-4 gd, 1 lbfgs)")
     p.add_argument("--alpha-reg", type=float, default=25.0, help="alpha_1, weight of ARAP (default 25)")
     p.add_argument("--alpha-joints", type=float, default=50.0, help="alpha_2, weight of the joints (default 50)")
@@ -137,7 +138,7 @@ def run(args) -> int:
     start = control_positions(model.renderer.faces, controls, v0)[0].cpu().numpy() * S
     doc = {"run": str(args.run), "image": str(args.image), "canvas_size": S, "transform": img.transform.to_dict(),
            "alpha_reg": args.alpha_reg, "alpha_joints": args.alpha_joints, "arap_rest": args.arap_rest,
-           "optimizer": args.optimizer, "units": "L_user, L_reg, L_joints in NMR [-1, 1] coordinates",
+           "optimizer": args.optimizer, "units": "L_user in squared pixels of the 128 px reference canvas; L_reg, L_joints in NMR [-1, 1] coordinates",
            "controls_image_px": src_px.tolist(), "targets_image_px": dst_px.tolist(),
            "controls_canvas_px": src.round(3).tolist(), "targets_canvas_px": dst.round(3).tolist(),
            "controls_on_fit_canvas_px": start.round(3).tolist(),

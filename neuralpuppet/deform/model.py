@@ -168,6 +168,40 @@ class Decoder(nn.Module):
             verts = verts + (rotated - rel) + shift
         return verts  # (B, V, 2)
 
+    def jacobian(self, z: torch.Tensor) -> torch.Tensor:
+        """dv/dz of :meth:`forward` at one latent, in closed form: (Z,) -> (V, 2, Z).
+
+        Forward-mode through the MLP (Linear and LeakyReLU layers), the offsets and the per-part
+        rigid transforms. About 30x faster than ``torch.func.jacfwd`` on the CPU (which spends
+        its time in tracing, not arithmetic); the constrained solve (Eq. 9) needs one per
+        Gauss-Newton iteration. Tested against ``torch.func.jacfwd``.
+        """
+        z = z.reshape(-1)
+        h = z
+        tangent = torch.eye(z.shape[0], dtype=z.dtype, device=z.device)  # dh/dz (Z, Z)
+        for layer in self.hidden:
+            if isinstance(layer, nn.Linear):
+                h = layer(h)
+                tangent = layer.weight.to(z.dtype) @ tangent
+            elif isinstance(layer, nn.LeakyReLU):
+                slope = torch.where(h > 0, 1.0, layer.negative_slope).to(z.dtype)
+                h = torch.where(h > 0, h, h * layer.negative_slope)
+                tangent = slope[:, None] * tangent
+            else:  # pragma: no cover - the decoder is built from these two only
+                raise TypeError(f"Decoder.jacobian: unsupported layer {type(layer).__name__}")
+        V = self.rest.shape[0]
+        J = (self.to_offsets.weight.to(z.dtype) @ tangent).view(V, 2, -1)  # (V, 2, Z)
+        if self.config.part_rigid:
+            rigid = self.to_rigid(h).view(self.num_parts, 3)
+            Jr = (self.to_rigid.weight.to(z.dtype) @ tangent).view(self.num_parts, 3, -1)[self.vertex_part]  # (V, 3, Z)
+            angle = rigid[:, 0][self.vertex_part]  # (V,)
+            c, s = torch.cos(angle), torch.sin(angle)
+            rel = (self.rest - self.part_centroid[self.vertex_part]).to(z.dtype)  # (V, 2)
+            # d(rotated)/d(angle) = (-s x - c y, c x - s y)
+            drot = torch.stack([-s * rel[:, 0] - c * rel[:, 1], c * rel[:, 0] - s * rel[:, 1]], -1)  # (V, 2)
+            J = J + drot[:, :, None] * Jr[:, :1] + Jr[:, 1:]
+        return J
+
 
 class DeformationNetwork(nn.Module):
     """v = D(E(x)): the encoder and decoder together, with the puppet's rest pose inside."""

@@ -56,7 +56,7 @@ MAX_UPLOAD_PIXELS = 4096 * 4096
 UPLOAD_FORMATS = ("PNG", "JPEG", "WEBP", "BMP", "GIF")
 #: largest JSON body accepted, bytes
 MAX_JSON_BYTES = 1024 * 1024
-#: iterations of the latent solve per drag update (about 6 ms each at 128 px on a laptop core)
+#: most iterations of the latent solve per drag update (Gauss-Newton, 3-5 ms each at 128 px on one core)
 DRAG_STEPS = 10
 #: iterations of the vertex-space solve per drag update (it restarts from the fit each time)
 DRAG_VERTEX_STEPS = 20
