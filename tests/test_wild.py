@@ -9,6 +9,7 @@ import torch
 
 from neuralpuppet.deform.losses import (REFERENCE_PIXELS, LossWeights, area_loss, coverage_area,
                                         masked_reconstruction_loss)
+from neuralpuppet.data.frames import CanvasTransform
 from neuralpuppet.errors import InputError
 from neuralpuppet.wild.crops import (TrackingLostError, TrackingWarning, WildCrops, check_boxes, composite_into,
                                      crop_frame, crop_transforms, parse_box, read_boxes, track_boxes)
@@ -266,3 +267,57 @@ def test_cli_train_in_the_wild_and_fit(tmp_path, capsys):
     # the same frame with its box given explicitly
     (tmp_path / "one.txt").write_text(lines[2] + "\n")
     assert main(["fit", str(run), str(other), "--out", str(tmp_path / "fit3"), "--boxes", str(tmp_path / "one.txt")]) == 0
+    # in-betweens of two original frames, composited back into the footage
+    ib = tmp_path / "ib"
+    assert main(["inbetween", str(run), str(tmp_path / "frames" / "f1.png"), str(tmp_path / "frames" / "f4.png"),
+                 "--steps", "2", "--out", str(ib), "--format", "png,gif", "--no-nearest"]) == 0
+    comp = sorted((ib / "composite").iterdir())
+    assert len(comp) == 4 and (ib / "composite.gif").exists() and len(list((ib / "frames").iterdir())) == 4
+    from neuralpuppet.utils.io import read_image
+
+    first = read_image(comp[0])[..., :3]
+    assert first.shape == (2 * S, 2 * S, 3)
+    orig = read_image(tmp_path / "frames" / "f1.png")[..., :3]
+    # away from both keyframes' boxes (f1 at (4, 17), f4 at (16, 8), S x S) the footage is untouched
+    away = np.ones((2 * S, 2 * S), bool)
+    for ox, oy in ((4, 17), (16, 8)):
+        away[max(0, oy - 4):oy + S + 4, max(0, ox - 4):ox + S + 4] = False
+    np.testing.assert_array_equal(first[away], orig[away])
+    assert json.loads((ib / "inbetween.json").read_text())["in_the_wild"] is True
+    fails(["inbetween", str(run), str(other), str(tmp_path / "frames" / "f4.png"), "--out", str(tmp_path / "ib2")],
+          "not one of the run's training frames")
+    # evaluate: the test fits composited back into the original footage
+    rep = tmp_path / "report"
+    assert main(["evaluate", str(run), "--out", str(rep), "--no-dae", "--flow", "dis", "--quiet"]) == 0
+    res = json.loads((rep / "results.json").read_text())
+    assert "composited back" in res["in_the_wild"]["note"]
+    sheet = read_image(rep / "sheet_in_frame.png")
+    assert sheet.shape[1] >= 2 * 2 * S  # original | composite, each at least the 64 px frame
+
+
+def test_interpolated_crop_moves_the_box_linearly():
+    from neuralpuppet.wild.crops import interpolate_transforms
+
+    a = CanvasTransform(1.0, (-4.0, -17.0), 32)  # box (4, 17, 32, 32)
+    b = CanvasTransform(0.5, (-8.0, -4.0), 32)  # box (16, 8, 64, 64)
+    for t, want in ((0.0, a), (1.0, b)):
+        got = interpolate_transforms(a, b, t)
+        assert got.scale == pytest.approx(want.scale) and got.offset == pytest.approx(want.offset)
+    mid = interpolate_transforms(a, b, 0.5)
+    # box side 48, centre halfway between (20, 33) and (48, 40)
+    assert 32 / mid.scale == pytest.approx(48.0)
+    np.testing.assert_allclose(mid.to_original(np.array([[16.0, 16.0]]))[0], [34.0, 36.5])
+
+
+def test_remove_character_paints_out_the_coverage_only():
+    from neuralpuppet.wild.crops import remove_character
+
+    frame = np.zeros((40, 50, 3), np.uint8)
+    frame[:] = (30, 120, 200)
+    frame[10:20, 10:20] = (250, 10, 10)  # the character
+    cover = np.zeros((16, 16), np.float32)
+    cover[5:15, 5:15] = 1.0  # canvas -> frame: offset (5, 5) px, scale 1
+    plate = remove_character(frame, cover, CanvasTransform(1.0, (-5.0, -5.0), 16), grow_px=1)
+    # the character is gone (filled from the surrounding colour), the rest is untouched
+    assert np.abs(plate[12:18, 12:18].astype(int) - (30, 120, 200)).max() <= 12
+    np.testing.assert_array_equal(plate[30:], frame[30:])

@@ -20,13 +20,19 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--refine-steps", type=int, default=0, help="test-time refinement steps (0: network only)")
     p.add_argument("--refine", choices=("z", "vertices"), default="z", help="what test-time refinement optimises")
     p.add_argument("--device", default="cpu")
-    w = p.add_argument_group("runs in the wild (train --in-the-wild): IMAGES are original frames")
+    add_wild_options(p, "IMAGES")
+    p.set_defaults(func=run)
+    return p
+
+
+def add_wild_options(p: argparse.ArgumentParser, what: str) -> None:
+    """The options that crop the original frames of a run trained --in-the-wild (fit, inbetween)."""
+    w = p.add_argument_group(f"runs in the wild (train --in-the-wild): {what} are original frames")
     w.add_argument("--boxes", type=Path, default=None, help="one box x,y,w,h per image (default: the recorded box "
                    "of a training frame of the same name)")
     w.add_argument("--track", default=None, metavar="X,Y,W,H", help="track this box from the first image")
-    w.add_argument("--on-lost", choices=("stop", "last"), default="stop")
-    p.set_defaults(func=run)
-    return p
+    w.add_argument("--on-lost", choices=("stop", "last"), default="stop",
+                   help="when the track is lost: stop with an error naming the frame (default), or keep the last box")
 
 
 def _safe_name(path: Path, i: int) -> str:

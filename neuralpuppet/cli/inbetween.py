@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from neuralpuppet.cli.fit import add_wild_options
+
 FORMATS = ("png", "gif", "mp4", "sheet")
 
 
@@ -29,8 +31,57 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="export the refined frames (auto: when the run has a refinement stage) or the renderings")
     p.add_argument("--no-nearest", action="store_true", help="skip the nearest-training-frame search")
     p.add_argument("--device", default="cpu")
+    add_wild_options(p, "KEYFRAMES")
     p.set_defaults(func=run)
     return p
+
+
+def seq_canvas(model, res, want_gen):
+    """(T, S, S, 4) float premultiplied RGBA of the sequence at the canvas size."""
+    from neuralpuppet.apps.inbetween import sequence_rgba
+
+    seq = sequence_rgba(model, res, None, want_gen).astype("float32") / 255.0
+    seq[..., :3] *= seq[..., 3:]
+    return seq
+
+
+def _composite_wild(model, res, seq, originals, transforms, steps, out, formats, fps, loop) -> list[str]:
+    """In-betweens of a run in the wild, put back into the footage.
+
+    Segment k (keyframe k to k + 1) is composited into keyframe k's original frame with the
+    fitted character painted out (:func:`~neuralpuppet.wild.crops.remove_character`), at a
+    crop interpolated between the two keyframes' crops, so the character moves along the
+    path between its two boxes. Writes ``composite/`` (PNG), ``composite.gif`` / ``.mp4``.
+    """
+    import numpy as np
+    import torch
+
+    from neuralpuppet.apps import export
+    from neuralpuppet.wild.crops import composite_into, interpolate_transforms, remove_character
+
+    T, seg = len(seq), steps + 1
+    key_pos = list(range(0, T, seg))  # sequence index of each keyframe
+    with torch.no_grad():
+        cover = model.renderer(res.vertices[key_pos].to(model.device), model.canvas_size,
+                               background=None).mask[:, 0].cpu().numpy()
+    plates = [remove_character(originals[k], cover[k], transforms[k]) for k in range(len(originals) - 1)]
+    frames = []
+    for t in range(T):
+        k = min(t // seg, len(originals) - 2)
+        u = (t - k * seg) / seg
+        tr = interpolate_transforms(transforms[k], transforms[k + 1], u)
+        frames.append(composite_into(plates[k], seq[t], tr))
+    comp = np.stack(frames)  # (T, H, W, 3)
+    rgba = np.concatenate([comp, np.full(comp.shape[:3] + (1,), 255, np.uint8)], axis=3)
+    written = []
+    if "png" in formats:
+        export.write_png_sequence(out / "composite", rgba)
+        written.append(str(out / "composite"))
+    if "gif" in formats:
+        written.append(str(export.write_gif(out / "composite.gif", rgba, fps, loop, (0, 0, 0))))
+    if "mp4" in formats:
+        written.append(str(export.write_mp4(out / "composite.mp4", rgba, fps, loop, background=(0, 0, 0))))
+    return written
 
 
 def _formats(text: str, explicit: bool) -> list[str]:
@@ -57,6 +108,7 @@ def run(args) -> int:
     from neuralpuppet.errors import InputError
     from neuralpuppet.pipeline import Pipeline
     from neuralpuppet.utils.io import write_image, write_json
+    from neuralpuppet.wild.data import crops_for_images, is_wild_run
 
     formats = _formats(args.format, True)
     if len(args.keyframes) < 2:
@@ -75,8 +127,17 @@ def run(args) -> int:
     pipe = Pipeline(args.run, device=args.device)
     model = pipe.model
     S = model.canvas_size
-    keys = [load_run_image(model, p) for p in args.keyframes]
-    x = torch.cat([k.image for k in keys])
+    wild = is_wild_run(args.run)
+    if not wild and (args.boxes is not None or args.track is not None):
+        raise InputError(f"{args.run}: --boxes / --track are for runs trained --in-the-wild")
+    if wild:  # keyframes are original frames: crop them as the run's frames were cropped
+        originals, transforms, crops = crops_for_images(args.run, list(args.keyframes), boxes=args.boxes,
+                                                        track=args.track, on_lost=args.on_lost)
+        x = torch.from_numpy(crops).permute(0, 3, 1, 2).float().div(255.0).to(model.device)
+        keys = list(args.keyframes)
+    else:
+        keys = [load_run_image(model, p) for p in args.keyframes]
+        x = torch.cat([k.image for k in keys])
     train_x = train_idx = None
     names: tuple[str, ...] = ()
     if not args.no_nearest:
@@ -131,8 +192,12 @@ def run(args) -> int:
                     labels.append(f"#{int(res.nearest_train_index[t])} d={float(res.nearest_distance[t]):.1f}")
     write_image(out / "contact.png", contact_sheet(tiles, columns=min(band, T), labels=labels))
     written.append(str(out / "contact.png"))
+    if wild:
+        written += _composite_wild(model, res, seq_canvas(model, res, want_gen), originals, transforms,
+                                   args.steps, out, formats, args.fps, args.loop)
     seg = args.steps + 1
     doc = {"run": str(args.run), "keyframes": [str(p) for p in args.keyframes], "steps": args.steps,
+           "in_the_wild": wild,
            "fps": args.fps, "loop": args.loop, "size": int(seq.shape[1]),
            "frames_exported": "generated" if (want_gen is not False and res.generated is not None) else "rendered",
            "frames": []}

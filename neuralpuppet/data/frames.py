@@ -381,6 +381,19 @@ def _iter_sheet(path: Path, grid: SheetGrid) -> Iterator[RawFrame]:
                 yield f"{path.name}[r{r}c{c}]", np.ascontiguousarray(cell), (c * cw, r * ch)
 
 
+def iter_source_frames(source: str | Path) -> Iterator[RawFrame]:
+    """The frames of a folder, video, GIF or image, unscaled and in order, as the loader reads them.
+
+    Yields ``(name, (H, W, C) uint8 frame, ...)`` records (:data:`RawFrame`); used where
+    the original frames are needed, e.g. to crop characters in the wild.
+
+    Raises:
+        InputError: a missing source or one that cannot be read.
+    """
+    frames_of, _ = _make_source(Path(source), None)
+    yield from frames_of()
+
+
 def _make_source(source: Path, grid: SheetGrid | None) -> tuple[Callable[[], Iterator[RawFrame]], str]:
     """A re-iterable frame source (frames are streamed twice: bounding boxes, then warping)."""
     if not source.exists():

@@ -108,6 +108,8 @@ class Evaluation:
         truth: (n, S, S, 3) uint8 test frames.
         recon: method key -> (n, S, S, 3) uint8 reconstructions of the test frames.
         names: (n,) test-frame names.
+        in_frame: runs in the wild only: test frames in the original footage, with our
+            rendering composited back through each crop's transform.
     """
 
     results: dict
@@ -115,6 +117,8 @@ class Evaluation:
     recon: dict[str, np.ndarray]
     names: list[str]
     overlays: np.ndarray | None = field(default=None, repr=False)
+    #: runs in the wild: [(name, original frame, ours composited into it)] for the sheet frames
+    in_frame: list | None = field(default=None, repr=False)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -282,6 +286,10 @@ def evaluate_run(run_dir: str | Path, frames: str | Path | None = None, ground_t
             recon["generated"] = to_uint8(refine_images(pipe.generator, rendered.to(model.device)))
     timing["ours_s"] = time.perf_counter() - t0
     _log(f"ours: fitted {len(test)} test frames in {timing['ours_s']:.1f} s", progress)
+    in_frame, in_frame_note = None, None
+    if "wild" in cfg:
+        in_frame, in_frame_note = _composite_in_frames(run_dir, cfg["wild"], model, verts, test, st.sheet_frames)
+        _log(f"in the wild: {in_frame_note}", progress)
 
     # ---- flow baselines: warp the reference to each test frame
     for method in st.flow_methods:
@@ -364,10 +372,11 @@ def evaluate_run(run_dir: str | Path, frames: str | Path | None = None, ground_t
                                "correspondence": "q + flow(A -> B)(q), flow bilinearly interpolated"},
                       "dae": dae_info, "pwc_net": PWC_NOTE},
         "paper": {"table1": T.PAPER_TABLE1, "table2": T.PAPER_TABLE2},
+        "in_the_wild": None if "wild" not in cfg else {"note": in_frame_note, "crops": cfg["wild"].get("crops")},
         "settings": asdict(st),
         "timing_s": {**timing, "total": time.perf_counter() - t_start},
     }
-    return Evaluation(_clean(results), truth, recon, names)
+    return Evaluation(_clean(results), truth, recon, names, in_frame=in_frame)
 
 
 def _run_history(run_dir: Path) -> list[dict]:
@@ -481,6 +490,33 @@ def _sheet_indices(n: int, k: int) -> np.ndarray:
     return np.unique(np.linspace(0, n - 1, min(n, k)).round().astype(int))
 
 
+def _composite_in_frames(run_dir: Path, wild: dict, model, verts, test, k: int):
+    """Runs in the wild: ([(name, original, composite)], note) for k test frames.
+
+    The original footage is read from where training read it (``config.json``'s
+    ``wild.source``); when it has moved, the sheet is skipped and the note says so.
+    """
+    import torch
+
+    from neuralpuppet.wild.crops import composite_into
+    from neuralpuppet.wild.data import load_run_crops, read_raw_frames
+
+    rec = load_run_crops(run_dir)
+    source = wild.get("source")
+    if rec is None or not source or not Path(source).exists():
+        return None, f"original footage not found ({source}): no composites"
+    sel = [int(test[i]) for i in _sheet_indices(len(test), k)]
+    raw = read_raw_frames(source)
+    if len(raw) != len(rec.transforms):
+        return None, f"{source} now has {len(raw)} frames, the run was cropped from {len(rec.transforms)}: no composites"
+    pos = {int(t): j for j, t in enumerate(test)}
+    with torch.no_grad():
+        rgba = model.renderer(verts[[pos[i] for i in sel]].to(model.device), model.canvas_size,
+                              background=None).rgba.permute(0, 2, 3, 1).cpu().numpy()  # premultiplied
+    out = [(raw[i][0], raw[i][1], composite_into(raw[i][1], rgba[j], rec.transforms[i])) for j, i in enumerate(sel)]
+    return out, f"{len(out)} test frames composited back into {source}"
+
+
 def report_images(ev: Evaluation) -> dict[str, tuple[str, np.ndarray]]:
     """file name -> (caption, (H, W, 3) uint8): the report's pictures."""
     from neuralpuppet.data.contact import contact_sheet
@@ -516,6 +552,13 @@ def report_images(ev: Evaluation) -> dict[str, tuple[str, np.ndarray]]:
         labels += [w["frame"], f"ours {w['l2']:.0f}", "|difference|"]
     out["sheet_worst.png"] = (f"The five test frames ours ({ours}) reconstructs worst: input, ours, "
                               "absolute difference (dark = large).", contact_sheet(tiles, columns=3, labels=labels))
+    if ev.in_frame:
+        tiles, labels = [], []
+        for name, orig, comp in ev.in_frame:
+            tiles += [_upscale(orig), _upscale(comp)]
+            labels += [name, "ours, in the frame"]
+        out["sheet_in_frame.png"] = ("In the wild: test frames of the original footage and ours rendered back into "
+                                     "them through each crop's transform.", contact_sheet(tiles, columns=2, labels=labels))
     return out
 
 

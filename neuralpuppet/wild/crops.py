@@ -327,3 +327,49 @@ class WildCrops:
                        settings=dict(d.get("settings", {})))
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"not a crops record ({exc.__class__.__name__}: {exc})") from None
+
+
+def interpolate_transforms(a: CanvasTransform, b: CanvasTransform, t: float) -> CanvasTransform:
+    """The crop between two crops: box centre and box size interpolated linearly, t in [0, 1].
+
+    The box of a transform is the original-frame square that fills the canvas: centre
+    c = (S / 2 - offset) / scale, side S / scale.
+    """
+    if a.canvas_size != b.canvas_size:
+        raise InputError(f"crops of different canvases ({a.canvas_size} and {b.canvas_size})")
+    S = a.canvas_size
+    ca = (S / 2 - np.asarray(a.offset, np.float64)) / a.scale
+    cb = (S / 2 - np.asarray(b.offset, np.float64)) / b.scale
+    side = (1 - t) * S / a.scale + t * S / b.scale
+    c = (1 - t) * ca + t * cb
+    scale = S / side
+    off = S / 2 - scale * c
+    return CanvasTransform(float(scale), (float(off[0]), float(off[1])), S)
+
+
+def remove_character(frame: np.ndarray, coverage: np.ndarray, transform: CanvasTransform,
+                     grow_px: int = 3, radius: int = 5) -> np.ndarray:
+    """A clean plate: the frame with the fitted character painted out.
+
+    The coverage R(V, F, I^1) of the fit (canvas) is mapped into the frame, grown by
+    ``grow_px`` original pixels (outlines and antialiasing) and filled by OpenCV's inpainting
+    (Telea's fast marching method), so new poses can be composited without the old one showing.
+
+    Args:
+        frame: (H, W, 3) uint8.
+        coverage: (S, S) float in [0, 1], the fit's rendered coverage on the canvas.
+        transform: the frame's original -> canvas transform.
+
+    Returns:
+        (H, W, 3) uint8.
+    """
+    H, W = frame.shape[:2]
+    cov = cv2.warpAffine(np.asarray(coverage, np.float32), _inverse_index_matrix(transform), (W, H),
+                         flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    hole = (cov > 0.05).astype(np.uint8)
+    if grow_px > 0:
+        k = 2 * int(grow_px) + 1
+        hole = cv2.dilate(hole, np.ones((k, k), np.uint8))
+    if not hole.any():
+        return np.ascontiguousarray(frame[..., :3]).copy()
+    return cv2.inpaint(np.ascontiguousarray(frame[..., :3]), hole, radius, cv2.INPAINT_TELEA)

@@ -39,13 +39,12 @@ def read_raw_frames(source: str | Path, max_frames: int | None = None) -> list[t
 
     Frames with transparency are composited over black.
     """
-    from neuralpuppet.data.frames import _make_source  # the loader's own reader (folder, video, GIF)
+    from neuralpuppet.data.frames import iter_source_frames  # the loader's own reader (folder, video, GIF)
 
-    frames_of, _ = _make_source(Path(source), None)
     out = []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FrameWarning)
-        for i, (name, frame, _) in enumerate(frames_of()):
+        for i, (name, frame, _) in enumerate(iter_source_frames(source)):
             if max_frames is not None and i >= max_frames:
                 break
             if frame.ndim == 2:
