@@ -14,7 +14,8 @@ with the paper's 70/30 split. Reported on the test frames, against the ground tr
 
 and the same for the rest pose (``rest_``, no deformation), for direct per-frame optimisation
 of the vertices with the same losses and schedule (``direct_``, no network), and for the
-network followed by test-time refinement of z (``ttr_``) and of the vertices (``ttrv_``).
+network followed by test-time refinement of z (``ttr_``), of the vertices (``ttrv_``) and by
+the limb search with vertex steps (``search_``, :mod:`neuralpuppet.deform.search`).
 
     .venv/bin/python benchmarks/deform_synth.py [--json] [--steps 3000] [--frames 80] [--out DIR]
 """
@@ -78,6 +79,8 @@ def main(argv=None) -> int:
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--edge-length", type=float, default=8.0)
     ap.add_argument("--no-part-rigid", action="store_true")
+    ap.add_argument("--search-at", default="0.3,0.5,0.7",
+                    help="limb search during training at these fractions ('none': the paper's training alone)")
     ap.add_argument("--mask-weight", type=float, default=1.0)
     ap.add_argument("--direct-steps", type=int, default=400)
     ap.add_argument("--ttr-steps", type=int, default=30)
@@ -100,8 +103,9 @@ def main(argv=None) -> int:
     frames = load_frames(char_dir / "frames", canvas_size=S)
     # (N, V, 2) true vertices in canvas pixels (frames are fitted into the canvas by one transform)
     truth_all = gt_vertices(puppet.vertices, puppet.vertex_part, char.affines, frames.transform)
+    search_at = () if args.search_at.strip().lower() == "none" else tuple(float(f) for f in args.search_at.split(","))
     tc = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, preview_every=max(1, args.steps // 6),
-                     checkpoint_every=max(1, args.steps // 6))
+                     checkpoint_every=max(1, args.steps // 6), search_at=search_at)
     mc = DeformConfig(canvas_size=S, part_rigid=not args.no_part_rigid)
     res = train_deformation(puppet, frames, run_dir, mc, tc, LossWeights(mask=args.mask_weight),
                             frames_source=str(char_dir / "frames"), frames_load={"canvas_size": S},
@@ -114,7 +118,7 @@ def main(argv=None) -> int:
     out = {"character": f"synth seed {args.seed}, {args.frames} frames, {S} px, effects: {args.effects or 'none'}, "
                         f"global motion: {'off' if args.no_global_motion else 'on'}",
            "vertices": puppet.num_vertices, "triangles": puppet.num_faces, "test_frames": int(len(test)),
-           "steps": args.steps, "train_seconds": res.train_seconds}
+           "steps": args.steps, "search_at": list(search_at), "train_seconds": res.train_seconds}
     rows = {}
     rest = model.network.decoder.rest.detach()[None].repeat(len(x), 1, 1)
     rows["rest_"] = measure(model, rest, truth, m, S)
@@ -123,6 +127,10 @@ def main(argv=None) -> int:
     rows["ttr_"] = measure(model, fit_frames(model, x, m, refine_steps=args.ttr_steps, refine="z").vertices, truth, m, S)
     out["ttr_seconds_per_frame"] = (time.perf_counter() - t) / len(x)
     rows["ttrv_"] = measure(model, fit_frames(model, x, m, refine_steps=args.ttr_steps, refine="vertices").vertices, truth, m, S)
+    t = time.perf_counter()
+    rows["search_"] = measure(model, fit_frames(model, x, m, refine_steps=args.ttr_steps, refine="search").vertices,
+                              truth, m, S)
+    out["search_seconds_per_frame"] = (time.perf_counter() - t) / len(x)
     t = time.perf_counter()
     rows["direct_"] = measure(model, direct_optimisation(model, x, m, args.direct_steps), truth, m, S)
     out["direct_seconds_per_frame"] = (time.perf_counter() - t) / len(x)
@@ -138,7 +146,8 @@ def main(argv=None) -> int:
               f"{args.steps} steps in {res.train_seconds:.0f} s")
         print(f"{'method':<28}{'vertex err %':>13}{'PCK@0.05':>10}{'IoU':>8}{'pair PCK@0.05':>15}")
         names = {"rest_": "rest pose", "": "network", "ttr_": f"network + {args.ttr_steps} z steps",
-                 "ttrv_": f"network + {args.ttr_steps} vertex steps", "direct_": f"direct ({args.direct_steps} steps)"}
+                 "ttrv_": f"network + {args.ttr_steps} vertex steps",
+                 "search_": f"network + limb search ({args.ttr_steps} steps)", "direct_": f"direct ({args.direct_steps} steps)"}
         for prefix, name in names.items():
             print(f"{name:<28}{out[prefix + 'vertex_error_pct']:>13.2f}{out[prefix + 'pck_005']:>10.3f}"
                   f"{out[prefix + 'iou']:>8.3f}{out.get(prefix + 'pair_pck_005', float('nan')):>15.3f}")

@@ -98,6 +98,8 @@ class Pipeline:
                 generated = refine_images(self.generator, rendered)
         return PipelineOutput(vertices, rendered, generated)
 
-    def __call__(self, images: torch.Tensor, masks: torch.Tensor | None = None, refine_steps: int = 0) -> PipelineOutput:
-        fit = fit_frames(self.model, images.to(self.model.device), masks, refine_steps=refine_steps)
+    def __call__(self, images: torch.Tensor, masks: torch.Tensor | None = None, refine_steps: int = 0,
+                 refine: str = "z") -> PipelineOutput:
+        """Fit, render and refine; ``refine_steps`` / ``refine`` as :func:`~neuralpuppet.deform.fit.fit_frames`."""
+        fit = fit_frames(self.model, images.to(self.model.device), masks, refine_steps=refine_steps, refine=refine)
         return self.from_vertices(fit.vertices)

@@ -81,6 +81,11 @@ def test_resume_after_kill_matches_uninterrupted_run(character, tmp_path):
     for (k, a), (_, b) in zip(full.model.network.state_dict().items(), resumed.model.network.state_dict().items()):
         torch.testing.assert_close(a, b, rtol=0, atol=0, msg=k)
     assert [h["total"] for h in full.history] == [h["total"] for h in resumed.history]
+    # the limb search ran at 30 / 50 / 70 % (steps 2, 4, 6) in both, and its pseudo-targets,
+    # found before the kill at step 3, came back from the checkpoint
+    assert [h["search_step"] for h in full.history if "search_step" in h] == [2, 4, 6]
+    assert [h["search_step"] for h in resumed.history if "search_step" in h] == [2, 4, 6]
+    assert ckpt["pseudo_targets"].shape == (len(ckpt["pseudo_active"]), puppet.num_vertices, 2)
 
 
 def test_bad_runs_give_clear_errors(character, tmp_path):
@@ -112,7 +117,7 @@ def test_nan_loss_stops_with_step_and_last_good_checkpoint(character, tmp_path, 
         return terms
 
     monkeypatch.setattr(train_mod, "deformation_loss", poisoned)
-    tc = TrainConfig(steps=10, batch_size=4, preview_every=100, checkpoint_every=2)
+    tc = TrainConfig(steps=10, batch_size=4, preview_every=100, checkpoint_every=2, search_at=())  # training loss calls only
     with pytest.raises(TrainingError, match=r"at step 4 .*last good checkpoint: .*checkpoint.pt"):
         train_deformation(puppet, frames, tmp_path / "run", small_model(), tc, progress=False)
     state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)

@@ -17,8 +17,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("run", type=Path, help="run folder from `neuralpuppet train`")
     p.add_argument("images", type=Path, nargs="+", help="frames to fit (PNG, JPEG, WebP)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--refine-steps", type=int, default=0, help="test-time refinement steps (0: network only)")
-    p.add_argument("--refine", choices=("z", "vertices"), default="z", help="what test-time refinement optimises")
+    p.add_argument("--refine-steps", type=int, default=0,
+                   help="test-time refinement steps (0: network only; with --refine search, vertex steps per round)")
+    p.add_argument("--refine", choices=("z", "vertices", "search"), default="z",
+                   help="what test-time refinement optimises: z, the vertices, or search (limb rotations about "
+                   "their hinges, then vertex steps: for limbs stuck in a wrong pose)")
     p.add_argument("--device", default="cpu")
     add_wild_options(p, "IMAGES")
     p.set_defaults(func=run)
@@ -76,7 +79,7 @@ def run(args) -> int:
             print(f"warning: {path}: size {probe.source_sizes[0][0]}x{probe.source_sizes[0][1]} differs from the "
                   f"training frames; fitted into the canvas on its own", file=sys.stderr)
         x, m = to_tensor(frames, device=model.device)
-        out = pipe(x, m, refine_steps=args.refine_steps) if args.refine_steps else pipe(x, m)
+        out = pipe(x, m, refine_steps=args.refine_steps, refine=args.refine)
         verts = out.vertices
         with torch.no_grad():
             rgba = model.renderer(verts, S, background=None).rgba
@@ -100,7 +103,8 @@ def run(args) -> int:
             "canvas_size": S,
             "transform": transform.to_dict(),
         })
-    write_json(args.out / "fit.json", {"run": str(args.run), "refine_steps": args.refine_steps, "frames": records})
+    write_json(args.out / "fit.json", {"run": str(args.run), "refine_steps": args.refine_steps, "refine": args.refine,
+                                       "frames": records})
     write_image(args.out / "sheet.png", contact_sheet(tiles, columns=3, labels=labels))
     print(f"fitted {len(records)} frame(s): {args.out / 'fit.json'}, {args.out / 'sheet.png'}", file=sys.stderr)
     return 0
@@ -125,7 +129,7 @@ def _run_wild(args, pipe) -> int:
     x = torch.from_numpy(crops).permute(0, 3, 1, 2).float().div(255.0).to(model.device)
     records, tiles, labels = [], [], []
     for i, path in enumerate(args.images):
-        out = pipe(x[i:i + 1], None, refine_steps=args.refine_steps) if args.refine_steps else pipe(x[i:i + 1])
+        out = pipe(x[i:i + 1], None, refine_steps=args.refine_steps, refine=args.refine)
         verts = out.vertices
         with torch.no_grad():
             r = model.renderer(verts, S, background=None)

@@ -31,6 +31,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     p.add_argument("--resume", action="store_true", help="continue a run from its last checkpoint")
     p.add_argument("--tensorboard", action="store_true", help="also log to RUN/tensorboard")
+    p.add_argument("--search-at", default="0.3,0.5,0.7", metavar="F,F,...",
+                   help="fractions of training at which the limb search (rotations of each part about its hinge) "
+                   "gives frames stuck in a wrong pose pseudo-targets (default 0.3,0.5,0.7; 'none' for the "
+                   "paper's training alone)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     w = p.add_argument_group("characters in the wild (paper 4.4)")
     w.add_argument("--in-the-wild", action="store_true",
@@ -73,8 +77,19 @@ def _model_and_train_config(args, size: int):
         return mc, None
     tc = TrainConfig(steps=args.steps if args.steps is not None else 3000, batch_size=args.batch_size, lr=args.lr,
                      seed=args.seed, preview_every=args.preview_every, checkpoint_every=args.checkpoint_every,
-                     tensorboard=args.tensorboard)
+                     tensorboard=args.tensorboard, search_at=_fractions(args.search_at))
     return mc, tc
+
+
+def _fractions(text: str) -> tuple[float, ...]:
+    from neuralpuppet.errors import InputError
+
+    if text.strip().lower() in ("none", "off", ""):
+        return ()
+    try:
+        return tuple(float(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise InputError(f"--search-at: comma-separated fractions of training, got {text!r}") from None
 
 
 def run_deform_stage(args) -> None:

@@ -3,7 +3,10 @@
 Test-time refinement (beyond the paper): starting from the network's prediction
 v = D(E(x)), a few Adam steps on the latent z (the fit stays on the learned pose manifold)
 or on the vertices directly (freer, can fix what the network missed), with the same loss
-as training (Eq. 4, full resolution).
+as training (Eq. 4, full resolution); or ``refine="search"``: two rounds of the limb search
+(:mod:`neuralpuppet.deform.search`: discrete rotations of each part about its hinge, kept where
+they lower the loss) each followed by ``refine_steps`` vertex steps, which gets limbs out of
+the minima that gradients cannot leave (an arm fitted down by the side that is drawn raised).
 """
 
 from __future__ import annotations
@@ -31,17 +34,22 @@ def fit_frames(model, images: torch.Tensor, masks: torch.Tensor | None = None, r
         model: a :class:`~neuralpuppet.deform.train.DeformationModel`.
         images: (B, 3, S, S) float in [0, 1] on the model's device.
         masks: (B, 1, S, S) foreground masks or None (the mask term is then skipped).
-        refine_steps: 0 for the network's prediction alone.
-        refine: "z" or "vertices".
+        refine_steps: 0 for the network's prediction alone ("z", "vertices"); for "search",
+            the vertex steps after each search round (0: the search alone).
+        refine: "z", "vertices" or "search".
         lr: Adam step size; default 1e-2 for z, 2e-3 (about 1/4 pixel at 128 px) for vertices.
     """
-    if refine not in ("z", "vertices"):
-        raise InputError(f"refine must be 'z' or 'vertices', got {refine!r}")
+    if refine not in ("z", "vertices", "search"):
+        raise InputError(f"refine must be 'z', 'vertices' or 'search', got {refine!r}")
     net = model.network
     net.eval()
     with torch.no_grad():
         z = net.encode(images)
         verts = net.decode(z)
+    if refine == "search":
+        from neuralpuppet.deform.search import search_and_refine
+
+        return FitResult(search_and_refine(model, verts, images, masks, refine_steps=max(0, refine_steps)), z)
     if refine_steps <= 0:
         return FitResult(verts, z)
     for p in net.parameters():

@@ -133,7 +133,8 @@ def level_weights(progress: float, num_levels: int, coarse_fraction: float) -> l
     return [max(0.0, 1.0 - abs(level - pos)) for level in range(num_levels)]
 
 
-def reconstruction_loss(rendered: torch.Tensor, target: torch.Tensor, weights: list[float] | None = None) -> torch.Tensor:
+def reconstruction_loss(rendered: torch.Tensor, target: torch.Tensor, weights: list[float] | None = None,
+                        per_frame: bool = False) -> torch.Tensor:
     """L_rec of Eq. 1, per image summed over a 128 x 128 reference canvas, averaged over the batch.
 
     Args:
@@ -141,18 +142,21 @@ def reconstruction_loss(rendered: torch.Tensor, target: torch.Tensor, weights: l
         target: (B, C, H, W) in [0, 1].
         weights: per pyramid level (see :func:`level_weights`); None is full resolution only.
 
+        per_frame: return the (B,) per-image values instead of their mean.
+
     Returns:
-        scalar tensor.
+        scalar tensor, or (B,).
     """
     weights = weights or [1.0]
     scale = rendered.shape[1] * REFERENCE_PIXELS
     levels = len(weights) - 1
-    total = rendered.new_zeros(())
+    total = rendered.new_zeros(rendered.shape[0] if per_frame else ())
     needed = [w > 0 for w in weights]
     pr, pt = pyramid(rendered, levels, needed), pyramid(target, levels, needed)
     for w, r, t in zip(weights, pr, pt):
         if w > 0 and r is not None:
-            total = total + w * scale * F.mse_loss(r, t)
+            err = ((r - t) ** 2).mean(dim=(1, 2, 3)) if per_frame else F.mse_loss(r, t)
+            total = total + w * scale * err
     return total
 
 
@@ -164,7 +168,7 @@ def coverage_area(mask: torch.Tensor) -> torch.Tensor:
 
 def masked_reconstruction_loss(rendered_black: torch.Tensor, mask: torch.Tensor, target: torch.Tensor,
                                rest_area: torch.Tensor | float, weights: list[float] | None = None,
-                               min_area: float = 1.0) -> torch.Tensor:
+                               min_area: float = 1.0, per_frame: bool = False) -> torch.Tensor:
     """L_rec^masked of Eq. 10, scaled to L_rec's units, averaged over the batch.
 
     Per image: ``rest_area * ||x * m - r||^2 / sum(m)``, the squared error summed over pixels
@@ -194,17 +198,19 @@ def masked_reconstruction_loss(rendered_black: torch.Tensor, mask: torch.Tensor,
     for w, r, t in zip(weights, pr, pt):
         if w > 0 and r is not None:
             per_image = per_image + w * C * ((r - t) ** 2).mean(dim=(1, 2, 3))
-    return (per_image * rest_area / frac).mean()
+    per_image = per_image * rest_area / frac
+    return per_image if per_frame else per_image.mean()
 
 
-def area_loss(mask: torch.Tensor, rest_area: torch.Tensor | float) -> torch.Tensor:
+def area_loss(mask: torch.Tensor, rest_area: torch.Tensor | float, per_frame: bool = False) -> torch.Tensor:
     """L_area of Eq. 11: ``|sum R(V_pred, F, I^1) - A_init|^2``, areas in reference-canvas pixels, batch mean.
 
     Args:
         mask: (B, 1, H, W) coverage R(V_pred, F, I^1).
         rest_area: A_init = sum R(V_init, F, I^1), scalar, reference-canvas pixels.
     """
-    return ((coverage_area(mask) - rest_area) ** 2).mean()
+    per_image = (coverage_area(mask) - rest_area) ** 2
+    return per_image if per_frame else per_image.mean()
 
 
 @dataclass
@@ -217,11 +223,14 @@ class LossTerms:
     joints: torch.Tensor
     mask: torch.Tensor
     area: torch.Tensor | None = None
+    pseudo: torch.Tensor | None = None  # the limb search's pseudo-target term (training only, beyond the paper)
 
     def items(self) -> dict[str, float]:
         out = {k: float(getattr(self, k).detach()) for k in ("total", "rec", "reg", "joints", "mask")}
         if self.area is not None:
             out["area"] = float(self.area.detach())
+        if self.pseudo is not None:
+            out["pseudo"] = float(self.pseudo.detach())
         return out
 
 
@@ -236,6 +245,7 @@ def deformation_loss(
     weights: LossWeights,
     progress: float = 1.0,
     rest_area: torch.Tensor | float | None = None,
+    per_frame: bool = False,
 ) -> LossTerms:
     """L_total of Eq. 4 (plus the optional mask term), or with ``weights.masked`` Eq. 10 + Eq. 11.
 
@@ -250,23 +260,27 @@ def deformation_loss(
         joints: (J, 2) int64 joint vertex pairs.
         progress: training progress in [0, 1] (drives the coarse-to-fine schedule).
         rest_area: A_init of Eq. 11 in reference-canvas pixels (needed when masked).
+        per_frame: every term as (B,) per-frame values instead of batch means.
     """
+    pf = per_frame
     lw = level_weights(progress, weights.pyramid_levels + 1, weights.coarse_fraction)
     if weights.masked:
         if rest_area is None:
             raise InputError("masked (in-the-wild) loss needs rest_area, the rest pose's coverage area")
-        rec = masked_reconstruction_loss(rendered_rgb, rendered_mask, frames, rest_area, lw)
-        area = area_loss(rendered_mask, rest_area)
+        rec = masked_reconstruction_loss(rendered_rgb, rendered_mask, frames, rest_area, lw, per_frame=pf)
+        area = area_loss(rendered_mask, rest_area, per_frame=pf)
     else:
-        rec = reconstruction_loss(rendered_rgb, frames, lw)
+        rec = reconstruction_loss(rendered_rgb, frames, lw, per_frame=pf)
         area = None
     v_nmr = nmr_coordinates(vertices)
-    reg = arap_energy(arap, v_nmr, reduction="sum").mean()
-    jl = joints_energy(v_nmr, joints).mean()
+    reg = arap_energy(arap, v_nmr, reduction="sum")
+    jl = joints_energy(v_nmr, joints)
+    if not pf:
+        reg, jl = reg.mean(), jl.mean()
     if frame_masks is not None and weights.mask > 0 and not weights.masked:
-        mk = reconstruction_loss(rendered_mask, frame_masks, lw)
+        mk = reconstruction_loss(rendered_mask, frame_masks, lw, per_frame=pf)
     else:
-        mk = rec.new_zeros(())
+        mk = torch.zeros_like(rec)
     total = rec + weights.reg * reg + weights.joints * jl + weights.mask * mk
     if area is not None:
         total = total + weights.area * area

@@ -53,6 +53,17 @@ class TrainConfig:
         preview_every: write a preview PNG and the loss plot every so many steps.
         checkpoint_every: write a checkpoint every so many steps (and at the end).
         tensorboard: also log scalars to RUN/tensorboard (needs the tensorboard package).
+        search_at: fractions of training at which the limb search
+            (:mod:`neuralpuppet.deform.search`, beyond the paper) is run on the network's fits
+            of every training frame; where it lowers a frame's loss by more than
+            ``search_min_gain`` (relative), the found vertices become that frame's
+            pseudo-target until the next search. Empty: off (the paper's training).
+        search_steps: vertex steps after each of the search's two rounds.
+        search_min_gain: relative loss drop that makes a search result a pseudo-target.
+        pseudo_weight: weight of the pseudo-target term, mean squared vertex distance in
+            pixels of the 128 x 128 reference canvas (a frame whose arm is 36 px off adds
+            about 160 x weight, L_rec of such a frame is about 1000); it decays linearly to 0
+            at the next search (or the end), so training ends on the paper's loss alone.
     """
 
     steps: int = 3000
@@ -65,6 +76,10 @@ class TrainConfig:
     preview_every: int = 250
     checkpoint_every: int = 250
     tensorboard: bool = False
+    search_at: tuple[float, ...] = (0.3, 0.5, 0.7)
+    search_steps: int = 30
+    search_min_gain: float = 0.02
+    pseudo_weight: float = 10.0
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "preview_every", "checkpoint_every"):
@@ -72,6 +87,15 @@ class TrainConfig:
                 raise InputError(f"{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
         if not self.lr > 0:
             raise InputError(f"lr must be positive, got {self.lr}")
+        object.__setattr__(self, "search_at", tuple(float(f) for f in self.search_at))
+        if any(not 0.0 < f < 1.0 for f in self.search_at):
+            raise InputError(f"search_at: fractions of training strictly between 0 and 1, got {list(self.search_at)}")
+        if self.search_steps < 0 or self.pseudo_weight < 0 or self.search_min_gain < 0:
+            raise InputError("search_steps, search_min_gain and pseudo_weight must be >= 0")
+
+    def search_steps_at(self) -> list[int]:
+        """The optimisation steps (0-based) before which the limb search runs."""
+        return sorted({max(1, int(round(f * self.steps))) for f in self.search_at if int(round(f * self.steps)) < self.steps})
 
     def lr_at(self, step: int) -> float:
         """Learning rate for optimisation step ``step`` (0-based): warm-up then cosine."""
@@ -136,6 +160,14 @@ class DeformationModel:
         return deformation_loss(out.rgba[:, :3], out.mask, frames, masks, vertices, self.arap,
                                 self.joints, self.loss_weights, progress, rest_area=self.rest_area)
 
+    @torch.no_grad()
+    def frame_losses(self, vertices, frames, masks) -> torch.Tensor:
+        """(B,) the full-resolution loss of Eq. 4 (progress 1) of each frame on its own."""
+        bg = (0.0, 0.0, 0.0) if self.loss_weights.masked else self.background
+        out = self.renderer(vertices, self.canvas_size, background=bg)
+        return deformation_loss(out.rgba[:, :3], out.mask, frames, masks, vertices, self.arap, self.joints,
+                                self.loss_weights, 1.0, rest_area=self.rest_area, per_frame=True).total
+
 
 def build_model(puppet: Puppet, transform: CanvasTransform, source_size, model_config: DeformConfig,
                 loss_weights: LossWeights, background=(1.0, 1.0, 1.0), device="cpu") -> DeformationModel:
@@ -187,8 +219,11 @@ def _set_rng_state(state: dict, gen: torch.Generator) -> None:
 
 
 def save_checkpoint(run_dir: Path, model: DeformationModel, optimizer, step: int, history: list[dict],
-                    gen: torch.Generator, extra: dict | None = None) -> Path:
-    """Write RUN/checkpoint.pt atomically (a temporary file renamed into place)."""
+                    gen: torch.Generator, extra: dict | None = None, tensors: dict | None = None) -> Path:
+    """Write RUN/checkpoint.pt atomically (a temporary file renamed into place).
+
+    ``tensors``: more named tensors to keep (the limb search's pseudo-targets).
+    """
     state = {
         "format": "neuralpuppet.deform.checkpoint",
         "version": 1,
@@ -199,6 +234,7 @@ def save_checkpoint(run_dir: Path, model: DeformationModel, optimizer, step: int
         "rng": _rng_state(gen),
         "history": json.dumps(history),
         "extra": json.dumps(extra or {}),
+        **(tensors or {}),
     }
     with atomic_path(run_dir / CHECKPOINT) as tmp:
         torch.save(state, tmp)
@@ -221,6 +257,29 @@ def load_checkpoint(run_dir: Path, puppet: Puppet, map_location="cpu") -> dict:
             f"given puppet {puppet.content_hash()[:12]}); train a new run for this puppet"
         )
     return state
+
+
+#: pixels per unit of normalised coordinates in the pseudo-target term (128 px reference canvas)
+REFERENCE_SIDE = 128.0
+
+
+def _search_pseudo_targets(model: DeformationModel, images: torch.Tensor, masks: torch.Tensor,
+                           config: TrainConfig) -> dict:
+    """Run the limb search from the network's fits of the training frames (see TrainConfig)."""
+    import time
+
+    from neuralpuppet.deform.search import search_and_refine
+
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        start = torch.cat([model.network(images[i:i + 32]) for i in range(0, len(images), 32)])
+    before = model.frame_losses(start, images, masks)
+    found = search_and_refine(model, start, images, masks, refine_steps=config.search_steps)
+    after = model.frame_losses(found, images, masks)
+    active = after < before * (1.0 - config.search_min_gain)
+    return {"targets": found.detach(), "active": active, "improved": int(active.sum()),
+            "before": float(before.mean()), "after": float(torch.where(active, after, before).mean()),
+            "seconds": time.perf_counter() - t0}
 
 
 def train_deformation(
@@ -276,7 +335,9 @@ def train_deformation(
     if resume:
         saved = json.loads((run_dir / CONFIG).read_text())
         model_config = DeformConfig.from_dict(saved["model"])
-        train_config = TrainConfig(**{**saved["train"], **({"steps": train_config.steps} if train_config else {})})
+        # runs written before the limb search existed did not search: keep them so
+        train_config = TrainConfig(**{"search_at": (), **saved["train"],
+                                      **({"steps": train_config.steps} if train_config else {})})
         loss_weights = LossWeights(**saved["loss"])
     model_config = model_config or DeformConfig(canvas_size=S)
     train_config = train_config or TrainConfig()
@@ -300,6 +361,9 @@ def train_deformation(
 
     history: list[dict] = []
     start = 0
+    # pseudo-targets of the limb search: (N_train, V, 2) normalised vertices, which frames
+    # have one, and the step range over which their weight decays to 0
+    pseudo = {"targets": None, "active": None, "from": 0, "to": 0}
     if resume:
         state = load_checkpoint(run_dir, puppet, map_location=device)
         net.load_state_dict(state["network"])
@@ -307,6 +371,10 @@ def train_deformation(
         _set_rng_state(state["rng"], gen)
         history = json.loads(state["history"])
         start = int(state["step"])
+        if state.get("pseudo_targets") is not None:
+            p_from, p_to = json.loads(state["extra"]).get("pseudo_span", [0, 0])
+            pseudo = {"targets": state["pseudo_targets"].to(device), "active": state["pseudo_active"].to(device),
+                      "from": int(p_from), "to": int(p_to)}
     else:
         run_dir.mkdir(parents=True, exist_ok=True)
         save_puppet(puppet, run_dir / "puppet")
@@ -349,13 +417,46 @@ def train_deformation(
     last_good = str(run_dir / CHECKPOINT) if has_ckpt and resume else "none yet"
     net.train()
     step = start
+    search_steps = train_config.search_steps_at()
+    row_of = torch.full((len(frames),), -1, dtype=torch.long)
+    row_of[train_t] = torch.arange(len(train_t))
+
+    def save(done: int) -> None:
+        extra = {"pseudo_span": [pseudo["from"], pseudo["to"]]}
+        tensors = None
+        if pseudo["targets"] is not None:
+            tensors = {"pseudo_targets": pseudo["targets"].cpu(), "pseudo_active": pseudo["active"].cpu()}
+        save_checkpoint(run_dir, model, optimizer, done, history, gen, extra=extra, tensors=tensors)
+
     for step in bar:
         for g in optimizer.param_groups:
             g["lr"] = train_config.lr_at(step)
+        if step in search_steps:
+            net.eval()
+            found = _search_pseudo_targets(model, images[train_t], masks[train_t], train_config)
+            net.train()
+            nxt = [s_ for s_ in search_steps if s_ > step]
+            pseudo = {"targets": found["targets"], "active": found["active"], "from": step,
+                      "to": nxt[0] if nxt else train_config.steps}
+            msg = (f"limb search at step {step}: {found['improved']} of {len(train_t)} training frames improved "
+                   f"(mean loss {found['before']:.1f} -> {found['after']:.1f}) in {found['seconds']:.0f} s")
+            if progress:
+                bar.write(msg)
+            history_note = {"search_step": step, "search_improved": found["improved"],
+                            "search_loss_before": found["before"], "search_loss_after": found["after"]}
+        else:
+            history_note = {}
         pick = train_t[torch.randint(len(train_t), (min(train_config.batch_size, len(train_t)),), generator=gen)]
         x, m = images[pick], masks[pick]
         verts = net(x)
         terms = model.loss(verts, x, m, progress=step / train_config.steps)
+        if pseudo["targets"] is not None and step < pseudo["to"]:
+            decay = 1.0 - (step - pseudo["from"]) / max(1, pseudo["to"] - pseudo["from"])
+            rows = row_of[pick].to(pseudo["targets"].device)
+            act = pseudo["active"][rows].to(verts.dtype)  # (B,)
+            d2 = ((verts - pseudo["targets"][rows]) * REFERENCE_SIDE).pow(2).sum(-1).mean(-1)  # (B,) px^2
+            terms.pseudo = train_config.pseudo_weight * decay * (act * d2).mean()
+            terms.total = terms.total + terms.pseudo
         if not torch.isfinite(terms.total):
             raise TrainingError(
                 f"loss became {float(terms.total.detach())} at step {step + 1} ({terms.items()}); "
@@ -365,7 +466,7 @@ def train_deformation(
         terms.total.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), train_config.grad_clip)
         optimizer.step()
-        rec = {"step": step + 1, "lr": optimizer.param_groups[0]["lr"], **terms.items(),
+        rec = {"step": step + 1, "lr": optimizer.param_groups[0]["lr"], **terms.items(), **history_note,
                "seconds": prior_seconds + time.perf_counter() - t0}
         history.append(rec)
         bar.set_postfix(total=f"{rec['total']:.1f}", rec=f"{rec['rec']:.1f}", reg=f"{rec['reg']:.2e}",
@@ -375,7 +476,7 @@ def train_deformation(
                 writer.add_scalar(f"deform/{k}", rec[k], step + 1)
         done = step + 1
         if done % train_config.checkpoint_every == 0 or done == end:
-            save_checkpoint(run_dir, model, optimizer, done, history, gen)
+            save(done)
             last_good = str(run_dir / CHECKPOINT)
         if done % train_config.preview_every == 0 or done == train_config.steps:
             net.eval()

@@ -1,0 +1,102 @@
+"""Limb search (neuralpuppet.deform.search): the tree of parts, rigid subtree rotations,
+per-frame losses, and recovery of a limb rotated far from the fit."""
+
+import numpy as np
+import pytest
+import torch
+
+from neuralpuppet.deform.arap import arap_energy, joints_energy
+from neuralpuppet.deform.fit import fit_frames
+from neuralpuppet.deform.losses import nmr_coordinates
+from neuralpuppet.deform.search import kinematic_tree, limb_search, rotate_about
+from neuralpuppet.deform.train import load_deformation_model
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+@pytest.fixture(scope="module")
+def model(tiny_run):
+    return load_deformation_model(tiny_run["dir"])
+
+
+def _rest(model, B=1):
+    return model.network.decoder.rest.detach()[None].repeat(B, 1, 1)
+
+
+def test_tree_hangs_every_part_from_the_torso(model):
+    P = model.puppet
+    tree = kinematic_tree(P)
+    names = P.part_names
+    assert names[tree.root] == "torso"
+    assert sorted(tree.order) == list(range(len(names)))  # every part reached through joints
+    parent = {names[k]: names[p] for k, p in tree.parent.items() if p is not None}
+    assert parent["arm_r_lower"] == "arm_r_upper" and parent["arm_r_upper"] == "torso"
+    assert parent["ear_l"] == "head"
+    for k in tree.order[1:]:
+        assert P.vertex_part[tree.pivot[k]] == k  # the pivot is the part's own hinge vertex
+        # a joint ties the pivot to a vertex of the parent at the same rest position
+        pairs = [(p, q) for p, q in P.joints if tree.pivot[k] in (p, q)]
+        assert pairs and any(P.vertex_part[q if p == tree.pivot[k] else p] == tree.parent[k] for p, q in pairs)
+    upper = names.index("arm_r_upper")
+    moved = set(np.unique(P.vertex_part[tree.moves[upper]]))
+    assert moved == {upper, names.index("arm_r_lower")}
+
+
+def test_subtree_rotation_keeps_the_regularisers(model):
+    # ARAP (Eq. 2) and the joints (Eq. 3) of a posed mesh do not change when a part turns with
+    # everything below it about its hinge: the search may compare frames by image loss alone
+    tree = kinematic_tree(model.puppet)
+    g = torch.Generator().manual_seed(0)
+    v = _rest(model) + 0.004 * torch.randn(_rest(model).shape, generator=g)
+    k = model.puppet.part_names.index("arm_r_upper")
+    moving = torch.as_tensor(tree.moves[k])
+    r = rotate_about(v, moving, v[:, tree.pivot[k]], np.deg2rad(120.0))
+    assert float((r - v).abs().max()) > 0.05  # it moved a lot
+    for f in (lambda u: arap_energy(model.arap, nmr_coordinates(u), reduction="sum"),
+              lambda u: joints_energy(nmr_coordinates(u), model.joints)):
+        torch.testing.assert_close(f(r), f(v), rtol=1e-4, atol=1e-7)
+
+
+def test_frame_losses_are_the_loss_of_each_frame_alone(model, tiny_run):
+    from neuralpuppet.data.frames import load_frames, to_tensor
+
+    x, m = to_tensor(load_frames(tiny_run["frames"], canvas_size=model.canvas_size))
+    x, m = x[:3], m[:3]
+    v = fit_frames(model, x, m).vertices
+    got = model.frame_losses(v, x, m)
+    want = torch.stack([model.loss(v[i:i + 1], x[i:i + 1], m[i:i + 1], progress=1.0).total for i in range(3)])
+    torch.testing.assert_close(got, want.detach(), rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(got.mean(), model.loss(v, x, m, progress=1.0).total.detach(), rtol=1e-5, atol=1e-4)
+
+
+def test_search_recovers_a_limb_turned_far_from_the_fit(model):
+    # the target: the puppet itself with the front arm turned 120 degrees about the shoulder;
+    # from the rest pose, the search must find that turn (it is one of the candidate angles)
+    tree = kinematic_tree(model.puppet)
+    k = model.puppet.part_names.index("arm_r_upper")
+    rest = _rest(model)
+    moving = torch.as_tensor(tree.moves[k])
+    truth = rotate_about(rest, moving, rest[:, tree.pivot[k]], np.deg2rad(120.0))
+    with torch.no_grad():
+        out = model.renderer(truth, model.canvas_size, background=model.background)
+    x, m = out.rgb, out.mask
+    before = model.frame_losses(rest, x, m)
+    v, cost = limb_search(model, rest, x, m)
+    assert float(cost[0]) <= float(before[0])
+    err = (v - truth).norm(dim=-1)[0] * model.canvas_size  # px
+    assert float(err[moving].max()) < 0.5, float(err[moving].max())
+    assert float(err.mean()) < 0.2
+
+
+def test_fit_with_search_never_raises_the_loss(model, tiny_run):
+    from neuralpuppet.data.frames import load_frames, to_tensor
+
+    x, m = to_tensor(load_frames(tiny_run["frames"], canvas_size=model.canvas_size))
+    x, m = x[:4], m[:4]
+    net = fit_frames(model, x, m).vertices
+    found = fit_frames(model, x, m, refine_steps=0, refine="search").vertices
+    assert found.shape == net.shape
+    assert bool((model.frame_losses(found, x, m) <= model.frame_losses(net, x, m) + 1e-4).all())
+    refined = fit_frames(model, x, m, refine_steps=5, refine="search").vertices
+    assert torch.isfinite(refined).all()
+    assert all(p.requires_grad for p in model.network.parameters())  # left as it was
