@@ -27,7 +27,8 @@ def test_parsers_without_running():
 def test_demo_runs_the_whole_pipeline(demo_out):
     for rel in ("puppet/puppet.json", "puppet_preview.png", "run/config.json", "run/checkpoint.pt",
                 "run/preview_latest.png", "run/losses.png", "run/refine/checkpoint.pt", "run/refine/preview.png",
-                "fit/sheet.png", "fit/fit.json", "inbetween/inbetween.gif", "inbetween/contact.png"):
+                "fit/sheet.png", "fit/fit.json", "inbetween/inbetween.gif", "inbetween/contact.png",
+                "deform/compare.png", "deform/deform.json"):
         assert (demo_out / rel).exists(), rel
     fit = json.loads((demo_out / "fit" / "fit.json").read_text())
     manifest = json.loads((demo_out / "run" / "manifest.json").read_text())

@@ -51,12 +51,12 @@ def run(args) -> int:
         if rc != 0:
             raise NeuralPuppetError(f"demo step failed: neuralpuppet {' '.join(argv)} (exit {rc})")
 
-    _step("1/5 build the layered puppet from the reference frame and its part masks (paper 3.1)")
+    _step("1/6 build the layered puppet from the reference frame and its part masks (paper 3.1)")
     call(["puppet", "build", "--image", str(char / "reference.png"), "--parts", str(char / "parts"),
           "--out", str(out / "puppet")])
     call(["puppet", "show", str(out / "puppet"), "--out", str(out / "puppet_preview.png")])
 
-    _step("2/5 train the deformation network through the differentiable renderer (paper 3.2)")
+    _step("2/6 train the deformation network through the differentiable renderer (paper 3.2)")
     stage = "all" if args.refine_steps > 0 else "deform"
     train = ["train", "--puppet", str(out / "puppet"), "--frames", str(char / "frames"), "--out", str(out / "run"),
              "--stage", stage, "--size", str(args.size), "--steps", str(args.steps),
@@ -67,22 +67,50 @@ def run(args) -> int:
         train += ["--refine-steps", str(args.refine_steps)]
     call(train)
 
-    _step("3/5 fit the held-out test frames")
+    _step("3/6 fit the held-out test frames")
     manifest = read_manifest(out / "run")
     test_files = [str(char / "frames" / manifest.names[i]) for i in manifest.test]
     call(["fit", str(out / "run"), *test_files, "--out", str(out / "fit"), "--device", args.device])
 
-    _step("4/5 in-between two test frames by interpolating their latent codes (paper 4.1)")
+    _step("4/6 in-between two test frames by interpolating their latent codes (paper 4.1)")
     call(["inbetween", str(out / "run"), test_files[0], test_files[-1], "--steps", "8", "--out", str(out / "inbetween"),
           "--format", "png,gif,sheet", "--device", args.device])
 
-    _step("5/5 done")
+    _step("5/6 drag a hand of a test frame to a new place: constrained deformation over z (paper 4.2)")
+    src = _drag_point(out / "puppet", out / "fit" / "fit.json")
+    dst = (src[0] + 12.0, src[1] - 10.0)
+    call(["deform", str(out / "run"), test_files[0], "--drag", f"{src[0]:.1f},{src[1]:.1f}:{dst[0]:.1f},{dst[1]:.1f}",
+          "--out", str(out / "deform")])
+
+    _step("6/6 done")
     print(f"demo finished in {time.perf_counter() - t0:.0f} s. Look at:\n"
           f"  {out / 'puppet_preview.png'}   the puppet: parts, mesh, joints, atlas\n"
           f"  {out / 'run' / 'preview_latest.png'}   training preview: input | rendering | wireframe\n"
           f"  {out / 'run' / 'losses.png'}   loss curves\n"
           + (f"  {out / 'run' / 'refine' / 'preview.png'}   refinement: input | rendered | generated\n" if args.refine_steps > 0 else "")
           + f"  {out / 'fit' / 'sheet.png'}   fits of the test frames\n"
-          f"  {out / 'inbetween' / 'inbetween.gif'}   an in-between animation (contact.png: with nearest training frames)",
+          f"  {out / 'inbetween' / 'inbetween.gif'}   an in-between animation (contact.png: with nearest training frames)\n"
+          f"  {out / 'deform' / 'compare.png'}   a dragged hand: input | latent solve | vertex-space solve",
           file=sys.stderr)
     return 0
+
+
+def _drag_point(puppet_dir: Path, fit_json: Path) -> tuple[float, float]:
+    """A point on the front hand (or the front-most part) of the first fitted frame, image pixels.
+
+    The centroid of one of the part's triangles, from the fitted vertices: always on the drawing.
+    """
+    import json
+
+    import numpy as np
+
+    from neuralpuppet.puppet.model import load_puppet
+
+    puppet = load_puppet(puppet_dir)
+    v = np.asarray(json.loads(fit_json.read_text())["frames"][0]["vertices_image_px"])
+    names = list(puppet.part_names)
+    part = names.index("arm_r_lower") if "arm_r_lower" in names else len(names) - 1
+    faces = puppet.faces[puppet.face_part == part]
+    centres = v[faces].mean(1)
+    far = centres[np.argmax(np.linalg.norm(centres - centres.mean(0), axis=1))]  # the hand end of the limb
+    return float(far[0]), float(far[1])
