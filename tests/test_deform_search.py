@@ -8,7 +8,7 @@ import torch
 from neuralpuppet.deform.arap import arap_energy, joints_energy
 from neuralpuppet.deform.fit import fit_frames
 from neuralpuppet.deform.losses import nmr_coordinates
-from neuralpuppet.deform.search import kinematic_tree, limb_search, rotate_about
+from neuralpuppet.deform.search import kinematic_tree, limb_search, rigidify, rotate_about
 from neuralpuppet.deform.train import load_deformation_model
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -97,6 +97,28 @@ def test_fit_with_search_never_raises_the_loss(model, tiny_run):
     found = fit_frames(model, x, m, refine_steps=0, refine="search").vertices
     assert found.shape == net.shape
     assert bool((model.frame_losses(found, x, m) <= model.frame_losses(net, x, m) + 1e-4).all())
+    from neuralpuppet.deform.search import search_and_refine
+
+    both = search_and_refine(model, net, x, m, refine_steps=0, rigid_start=True)
+    assert bool((model.frame_losses(both, x, m) <= model.frame_losses(found, x, m) + 1e-4).all())
     refined = fit_frames(model, x, m, refine_steps=5, refine="search").vertices
     assert torch.isfinite(refined).all()
     assert all(p.requires_grad for p in model.network.parameters())  # left as it was
+
+
+def test_rigidify_returns_the_nearest_rigid_pose_of_each_part(model):
+    rest = _rest(model)
+    part = torch.as_tensor(model.puppet.vertex_part)
+    g = torch.Generator().manual_seed(1)
+    posed = rest.clone()
+    for k in range(len(model.puppet.part_names)):  # a different rigid motion per part
+        sel = part == k
+        th = float(torch.rand((), generator=g)) * 2 - 1
+        posed = rotate_about(posed, sel, rest[:, sel].mean(1), th) + 0.0
+        posed[:, sel] += 0.05 * (torch.rand(2, generator=g) - 0.5)
+    torch.testing.assert_close(rigidify(model, posed), posed, atol=1e-5, rtol=0)  # already rigid
+    bent = posed + 0.01 * torch.randn(posed.shape, generator=g)
+    fixed = rigidify(model, bent)
+    e = arap_energy(model.arap, nmr_coordinates(fixed), reduction="sum")
+    assert float(e) < 1e-8  # rigid within every part again
+    assert float((fixed - posed).norm(dim=-1).mean()) < float((bent - posed).norm(dim=-1).mean())

@@ -139,6 +139,32 @@ def limb_search(model, vertices: torch.Tensor, images: torch.Tensor, masks: torc
     return torch.cat(out_v), torch.cat(out_c)
 
 
+def rigidify(model, vertices: torch.Tensor) -> torch.Tensor:
+    """Each part of (B, V, 2) fits replaced by its rest shape under the best rigid motion.
+
+    Per part, the rotation and translation that best map the rest vertices onto the fitted
+    ones in the least-squares sense (2D Procrustes, closed form). A fit whose parts are also
+    bent or squashed (a network output trying to cover a limb it put in the wrong place) is
+    then a clean articulated pose, whose rotated limbs can land on the drawing.
+    """
+    rest = model.network.decoder.rest.to(vertices)
+    part = torch.as_tensor(np.asarray(model.puppet.vertex_part), device=vertices.device)
+    out = vertices.clone()
+    for k in range(len(model.puppet.part_names)):
+        sel = part == k
+        if int(sel.sum()) < 2:
+            continue
+        a = rest[sel] - rest[sel].mean(0)  # (n, 2)
+        q0 = vertices[:, sel].mean(1, keepdim=True)  # (B, 1, 2)
+        b = vertices[:, sel] - q0  # (B, n, 2)
+        dot = (a[None, :, 0] * b[..., 0] + a[None, :, 1] * b[..., 1]).sum(1)
+        cross = (a[None, :, 0] * b[..., 1] - a[None, :, 1] * b[..., 0]).sum(1)
+        th = torch.atan2(cross, dot)[:, None]  # (B, 1)
+        c, s = torch.cos(th), torch.sin(th)
+        out[:, sel] = q0 + torch.stack([c * a[None, :, 0] - s * a[None, :, 1], s * a[None, :, 0] + c * a[None, :, 1]], -1)
+    return out
+
+
 def refine_vertices(model, vertices: torch.Tensor, images: torch.Tensor, masks: torch.Tensor | None,
                     steps: int, lr: float = 2e-3) -> torch.Tensor:
     """``steps`` Adam steps on the vertices with the training loss (Eq. 4, full resolution)."""
@@ -153,11 +179,19 @@ def refine_vertices(model, vertices: torch.Tensor, images: torch.Tensor, masks: 
 
 
 def search_and_refine(model, vertices: torch.Tensor, images: torch.Tensor, masks: torch.Tensor | None = None,
-                      rounds: int = 2, refine_steps: int = 30, angles=DEFAULT_ANGLES) -> torch.Tensor:
+                      rounds: int = 2, refine_steps: int = 30, angles=DEFAULT_ANGLES,
+                      rigid_start: bool = False) -> torch.Tensor:
     """``rounds`` times: :func:`limb_search`, then ``refine_steps`` vertex steps.
 
-    On the procedural benchmark (24 test frames, 128 px) two rounds took the trained network's
-    fits from 2.23 % to 0.91 % mean template-point error (PCK@0.05 0.89 to 0.97).
+    With ``rigid_start``, the first round also searches from the :func:`rigidify`-ed fit and
+    each frame keeps whichever of the two ends with the lower loss. Measured on the 24 test
+    frames of the procedural benchmark: from a network trained without the search it takes
+    the error from 1.20 % to 0.71 % (0.56 to 0.89 s a frame on one core); from a network trained
+    with it (the default) it does not help (0.94 % without, 1.11 % with), so it is off by default.
+
+    On the procedural benchmark (24 test frames, 128 px, 30 steps a round) it took the fits of
+    a network trained without the search from 2.23 % to 1.20 % mean template-point error
+    (PCK@0.05 0.89 to 0.95), and those of one trained with it from 1.61 % to 0.94 %.
 
     Returns:
         (B, V, 2) vertices.
@@ -169,10 +203,17 @@ def search_and_refine(model, vertices: torch.Tensor, images: torch.Tensor, masks
     try:
         tree = kinematic_tree(model.puppet)
         v = vertices.detach()
-        for _ in range(rounds):
-            v, _ = limb_search(model, v, images, masks, angles, tree)
+        for r in range(rounds):
+            cand, _ = limb_search(model, v, images, masks, angles, tree)
             if refine_steps:
-                v = refine_vertices(model, v, images, masks, refine_steps)
+                cand = refine_vertices(model, cand, images, masks, refine_steps)
+            if r == 0 and rigid_start:  # also search from the rigidified fit; keep the better per frame
+                alt, _ = limb_search(model, rigidify(model, v), images, masks, angles, tree)
+                if refine_steps:
+                    alt = refine_vertices(model, alt, images, masks, refine_steps)
+                better = model.frame_losses(alt, images, masks) < model.frame_losses(cand, images, masks)
+                cand = torch.where(better[:, None, None], alt, cand)
+            v = cand
     finally:
         for p, f in zip(net.parameters(), flags):
             p.requires_grad_(f)
