@@ -100,7 +100,7 @@ def test_fit_with_search_never_raises_the_loss(model, tiny_run):
     from neuralpuppet.deform.search import search_and_refine
 
     both = search_and_refine(model, net, x, m, refine_steps=0, rigid_start=True)
-    assert bool((model.frame_losses(both, x, m) <= model.frame_losses(found, x, m) + 1e-4).all())
+    assert bool((model.frame_losses(both, x, m) <= model.frame_losses(net, x, m) + 1e-4).all())
     refined = fit_frames(model, x, m, refine_steps=5, refine="search").vertices
     assert torch.isfinite(refined).all()
     assert all(p.requires_grad for p in model.network.parameters())  # left as it was
