@@ -237,3 +237,23 @@ def test_only_hinged_parts_overlap(size):
             hinged = char.parents[i] == j or char.parents[j] == i
             if not hinged:
                 assert not (m[i] & m[j]).any(), f"{char.part_names[i]} overlaps {char.part_names[j]}"
+
+
+def test_effects_can_follow_the_pose():
+    # with effects_follow_pose the face, outline, squash and light are functions of the joint
+    # angles (what a rendering of the pose shows): equal poses get equal effects
+    cfg = SynthConfig(frames=24, size=32, seed=2, effects=frozenset(EFFECTS), effects_follow_pose=True)
+    char = synthesize(cfg)
+    info = char.frame_info
+    heads = np.array([i["angles"]["head"] for i in info])
+    faces = [i["face"] for i in info]
+    assert all(f == ("shut" if h < -8 else "surprised" if h > 10 else "open") for f, h in zip(faces, heads))
+    squash = np.array([i["head_squash"] for i in info])
+    np.testing.assert_allclose(squash, 1 - 0.2 * np.clip(np.abs(heads) / 25, 0, 1), atol=1e-9)
+    arm = np.array([i["angles"]["arm_r_upper"] for i in info])
+    light = np.array([i["light"]["angle"] for i in info])
+    np.testing.assert_allclose(light, np.pi / 2 + np.deg2rad(2 * arm), atol=1e-6)
+    # the poses themselves do not change with the switch
+    plain = synthesize(SynthConfig(frames=24, size=32, seed=2, effects=frozenset(EFFECTS)))
+    assert [i["angles"] for i in plain.frame_info] == [i["angles"] for i in info]
+    assert plain.config.to_dict()["effects_follow_pose"] is False and cfg.to_dict()["effects_follow_pose"] is True

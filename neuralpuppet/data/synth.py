@@ -140,6 +140,12 @@ class SynthConfig:
         cyclic_fraction: share of the frames in cyclic motions (first a walk cycle, then a
             wave); the rest are random poses within the joint limits.
         period: frames per cycle of the cyclic motions.
+        effects_follow_pose: the effects are set by the pose instead of drawn at random, as
+            an animator's shading and redraws follow the motion: the light turns with the
+            front arm and brightens with the left leg, the outline thickens as the back arm
+            rises, the face shuts or opens as the head tilts, the head squashes with its tilt.
+            Random effects cannot be told from a rendering of the pose alone, which is all the
+            refinement network sees; these can.
     """
 
     frames: int = 64
@@ -150,6 +156,7 @@ class SynthConfig:
     global_motion: bool = True
     cyclic_fraction: float = 0.6
     period: int = 12
+    effects_follow_pose: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "effects", frozenset(self.effects))
@@ -171,7 +178,7 @@ class SynthConfig:
         return {"frames": int(self.frames), "size": int(self.size), "seed": int(self.seed),
                 "effects": sorted(self.effects), "background": self.background,
                 "global_motion": bool(self.global_motion), "cyclic_fraction": float(self.cyclic_fraction),
-                "period": int(self.period)}
+                "period": int(self.period), "effects_follow_pose": bool(self.effects_follow_pose)}
 
 
 @dataclass(frozen=True, eq=False)
@@ -416,6 +423,23 @@ def _scale(sx: float, sy: float, about) -> np.ndarray:
 
 def _translate(dx: float, dy: float) -> np.ndarray:
     return np.array([[1, 0, dx], [0, 1, dy], [0, 0, 1.0]])
+
+
+def _pose_effects(cfg: SynthConfig, poses, outline_scale, faces, squash, light):
+    """Effect settings as functions of the pose (see ``SynthConfig.effects_follow_pose``)."""
+    ang = {k: np.array([p[k] for p in poses], np.float64) for k in ("arm_r_upper", "arm_l_upper", "leg_l", "head", "tail")}
+    outline_scale, faces, squash, light = outline_scale.copy(), list(faces), squash.copy(), light.copy()
+    if "outline" in cfg.effects:
+        outline_scale = np.where(ang["arm_l_upper"] < 20, 0.5, np.where(ang["arm_l_upper"] < 70, 1.0, 1.6))
+    if "redraw" in cfg.effects:
+        faces = ["shut" if h < -8 else "surprised" if h > 10 else "open" for h in ang["head"]]
+    if "squash" in cfg.effects:
+        squash = 1.0 - 0.2 * np.clip(np.abs(ang["head"]) / 25.0, 0.0, 1.0)
+    light[:, 0] = np.pi / 2 + np.deg2rad(2.0 * ang["arm_r_upper"])  # direction
+    light[:, 1] = 0.25  # strength
+    light[:, 2] = 0.97 + 0.1 * np.sin(np.deg2rad(3.0 * ang["leg_l"]))  # brightness
+    light[:, 3] = 0.05 * np.sin(np.deg2rad(3.0 * ang["tail"]))  # warm / cool tint
+    return outline_scale, faces, squash, light
 
 
 def _poses(cfg: SynthConfig, rng: np.random.Generator) -> tuple[list[dict[str, float]], list[str]]:
@@ -714,6 +738,8 @@ def synthesize(config: SynthConfig | None = None) -> SynthCharacter:
     hinges[_IDX["torso"]] = np.asarray(TORSO_C) * S
 
     poses, motions = _poses(cfg, r_pose)
+    if cfg.effects_follow_pose:
+        outline_scale, faces, squash, light = _pose_effects(cfg, poses, outline_scale, faces, squash, light)
     if cfg.global_motion:
         g = np.stack([r_pose.uniform(-0.06, 0.06, N) * S, r_pose.uniform(-0.04, 0.04, N) * S,
                       r_pose.uniform(-6, 6, N), r_pose.uniform(0.94, 1.05, N)], axis=1)
