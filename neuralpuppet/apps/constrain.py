@@ -13,7 +13,7 @@ directly over the vertices, with no learned prior.
 
 Units (stated so alpha_1 = 25 and alpha_2 = 50 mean one thing): L_user is measured in the
 unit the user drags in, squared pixels, of the 128 x 128 reference canvas that L_rec is also
-measured at (:data:`~neuralpuppet.deform.losses.REFERENCE_PIXELS`; a control point 3 px from
+measured at (:data:`~neuralpuppet.deform.losses.REFERENCE_SIDE`; a control point 3 px from
 its target on a 128 px canvas adds 9, the same relative miss on a 64 px canvas adds 36), so
 the balance of the terms does not change with the canvas size;
 L_reg and L_joints are measured in the Neural Mesh Renderer's [-1, 1] image coordinates, as in
@@ -43,7 +43,6 @@ Everything takes and returns tensors, so an interactive front end can call
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -52,15 +51,16 @@ import numpy as np
 import torch
 
 from neuralpuppet.deform.arap import ArapTerms, arap_energy, joints_energy
-from neuralpuppet.deform.losses import REFERENCE_PIXELS, nmr_coordinates
+from neuralpuppet.deform.losses import REFERENCE_SIDE, nmr_coordinates
 from neuralpuppet.deform.metrics import locate_points
+from neuralpuppet.deform.model import frozen
 from neuralpuppet.errors import InputError
 
 #: the paper's weights of Eq. 8
 ALPHA_REG = 25.0
 ALPHA_JOINTS = 50.0
 #: L_user's unit: pixels of the 128 x 128 reference canvas (see the module doc)
-USER_UNIT = math.sqrt(REFERENCE_PIXELS)
+USER_UNIT = float(REFERENCE_SIDE)
 
 
 class Controls(NamedTuple):
@@ -180,6 +180,12 @@ def _check_targets(controls: Controls, targets) -> torch.Tensor:
     return t
 
 
+def _distances_px(model, controls: Controls, vertices: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """(N,) distance of each control point of (1, V, 2) vertices to its target, canvas pixels."""
+    p = control_positions(model.renderer.faces, controls, vertices.detach())[0]
+    return (p - targets).norm(dim=-1) * model.canvas_size
+
+
 def _solve(var: torch.Tensor, to_vertices, model, controls, targets, arap, alpha_1, alpha_2, steps, lr,
            optimizer: str, tolerance_px: float, min_improvement: float, patience: int = 5):
     """Shared optimisation loop over ``var`` ((1, Z) or (1, V, 2)); returns (var, iterations).
@@ -188,24 +194,19 @@ def _solve(var: torch.Tensor, to_vertices, model, controls, targets, arap, alpha
     when L_deform has not dropped by ``min_improvement`` (relative) below its best for
     ``patience`` iterations.
     """
-    S = model.canvas_size
-    faces = model.renderer.faces
     if optimizer == "adam":
         opt = torch.optim.Adam([var], lr=lr)
     elif optimizer == "gd":
         opt = torch.optim.SGD([var], lr=lr)
-    elif optimizer == "lbfgs":
+    else:  # "lbfgs" (constrained_deformation checked the name)
         opt = torch.optim.LBFGS([var], lr=lr, max_iter=1, history_size=20, line_search_fn="strong_wolfe")
-    else:
-        raise InputError(f"optimizer must be 'adam', 'gd' or 'lbfgs', got {optimizer!r}")
 
     best, since, it = float("inf"), 0, 0
 
     def stop(v, val) -> bool:
         """Within tolerance, or stalled; updates the stall counter."""
         nonlocal best, since
-        d = (control_positions(faces, controls, v.detach())[0] - targets).norm(dim=-1) * S  # (N,) px
-        if float(d.max()) <= tolerance_px:
+        if float(_distances_px(model, controls, v, targets).max()) <= tolerance_px:
             return True
         if val < best * (1 - min_improvement):
             best, since = val, 0
@@ -239,20 +240,6 @@ def _solve(var: torch.Tensor, to_vertices, model, controls, targets, arap, alpha
         e.backward()
         opt.step()
     return var, it
-
-
-def _frozen(module: torch.nn.Module):
-    class _Ctx:
-        def __enter__(self):
-            self.flags = [p.requires_grad for p in module.parameters()]
-            for p in module.parameters():
-                p.requires_grad_(False)
-
-        def __exit__(self, *exc):
-            for p, f in zip(module.parameters(), self.flags):
-                p.requires_grad_(f)
-
-    return _Ctx()
 
 
 def _result(model, vertices, z, controls, targets, arap, alpha_1, alpha_2, iterations, t0) -> ConstrainedResult:
@@ -303,7 +290,7 @@ def constrained_deformation(model, z0: torch.Tensor, controls: Controls, targets
     was_training = net.training
     net.eval()
     try:
-        with _frozen(net):
+        with frozen(net):
             z = z0.detach().clone().requires_grad_(optimizer != "gauss-newton")
             with torch.no_grad():
                 arap = arap_terms(model, rest, net.decode(z) if rest == "start" else None)
@@ -345,18 +332,17 @@ class _Eq8:
         w = a.weight * self.alpha_1
         src, dst = a.src, a.dst
         A = torch.zeros(V, V, dtype=torch.float64)
-        A.index_put_((src, src), w, accumulate=True)
-        A.index_put_((dst, dst), w, accumulate=True)
-        A.index_put_((src, dst), -w, accumulate=True)
-        A.index_put_((dst, src), -w, accumulate=True)
+
+        def add_pairs(i, k, weight):  # A += sum weight (e_i - e_k)(e_i - e_k)^T
+            A.index_put_((i, i), weight, accumulate=True)
+            A.index_put_((k, k), weight, accumulate=True)
+            A.index_put_((i, k), -weight, accumulate=True)
+            A.index_put_((k, i), -weight, accumulate=True)
+
+        add_pairs(src, dst, w)
         j = model.joints.cpu()
         if j.numel():
-            wj = torch.full((len(j),), float(alpha_2), dtype=torch.float64)
-            p, q = j[:, 0], j[:, 1]
-            A.index_put_((p, p), wj, accumulate=True)
-            A.index_put_((q, q), wj, accumulate=True)
-            A.index_put_((p, q), -wj, accumulate=True)
-            A.index_put_((q, p), -wj, accumulate=True)
+            add_pairs(j[:, 0], j[:, 1], torch.full((len(j),), float(alpha_2), dtype=torch.float64))
         B = torch.zeros(len(controls.face), V, dtype=torch.float64)  # (N, V)
         B.scatter_(1, model.renderer.faces.cpu()[controls.face.cpu()], controls.bary.cpu().double())
         t = nmr_coordinates(targets.detach().cpu().double())  # (N, 2)
@@ -388,8 +374,6 @@ def _gauss_newton(model, z0: torch.Tensor, eq: _Eq8, controls: Controls, targets
                   tolerance_px: float, min_improvement: float, damping: float = 1e-4) -> tuple[torch.Tensor, int]:
     """Levenberg-Marquardt on z for Eq. 8; see the module doc. Returns z (1, Z) and iterations."""
     dec = model.network.decoder
-    S = model.canvas_size
-    faces = model.renderer.faces
     dev = z0.device
 
     def vertices(z):  # (Z,) float64 -> NMR (V, 2) float64 on the CPU
@@ -397,8 +381,7 @@ def _gauss_newton(model, z0: torch.Tensor, eq: _Eq8, controls: Controls, targets
 
     def met(x) -> bool:
         v = ((x + 1) / 2).to(dev, torch.float32)[None]
-        d = (control_positions(faces, controls, v)[0] - targets).norm(dim=-1) * S
-        return float(d.max()) <= tolerance_px
+        return float(_distances_px(model, controls, v, targets).max()) <= tolerance_px
 
     z = z0.detach().reshape(-1).double().cpu()
     x = vertices(z)

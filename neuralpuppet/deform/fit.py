@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import torch
 
+from neuralpuppet.deform.model import frozen
 from neuralpuppet.errors import InputError
 
 
@@ -52,20 +53,32 @@ def fit_frames(model, images: torch.Tensor, masks: torch.Tensor | None = None, r
         return FitResult(search_and_refine(model, verts, images, masks, refine_steps=max(0, refine_steps)), z)
     if refine_steps <= 0:
         return FitResult(verts, z)
-    for p in net.parameters():
-        p.requires_grad_(False)
-    try:
-        var = (z if refine == "z" else verts).clone().requires_grad_(True)
-        opt = torch.optim.Adam([var], lr=lr or (1e-2 if refine == "z" else 2e-3))
-        for _ in range(refine_steps):
-            v = net.decode(var) if refine == "z" else var
-            loss = model.loss(v, images, masks).total * images.shape[0]  # per-frame losses are independent
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-        with torch.no_grad():
-            v = net.decode(var) if refine == "z" else var
-    finally:
-        for p in net.parameters():
-            p.requires_grad_(True)
-    return FitResult(v.detach(), (var if refine == "z" else z).detach())
+    with frozen(net):
+        if refine == "z":
+            z = refine_adam(model, z, images, masks, refine_steps, lr or 1e-2, net.decode)
+            with torch.no_grad():
+                verts = net.decode(z)
+        else:
+            verts = refine_adam(model, verts, images, masks, refine_steps, lr or 2e-3)
+    return FitResult(verts, z)
+
+
+def refine_adam(model, var: torch.Tensor, images: torch.Tensor, masks: torch.Tensor | None, steps: int, lr: float,
+                to_vertices=None) -> torch.Tensor:
+    """``steps`` Adam steps of the training loss (Eq. 4, full resolution) on ``var``.
+
+    ``var`` is (B, V, 2) vertices, or a (B, Z) latent with ``to_vertices`` the decoder. The
+    network's parameters should be frozen (:func:`~neuralpuppet.deform.model.frozen`).
+
+    Returns:
+        the optimised ``var``, detached.
+    """
+    var = var.detach().clone().requires_grad_(True)
+    opt = torch.optim.Adam([var], lr=lr)
+    for _ in range(steps):
+        v = var if to_vertices is None else to_vertices(var)
+        loss = model.loss(v, images, masks).total * images.shape[0]  # per-frame losses are independent
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return var.detach()

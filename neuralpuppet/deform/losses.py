@@ -40,7 +40,8 @@ import torch.nn.functional as F
 from neuralpuppet.deform.arap import ArapTerms, arap_energy, joints_energy
 from neuralpuppet.errors import InputError
 
-REFERENCE_PIXELS = 128 * 128  # L_rec is a sum over a 128 x 128 image (see module doc)
+REFERENCE_SIDE = 128  # the reference canvas: L_rec is a sum over a 128 x 128 image (see module doc)
+REFERENCE_PIXELS = REFERENCE_SIDE * REFERENCE_SIDE
 
 
 @dataclass(frozen=True)
@@ -141,7 +142,6 @@ def reconstruction_loss(rendered: torch.Tensor, target: torch.Tensor, weights: l
         rendered: (B, C, H, W) in [0, 1].
         target: (B, C, H, W) in [0, 1].
         weights: per pyramid level (see :func:`level_weights`); None is full resolution only.
-
         per_frame: return the (B,) per-image values instead of their mean.
 
     Returns:

@@ -20,6 +20,7 @@ Beyond the paper (both optional, on by default, see :class:`DeformConfig`):
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import asdict, dataclass
 
@@ -222,3 +223,17 @@ class DeformationNetwork(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         return self.decode(self.encode(images))
+
+
+@contextlib.contextmanager
+def frozen(module: nn.Module):
+    """Inside: ``module``'s parameters need no gradients (test-time optimisation of z or of
+    the vertices through a fixed network); on exit each gets back its own flag."""
+    flags = [p.requires_grad for p in module.parameters()]
+    for p in module.parameters():
+        p.requires_grad_(False)
+    try:
+        yield module
+    finally:
+        for p, f in zip(module.parameters(), flags):
+            p.requires_grad_(f)

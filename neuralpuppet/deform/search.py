@@ -32,6 +32,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from neuralpuppet.deform.model import frozen
+
+#: Adam step size of the vertex steps after each round (fit_frames' default for vertices: ~1/4 px at 128)
+VERTEX_LR = 2e-3
 #: candidate rotations in degrees (every 30 degrees but 0)
 DEFAULT_ANGLES = (-150.0, -120.0, -90.0, -60.0, -30.0, 30.0, 60.0, 90.0, 120.0, 150.0, 180.0)
 
@@ -165,19 +169,6 @@ def rigidify(model, vertices: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def refine_vertices(model, vertices: torch.Tensor, images: torch.Tensor, masks: torch.Tensor | None,
-                    steps: int, lr: float = 2e-3) -> torch.Tensor:
-    """``steps`` Adam steps on the vertices with the training loss (Eq. 4, full resolution)."""
-    var = vertices.detach().clone().requires_grad_(True)
-    opt = torch.optim.Adam([var], lr=lr)
-    for _ in range(steps):
-        loss = model.loss(var, images, masks).total * images.shape[0]  # per-frame losses are independent
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    return var.detach()
-
-
 def search_and_refine(model, vertices: torch.Tensor, images: torch.Tensor, masks: torch.Tensor | None = None,
                       rounds: int = 2, refine_steps: int = 30, angles=DEFAULT_ANGLES,
                       rigid_start: bool = False) -> torch.Tensor:
@@ -196,25 +187,20 @@ def search_and_refine(model, vertices: torch.Tensor, images: torch.Tensor, masks
     Returns:
         (B, V, 2) vertices.
     """
-    net = model.network
-    flags = [p.requires_grad for p in net.parameters()]
-    for p in net.parameters():
-        p.requires_grad_(False)
-    try:
+    from neuralpuppet.deform.fit import refine_adam
+
+    with frozen(model.network):
         tree = kinematic_tree(model.puppet)
         v = vertices.detach()
         for r in range(rounds):
             cand, _ = limb_search(model, v, images, masks, angles, tree)
             if refine_steps:
-                cand = refine_vertices(model, cand, images, masks, refine_steps)
+                cand = refine_adam(model, cand, images, masks, refine_steps, VERTEX_LR)
             if r == 0 and rigid_start:  # also search from the rigidified fit; keep the better per frame
                 alt, _ = limb_search(model, rigidify(model, v), images, masks, angles, tree)
                 if refine_steps:
-                    alt = refine_vertices(model, alt, images, masks, refine_steps)
+                    alt = refine_adam(model, alt, images, masks, refine_steps, VERTEX_LR)
                 better = model.frame_losses(alt, images, masks) < model.frame_losses(cand, images, masks)
                 cand = torch.where(better[:, None, None], alt, cand)
             v = cand
-    finally:
-        for p, f in zip(net.parameters(), flags):
-            p.requires_grad_(f)
     return v

@@ -27,7 +27,8 @@ import torch
 from neuralpuppet.data.frames import CanvasTransform, FrameSet, to_tensor
 from neuralpuppet.data.split import split_indices, write_manifest
 from neuralpuppet.deform.arap import ArapTerms
-from neuralpuppet.deform.losses import LossTerms, LossWeights, coverage_area, deformation_loss, nmr_coordinates
+from neuralpuppet.deform.losses import (REFERENCE_SIDE, LossTerms, LossWeights, coverage_area, deformation_loss,
+                                        nmr_coordinates)
 from neuralpuppet.deform.model import DeformationNetwork, DeformConfig
 from neuralpuppet.errors import CheckpointError, InputError, TrainingError
 from neuralpuppet.puppet.model import Puppet, load_puppet, save_puppet
@@ -259,10 +260,6 @@ def load_checkpoint(run_dir: Path, puppet: Puppet, map_location="cpu") -> dict:
     return state
 
 
-#: pixels per unit of normalised coordinates in the pseudo-target term (128 px reference canvas)
-REFERENCE_SIDE = 128.0
-
-
 def _search_pseudo_targets(model: DeformationModel, images: torch.Tensor, masks: torch.Tensor,
                            config: TrainConfig) -> dict:
     """Run the limb search from the network's fits of the training frames (see TrainConfig)."""
@@ -454,7 +451,7 @@ def train_deformation(
             decay = 1.0 - (step - pseudo["from"]) / max(1, pseudo["to"] - pseudo["from"])
             rows = row_of[pick].to(pseudo["targets"].device)
             act = pseudo["active"][rows].to(verts.dtype)  # (B,)
-            d2 = ((verts - pseudo["targets"][rows]) * REFERENCE_SIDE).pow(2).sum(-1).mean(-1)  # (B,) px^2
+            d2 = ((verts - pseudo["targets"][rows]) * REFERENCE_SIDE).pow(2).sum(-1).mean(-1)  # (B,) reference px^2
             terms.pseudo = train_config.pseudo_weight * decay * (act * d2).mean()
             terms.total = terms.total + terms.pseudo
         if not torch.isfinite(terms.total):
