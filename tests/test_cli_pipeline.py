@@ -54,5 +54,10 @@ def test_train_resume_and_bad_inputs(demo_out, capsys):
     assert rc == 2 and len(err) == 1 and "missing.png" in err[0] and err[0].startswith("error:")
     rc = main(["fit", str(demo_out / "puppet"), str(frames / "frame_0000.png"), "--out", str(demo_out / "fit3")])
     assert rc == 2 and "not a training run" in capsys.readouterr().err
+    # crop options of runs in the wild, given for a plain run
+    for cmd in (["fit", str(run), str(frames / "frame_0000.png")],
+                ["inbetween", str(run), str(frames / "frame_0000.png"), str(frames / "frame_0001.png")]):
+        rc = main(cmd + ["--out", str(demo_out / "wildopt"), "--track", "1,1,8,8"])
+        assert rc == 2 and "are for runs trained --in-the-wild" in capsys.readouterr().err
     rc = main(["train", "--puppet", str(demo_out / "nope"), "--frames", str(frames), "--out", str(demo_out / "r2")])
     assert rc == 2 and "nope" in capsys.readouterr().err

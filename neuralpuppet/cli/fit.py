@@ -38,6 +38,14 @@ def add_wild_options(p: argparse.ArgumentParser, what: str) -> None:
                    help="when the track is lost: stop with an error naming the frame (default), or keep the last box")
 
 
+def refuse_wild_options(args) -> None:
+    """--boxes / --track given for a run that was not trained --in-the-wild: a clear error."""
+    from neuralpuppet.errors import InputError
+
+    if args.boxes is not None or args.track is not None:
+        raise InputError(f"{args.run}: --boxes / --track are for runs trained --in-the-wild")
+
+
 def _safe_name(path: Path, i: int) -> str:
     return f"{i:04d}_" + re.sub(r"[^A-Za-z0-9._-]+", "_", path.stem)[:60]
 
@@ -49,17 +57,14 @@ def run(args) -> int:
     from neuralpuppet.data.contact import contact_sheet
     from neuralpuppet.data.frames import FrameWarning, load_frames, to_tensor
     from neuralpuppet.deform.preview import fit_panels, to_uint8
-    from neuralpuppet.errors import InputError
     from neuralpuppet.pipeline import Pipeline
     from neuralpuppet.utils.io import write_image, write_json
-
     from neuralpuppet.wild.data import is_wild_run
 
     pipe = Pipeline(args.run, device=args.device)
     if is_wild_run(args.run):
         return _run_wild(args, pipe)
-    if args.boxes is not None or args.track is not None:
-        raise InputError(f"{args.run}: --boxes / --track are for runs trained --in-the-wild")
+    refuse_wild_options(args)
     model = pipe.model
     S = model.canvas_size
     src_size = tuple(model.puppet.image_size)
@@ -119,14 +124,14 @@ def _run_wild(args, pipe) -> int:
     from neuralpuppet.deform.preview import to_uint8
     from neuralpuppet.utils.io import write_image, write_json
     from neuralpuppet.wild.crops import composite_into
-    from neuralpuppet.wild.data import crops_for_images
+    from neuralpuppet.wild.data import crops_as_images, crops_for_images
 
     model = pipe.model
     S = model.canvas_size
     frames, transforms, crops = crops_for_images(args.run, list(args.images), boxes=args.boxes, track=args.track,
                                                  on_lost=args.on_lost)
     args.out.mkdir(parents=True, exist_ok=True)
-    x = torch.from_numpy(crops).permute(0, 3, 1, 2).float().div(255.0).to(model.device)
+    x = crops_as_images(crops, model.device)
     records, tiles, labels = [], [], []
     for i, path in enumerate(args.images):
         out = pipe(x[i:i + 1], None, refine_steps=args.refine_steps, refine=args.refine)

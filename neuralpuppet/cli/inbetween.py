@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from neuralpuppet.cli.fit import add_wild_options
+from neuralpuppet.cli.fit import add_wild_options, refuse_wild_options
 
 FORMATS = ("png", "gif", "mp4", "sheet")
 
@@ -36,17 +36,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
     return p
 
 
-def seq_canvas(model, res, want_gen):
-    """(T, S, S, 4) float premultiplied RGBA of the sequence at the canvas size."""
-    from neuralpuppet.apps.inbetween import sequence_rgba
-
-    seq = sequence_rgba(model, res, None, want_gen).astype("float32") / 255.0
-    seq[..., :3] *= seq[..., 3:]
-    return seq
-
-
 def _composite_wild(model, res, seq, originals, transforms, steps, out, formats, fps, loop) -> list[str]:
     """In-betweens of a run in the wild, put back into the footage.
+
+    ``seq``: (T, S, S, 4) uint8 straight-alpha frames at the canvas size (:func:`sequence_rgba`).
 
     Segment k (keyframe k to k + 1) is composited into keyframe k's original frame with the
     fitted character painted out (:func:`~neuralpuppet.wild.crops.remove_character`), at a
@@ -59,6 +52,8 @@ def _composite_wild(model, res, seq, originals, transforms, steps, out, formats,
     from neuralpuppet.apps import export
     from neuralpuppet.wild.crops import composite_into, interpolate_transforms, remove_character
 
+    seq = seq.astype(np.float32) / 255.0
+    seq[..., :3] *= seq[..., 3:]  # premultiplied, as composite_into takes it
     T, seg = len(seq), steps + 1
     key_pos = list(range(0, T, seg))  # sequence index of each keyframe
     with torch.no_grad():
@@ -108,7 +103,7 @@ def run(args) -> int:
     from neuralpuppet.errors import InputError
     from neuralpuppet.pipeline import Pipeline
     from neuralpuppet.utils.io import write_image, write_json
-    from neuralpuppet.wild.data import crops_for_images, is_wild_run
+    from neuralpuppet.wild.data import crops_as_images, crops_for_images, is_wild_run
 
     formats = _formats(args.format, True)
     if len(args.keyframes) < 2:
@@ -128,12 +123,12 @@ def run(args) -> int:
     model = pipe.model
     S = model.canvas_size
     wild = is_wild_run(args.run)
-    if not wild and (args.boxes is not None or args.track is not None):
-        raise InputError(f"{args.run}: --boxes / --track are for runs trained --in-the-wild")
+    if not wild:
+        refuse_wild_options(args)
     if wild:  # keyframes are original frames: crop them as the run's frames were cropped
         originals, transforms, crops = crops_for_images(args.run, list(args.keyframes), boxes=args.boxes,
                                                         track=args.track, on_lost=args.on_lost)
-        x = torch.from_numpy(crops).permute(0, 3, 1, 2).float().div(255.0).to(model.device)
+        x = crops_as_images(crops, model.device)
         keys = list(args.keyframes)
     else:
         keys = [load_run_image(model, p) for p in args.keyframes]
@@ -192,9 +187,10 @@ def run(args) -> int:
                     labels.append(f"#{int(res.nearest_train_index[t])} d={float(res.nearest_distance[t]):.1f}")
     write_image(out / "contact.png", contact_sheet(tiles, columns=min(band, T), labels=labels))
     written.append(str(out / "contact.png"))
-    if wild:
-        written += _composite_wild(model, res, seq_canvas(model, res, want_gen), originals, transforms,
-                                   args.steps, out, formats, args.fps, args.loop)
+    if wild:  # composited at the canvas size: reuse the exported frames when they are at it
+        canvas_seq = seq if seq.shape[1] == S else sequence_rgba(model, res, None, want_gen)
+        written += _composite_wild(model, res, canvas_seq, originals, transforms, args.steps, out, formats,
+                                   args.fps, args.loop)
     seg = args.steps + 1
     doc = {"run": str(args.run), "keyframes": [str(p) for p in args.keyframes], "steps": args.steps,
            "in_the_wild": wild,

@@ -338,8 +338,8 @@ def interpolate_transforms(a: CanvasTransform, b: CanvasTransform, t: float) -> 
     if a.canvas_size != b.canvas_size:
         raise InputError(f"crops of different canvases ({a.canvas_size} and {b.canvas_size})")
     S = a.canvas_size
-    ca = (S / 2 - np.asarray(a.offset, np.float64)) / a.scale
-    cb = (S / 2 - np.asarray(b.offset, np.float64)) / b.scale
+    middle = np.array([[S / 2, S / 2]])
+    ca, cb = a.to_original(middle)[0], b.to_original(middle)[0]
     side = (1 - t) * S / a.scale + t * S / b.scale
     c = (1 - t) * ca + t * cb
     scale = S / side

@@ -157,6 +157,13 @@ def is_wild_run(run_dir: str | Path) -> bool:
         return False
 
 
+def crops_as_images(crops: np.ndarray, device="cpu"):
+    """(N, S, S, 3) uint8 crops -> (N, 3, S, S) float32 images in [0, 1] on ``device``, the network's input."""
+    import torch
+
+    return torch.from_numpy(np.ascontiguousarray(crops)).permute(0, 3, 1, 2).float().div(255.0).to(device)
+
+
 def crops_for_images(run_dir: str | Path, paths: list[Path], boxes=None, track=None, on_lost: str = "stop",
                      tracker: str = "csrt", margin: float | None = None):
     """Original frames and their crop transforms for fitting a run in the wild to new images.
