@@ -50,7 +50,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from neuralpuppet.deform.arap import ArapTerms, arap_energy, joints_energy
+from neuralpuppet.deform.arap import ArapTerms, arap_energy, joints_energy, optimal_rotations, rotate2d
 from neuralpuppet.deform.losses import REFERENCE_SIDE, nmr_coordinates
 from neuralpuppet.deform.metrics import locate_points
 from neuralpuppet.deform.model import frozen
@@ -350,16 +350,12 @@ class _Eq8:
         self.b_user = self.user_weight * (B.T @ t)  # (V, 2)
         self.c_user = self.user_weight * float((t * t).sum())
         self._w = w
-        self._rest_edges = a.rest[src] - a.rest[dst]  # (2E, 2)
 
     def rhs(self, x: torch.Tensor) -> tuple[torch.Tensor, float]:
         """b (V, 2) and the constant of E for the rotations fitted to x (V, 2)."""
-        from neuralpuppet.deform.arap import optimal_rotations
-
-        a, er = self.arap, self._rest_edges
+        a = self.arap
         rot = optimal_rotations(a, x[None])[0]  # (V, 2) cos, sin
-        c, s = rot[a.src, 0], rot[a.src, 1]
-        r = torch.stack([c * er[:, 0] - s * er[:, 1], s * er[:, 0] + c * er[:, 1]], -1)  # R_i r_ij (2E, 2)
+        r = rotate2d(a.rest_edges, rot[a.src, 0], rot[a.src, 1])  # R_i r_ij (2E, 2)
         wr = self._w[:, None] * r
         b = torch.zeros_like(x).index_add_(0, a.src, wr).index_add_(0, a.dst, -wr) + self.b_user
         return b, float((self._w * (r * r).sum(1)).sum()) + self.c_user

@@ -121,6 +121,14 @@ def _deformed_edges(terms: ArapTerms, vertices: torch.Tensor) -> torch.Tensor:
     return vertices.index_select(1, terms.src) - vertices.index_select(1, terms.dst)
 
 
+def rotate2d(points: torch.Tensor, c, s) -> torch.Tensor:
+    """Points (..., 2) turned by the angle whose cosine and sine are ``c`` and ``s``.
+
+    ``c`` and ``s`` are floats or tensors broadcast against the points' leading dimensions.
+    """
+    return torch.stack([c * points[..., 0] - s * points[..., 1], s * points[..., 0] + c * points[..., 1]], -1)
+
+
 def _rotations_from_edges(terms: ArapTerms, b: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     a = terms.rest_edges  # (2E, 2) rest edges
     w = terms.weight
@@ -166,7 +174,7 @@ def arap_energy(terms: ArapTerms, vertices: torch.Tensor, reduction: str = "mean
     rot = _rotations_from_edges(terms, b).index_select(1, terms.src)  # (B, 2E, 2) R_i of each edge's i
     c, s = rot[..., 0], rot[..., 1]
     a = terms.rest_edges  # (2E, 2)
-    ra = torch.stack([c * a[:, 0] - s * a[:, 1], s * a[:, 0] + c * a[:, 1]], -1)  # (B, 2E, 2)
+    ra = rotate2d(a, c, s)  # (B, 2E, 2)
     per_edge = terms.weight * ((b - ra) ** 2).sum(-1)  # (B, 2E)
     if reduction == "none":
         return vertices.new_zeros(vertices.shape[0], terms.num_vertices).index_add(1, terms.src, per_edge)

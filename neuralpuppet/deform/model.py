@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from neuralpuppet.deform.arap import rotate2d
 from neuralpuppet.errors import InputError
 
 
@@ -165,7 +166,7 @@ class Decoder(nn.Module):
             shift = rigid[..., 1:][:, self.vertex_part]  # (B, V, 2)
             c, s = torch.cos(angle), torch.sin(angle)
             rel = self.rest - self.part_centroid[self.vertex_part]  # (V, 2)
-            rotated = torch.stack([c * rel[:, 0] - s * rel[:, 1], s * rel[:, 0] + c * rel[:, 1]], -1)
+            rotated = rotate2d(rel, c, s)
             verts = verts + (rotated - rel) + shift
         return verts  # (B, V, 2)
 

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from neuralpuppet.deform.arap import rotate2d
 from neuralpuppet.deform.model import frozen
 
 #: Adam step size of the vertex steps after each round (fit_frames' default for vertices: ~1/4 px at 128)
@@ -99,10 +100,9 @@ def rotate_about(vertices: torch.Tensor, moving: torch.Tensor, pivot: torch.Tens
     The rotation is in canvas coordinates (x right, y down): positive angles turn clockwise on
     screen. Returns a new tensor.
     """
-    c, s = float(np.cos(angle)), float(np.sin(angle))
     out = vertices.clone()
-    rel = vertices[:, moving] - pivot[:, None]
-    out[:, moving] = pivot[:, None] + torch.stack([c * rel[..., 0] - s * rel[..., 1], s * rel[..., 0] + c * rel[..., 1]], -1)
+    out[:, moving] = pivot[:, None] + rotate2d(vertices[:, moving] - pivot[:, None], float(np.cos(angle)),
+                                               float(np.sin(angle)))
     return out
 
 
@@ -164,8 +164,7 @@ def rigidify(model, vertices: torch.Tensor) -> torch.Tensor:
         dot = (a[None, :, 0] * b[..., 0] + a[None, :, 1] * b[..., 1]).sum(1)
         cross = (a[None, :, 0] * b[..., 1] - a[None, :, 1] * b[..., 0]).sum(1)
         th = torch.atan2(cross, dot)[:, None]  # (B, 1)
-        c, s = torch.cos(th), torch.sin(th)
-        out[:, sel] = q0 + torch.stack([c * a[None, :, 0] - s * a[None, :, 1], s * a[None, :, 0] + c * a[None, :, 1]], -1)
+        out[:, sel] = q0 + rotate2d(a[None], torch.cos(th), torch.sin(th))
     return out
 
 
