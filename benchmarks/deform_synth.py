@@ -27,7 +27,6 @@ import json
 import sys
 import tempfile
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -41,7 +40,7 @@ from neuralpuppet.deform.losses import LossWeights
 from neuralpuppet.deform.model import DeformConfig
 from neuralpuppet.deform.train import TrainConfig, train_deformation
 from neuralpuppet.eval.template import evaluate_template_fit, gt_vertices
-from neuralpuppet.puppet.build import BuildSettings, build_puppet_from_masks
+from neuralpuppet.puppet.build import BuildSettings
 
 
 def direct_optimisation(model, x, m, steps: int, lr: float = 2e-3) -> torch.Tensor:
@@ -81,6 +80,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-part-rigid", action="store_true")
     ap.add_argument("--search-at", default="0.3,0.5,0.7",
                     help="limb search during training at these fractions ('none': the paper's training alone)")
+    ap.add_argument("--pose-augment", type=int, default=TrainConfig.pose_augment,
+                    help="pose-augmentation frames per step (0: off)")
     ap.add_argument("--mask-weight", type=float, default=1.0)
     ap.add_argument("--direct-steps", type=int, default=400)
     ap.add_argument("--ttr-steps", type=int, default=30)
@@ -92,10 +93,7 @@ def main(argv=None) -> int:
     S = args.size
     char = synthesize(SynthConfig(frames=args.frames, size=S, seed=args.seed, effects=parse_effects(args.effects),
                                   global_motion=not args.no_global_motion))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        puppet = build_puppet_from_masks(char.reference, list(zip(char.part_names, char.part_masks)),
-                                         BuildSettings(target_edge_px=args.edge_length))
+    puppet = char.build_puppet(BuildSettings(target_edge_px=args.edge_length))
     run_dir = args.out or Path(tempfile.mkdtemp(prefix="deform_synth_")) / "run"
     # the character goes to disk beside the run, so the run's manifest points at real frames and
     # `neuralpuppet evaluate RUN` (Tables 1 and 2, ground truth found beside the frames) works on it
@@ -105,7 +103,8 @@ def main(argv=None) -> int:
     truth_all = gt_vertices(puppet.vertices, puppet.vertex_part, char.affines, frames.transform)
     search_at = () if args.search_at.strip().lower() == "none" else tuple(float(f) for f in args.search_at.split(","))
     tc = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, preview_every=max(1, args.steps // 6),
-                     checkpoint_every=max(1, args.steps // 6), search_at=search_at)
+                     checkpoint_every=max(1, args.steps // 6), search_at=search_at,
+                     pose_augment=args.pose_augment)
     mc = DeformConfig(canvas_size=S, part_rigid=not args.no_part_rigid)
     res = train_deformation(puppet, frames, run_dir, mc, tc, LossWeights(mask=args.mask_weight),
                             frames_source=str(char_dir / "frames"), frames_load={"canvas_size": S},
@@ -118,7 +117,8 @@ def main(argv=None) -> int:
     out = {"character": f"synth seed {args.seed}, {args.frames} frames, {S} px, effects: {args.effects or 'none'}, "
                         f"global motion: {'off' if args.no_global_motion else 'on'}",
            "vertices": puppet.num_vertices, "triangles": puppet.num_faces, "test_frames": int(len(test)),
-           "steps": args.steps, "search_at": list(search_at), "train_seconds": res.train_seconds}
+           "steps": args.steps, "search_at": list(search_at), "pose_augment": args.pose_augment,
+           "threads": torch.get_num_threads(), "train_seconds": res.train_seconds}
     rows = {}
     rest = model.network.decoder.rest.detach()[None].repeat(len(x), 1, 1)
     rows["rest_"] = measure(model, rest, truth, m, S)

@@ -1,6 +1,5 @@
 """End-to-end training of the deformation network on a tiny procedural character."""
 
-import warnings
 
 import numpy as np
 import pytest
@@ -13,7 +12,7 @@ from neuralpuppet.deform.model import DeformConfig
 from neuralpuppet.deform.train import TrainConfig, load_deformation_model, train_deformation
 from neuralpuppet.errors import CheckpointError, InputError, TrainingError
 from neuralpuppet.eval.template import gt_vertices
-from neuralpuppet.puppet.build import BuildSettings, build_puppet_from_masks
+from neuralpuppet.puppet.build import BuildSettings
 from neuralpuppet.data.frames import to_tensor
 
 S = 32
@@ -22,10 +21,7 @@ S = 32
 @pytest.fixture(scope="module")
 def character():
     char = synthesize(SynthConfig(frames=16, size=S, seed=3))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        puppet = build_puppet_from_masks(char.reference, list(zip(char.part_names, char.part_masks)),
-                                         BuildSettings(target_edge_px=4.0))
+    puppet = char.build_puppet(BuildSettings(target_edge_px=4.0))
     return char, puppet, synth_frameset(char)
 
 
@@ -58,7 +54,8 @@ def test_tiny_training_lowers_loss_and_vertex_error(character, tmp_path):
     assert fit_loss < 0.8 * rest_loss, (fit_loss, rest_loss)
     assert fit_err < 0.85 * rest_err, (fit_err, rest_err)
     # the run folder holds what later commands need, and pictures
-    for name in ("config.json", "manifest.json", "checkpoint.pt", "losses.png", "preview_latest.png", "puppet/puppet.json"):
+    for name in ("config.json", "manifest.json", "checkpoint.pt", "losses.png", "preview_latest.png", "puppet/puppet.json",
+                 "pose_augment.png"):
         assert (tmp_path / "run" / name).exists(), name
     loaded = load_deformation_model(tmp_path / "run")
     with torch.no_grad():
@@ -86,6 +83,8 @@ def test_resume_after_kill_matches_uninterrupted_run(character, tmp_path):
     assert [h["search_step"] for h in full.history if "search_step" in h] == [2, 4, 6]
     assert [h["search_step"] for h in resumed.history if "search_step" in h] == [2, 4, 6]
     assert ckpt["pseudo_targets"].shape == (len(ckpt["pseudo_active"]), puppet.num_vertices, 2)
+    # pose augmentation (on by default) drew its random poses from the checkpointed generator
+    assert all(h["pose"] > 0 for h in full.history)
 
 
 def test_bad_runs_give_clear_errors(character, tmp_path):
@@ -94,8 +93,7 @@ def test_bad_runs_give_clear_errors(character, tmp_path):
     train_deformation(puppet, frames, tmp_path / "run", small_model(), tc, progress=False)
     with pytest.raises(TrainingError, match="exists"):
         train_deformation(puppet, frames, tmp_path / "run", small_model(), tc, progress=False)
-    other = build_puppet_from_masks(char.reference, list(zip(char.part_names, char.part_masks)),
-                                    BuildSettings(target_edge_px=6.0))
+    other = char.build_puppet(BuildSettings(target_edge_px=6.0))
     with pytest.raises(CheckpointError, match="another puppet"):
         train_deformation(other, frames, tmp_path / "run", small_model(), tc, progress=False, resume=True)
     with pytest.raises(InputError, match="size"):

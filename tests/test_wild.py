@@ -81,14 +81,11 @@ def test_area_loss_value_units_and_gradcheck():
 
 def test_area_loss_pushes_a_shrunk_mesh_back():
     from neuralpuppet.data.synth import SynthConfig, synthesize
-    from neuralpuppet.puppet.build import BuildSettings, build_puppet_from_masks
+    from neuralpuppet.puppet.build import BuildSettings
     from neuralpuppet.render.renderer import PuppetRenderer
 
     char = synthesize(SynthConfig(frames=1, size=32, seed=3))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        puppet = build_puppet_from_masks(char.reference, list(zip(char.part_names, char.part_masks)),
-                                         BuildSettings(target_edge_px=4.0))
+    puppet = char.build_puppet(BuildSettings(target_edge_px=4.0))
     ren = PuppetRenderer(puppet)
     rest = torch.as_tensor(puppet.vertices / 32.0, dtype=torch.float32)[None]
     with torch.no_grad():
@@ -211,16 +208,13 @@ def test_lost_track_stops_or_keeps_the_last_box():
 def test_cli_train_in_the_wild_and_fit(tmp_path, capsys):
     from neuralpuppet.cli import main
     from neuralpuppet.data.synth import SynthConfig, synthesize
-    from neuralpuppet.puppet.build import BuildSettings, build_puppet_from_masks
+    from neuralpuppet.puppet.build import BuildSettings
     from neuralpuppet.puppet.model import save_puppet
     from neuralpuppet.utils.io import write_image
 
     S = 32
     char = synthesize(SynthConfig(frames=6, size=S, seed=3))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        puppet = build_puppet_from_masks(char.reference, list(zip(char.part_names, char.part_masks)),
-                                         BuildSettings(target_edge_px=5.0))
+    puppet = char.build_puppet(BuildSettings(target_edge_px=5.0))
     save_puppet(puppet, tmp_path / "puppet")
     rng = np.random.default_rng(0)
     big = rng.integers(60, 200, (2 * S, 2 * S, 3)).astype(np.uint8)
@@ -249,6 +243,9 @@ def test_cli_train_in_the_wild_and_fit(tmp_path, capsys):
     assert main(base + ["--out", str(run), "--boxes", str(tmp_path / "boxes.txt"), "--crop-margin", "0"]) == 0
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["loss"]["masked"] and cfg["loss"]["mask"] == 0 and cfg["wild"]["method"] == "boxes"
+    # no pose augmentation in the wild: its renderings are over a plain background, the crops are not
+    history = json.loads(torch.load(run / "checkpoint.pt", weights_only=True)["history"])
+    assert len(history) == 3 and not any("pose" in h for h in history) and cfg["train"]["pose_augment"] == 0
     assert len(list((run / "wild" / "crops").iterdir())) == 6
     # the crops of the known boxes are the character's own frames (scale 1)
     rec = json.loads((run / "wild" / "crops.json").read_text())

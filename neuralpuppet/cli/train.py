@@ -35,6 +35,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="fractions of training at which the limb search (rotations of each part about its hinge) "
                    "gives frames stuck in a wrong pose pseudo-targets (default 0.3,0.5,0.7; 'none' for the "
                    "paper's training alone)")
+    p.add_argument("--pose-augment", type=int, default=8, metavar="N",
+                   help="per step, N training poses with each limb turned at random (up to --pose-degrees), "
+                   "rendered, and the encoder taught to recover them (default 8; 0 for the paper's training "
+                   "alone; not used --in-the-wild)")
+    p.add_argument("--pose-degrees", type=float, default=40.0, help="largest random limb turn of --pose-augment")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     w = p.add_argument_group("characters in the wild (paper 4.4)")
     w.add_argument("--in-the-wild", action="store_true",
@@ -77,7 +82,8 @@ def _model_and_train_config(args, size: int):
         return mc, None
     tc = TrainConfig(steps=args.steps if args.steps is not None else 3000, batch_size=args.batch_size, lr=args.lr,
                      seed=args.seed, preview_every=args.preview_every, checkpoint_every=args.checkpoint_every,
-                     tensorboard=args.tensorboard, search_at=_fractions(args.search_at))
+                     tensorboard=args.tensorboard, search_at=_fractions(args.search_at),
+                     pose_augment=args.pose_augment, pose_limb_degrees=args.pose_degrees)
     return mc, tc
 
 

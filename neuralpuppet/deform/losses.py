@@ -224,6 +224,7 @@ class LossTerms:
     mask: torch.Tensor
     area: torch.Tensor | None = None
     pseudo: torch.Tensor | None = None  # the limb search's pseudo-target term (training only, beyond the paper)
+    pose: torch.Tensor | None = None  # the pose-augmentation term (training only, beyond the paper)
 
     def items(self) -> dict[str, float]:
         out = {k: float(getattr(self, k).detach()) for k in ("total", "rec", "reg", "joints", "mask")}
@@ -231,6 +232,8 @@ class LossTerms:
             out["area"] = float(self.area.detach())
         if self.pseudo is not None:
             out["pseudo"] = float(self.pseudo.detach())
+        if self.pose is not None:
+            out["pose"] = float(self.pose.detach())
         return out
 
 

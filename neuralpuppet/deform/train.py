@@ -7,6 +7,7 @@ A run folder holds everything a later command needs::
     RUN/puppet/           a copy of the puppet
     RUN/checkpoint.pt     weights, optimiser, schedule, RNG states, loss history (atomic)
     RUN/losses.png        loss curves;  RUN/preview_*.png  input | rendering | wireframe
+    RUN/pose_augment.png  training frames above the new poses the pose augmentation made from them
 
 ``train_deformation`` resumes a killed run from its last checkpoint and then gives the same
 result as an uninterrupted run on the same machine.
@@ -17,7 +18,7 @@ from __future__ import annotations
 import json
 import math
 import random
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -65,6 +66,17 @@ class TrainConfig:
             pixels of the 128 x 128 reference canvas (a frame whose arm is 36 px off adds
             about 160 x weight, L_rec of such a frame is about 1000); it decays linearly to 0
             at the next search (or the end), so training ends on the paper's loss alone.
+        pose_augment: frames of pose augmentation per step (:mod:`neuralpuppet.deform.augment`,
+            beyond the paper): training poses with each limb turned at random, rendered, and
+            the encoder taught to recover them. 0: off (the paper's training). Not used on
+            characters in the wild (masked losses): their frames are not over the renderer's
+            plain background.
+        pose_limb_degrees: limb turns uniform in +- this many degrees.
+        pose_global_degrees: rigid turn of the whole puppet, uniform in +- this many degrees.
+        pose_shift: rigid shift of the whole puppet, uniform in +- this fraction of the canvas.
+        pose_weight: weight of the pose-augmentation term, mean squared vertex distance in
+            pixels of the 128 x 128 reference canvas (a fit 2 px off everywhere adds 40; the
+            full-resolution L_rec of a well-fitted training frame is about 50-100).
     """
 
     steps: int = 3000
@@ -81,6 +93,11 @@ class TrainConfig:
     search_steps: int = 30
     search_min_gain: float = 0.02
     pseudo_weight: float = 10.0
+    pose_augment: int = 8
+    pose_limb_degrees: float = 40.0
+    pose_global_degrees: float = 10.0
+    pose_shift: float = 0.04
+    pose_weight: float = 10.0
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "preview_every", "checkpoint_every"):
@@ -93,6 +110,9 @@ class TrainConfig:
             raise InputError(f"search_at: fractions of training strictly between 0 and 1, got {list(self.search_at)}")
         if self.search_steps < 0 or self.pseudo_weight < 0 or self.search_min_gain < 0:
             raise InputError("search_steps, search_min_gain and pseudo_weight must be >= 0")
+        for name in ("pose_augment", "pose_limb_degrees", "pose_global_degrees", "pose_shift", "pose_weight"):
+            if getattr(self, name) < 0:
+                raise InputError(f"{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
 
     def search_steps_at(self) -> list[int]:
         """The optimisation steps (0-based) before which the limb search runs."""
@@ -332,13 +352,15 @@ def train_deformation(
     if resume:
         saved = json.loads((run_dir / CONFIG).read_text())
         model_config = DeformConfig.from_dict(saved["model"])
-        # runs written before the limb search existed did not search: keep them so
-        train_config = TrainConfig(**{"search_at": (), **saved["train"],
+        # runs written before the limb search or the pose augmentation existed did without them: keep them so
+        train_config = TrainConfig(**{"search_at": (), "pose_augment": 0, **saved["train"],
                                       **({"steps": train_config.steps} if train_config else {})})
         loss_weights = LossWeights(**saved["loss"])
     model_config = model_config or DeformConfig(canvas_size=S)
     train_config = train_config or TrainConfig()
     loss_weights = loss_weights or LossWeights()
+    if loss_weights.masked and train_config.pose_augment:  # renderings over a plain background: not in the wild
+        train_config = replace(train_config, pose_augment=0)
     if model_config.canvas_size != S:
         raise InputError(f"frames are {S} x {S} but --size is {model_config.canvas_size}")
     if len(frames) < 2:
@@ -417,6 +439,13 @@ def train_deformation(
     search_steps = train_config.search_steps_at()
     row_of = torch.full((len(frames),), -1, dtype=torch.long)
     row_of[train_t] = torch.arange(len(train_t))
+    n_pose = min(train_config.pose_augment, train_config.batch_size)
+    tree = None
+    if n_pose:
+        from neuralpuppet.deform.augment import random_poses, write_pose_sheet
+        from neuralpuppet.deform.search import kinematic_tree
+
+        tree = kinematic_tree(puppet)
 
     def save(done: int) -> None:
         extra = {"pseudo_span": [pseudo["from"], pseudo["to"]]}
@@ -445,15 +474,34 @@ def train_deformation(
             history_note = {}
         pick = train_t[torch.randint(len(train_t), (min(train_config.batch_size, len(train_t)),), generator=gen)]
         x, m = images[pick], masks[pick]
-        verts = net(x)
-        terms = model.loss(verts, x, m, progress=step / train_config.steps)
-        if pseudo["targets"] is not None and step < pseudo["to"]:
-            decay = 1.0 - (step - pseudo["from"]) / max(1, pseudo["to"] - pseudo["from"])
+        has_pseudo = pseudo["targets"] is not None and step < pseudo["to"]
+        if has_pseudo:
             rows = row_of[pick].to(pseudo["targets"].device)
-            act = pseudo["active"][rows].to(verts.dtype)  # (B,)
+            act = pseudo["active"][rows]  # (B,)
+        verts = net(x)
+        if n_pose:
+            # pose augmentation: the first n_pose frames' poses (their pseudo-target where they
+            # have one, else the network's fit as it stands), limbs turned at random, rendered
+            with torch.no_grad():
+                base = verts[:n_pose].detach()
+                if has_pseudo:
+                    base = torch.where(act[:n_pose, None, None], pseudo["targets"][rows[:n_pose]], base)
+                pose_v = random_poses(base, tree, train_config.pose_limb_degrees, train_config.pose_global_degrees,
+                                      train_config.pose_shift, gen)
+                pose_x = model.render(pose_v).rgba[:, :3].clamp(0, 1)
+            if step == 0:
+                write_pose_sheet(run_dir / "pose_augment.png", x[:n_pose], pose_x)
+            pose_pred = net(pose_x)
+        terms = model.loss(verts, x, m, progress=step / train_config.steps)
+        if has_pseudo:
+            decay = 1.0 - (step - pseudo["from"]) / max(1, pseudo["to"] - pseudo["from"])
             d2 = ((verts - pseudo["targets"][rows]) * REFERENCE_SIDE).pow(2).sum(-1).mean(-1)  # (B,) reference px^2
-            terms.pseudo = train_config.pseudo_weight * decay * (act * d2).mean()
+            terms.pseudo = train_config.pseudo_weight * decay * (act.to(verts.dtype) * d2).mean()
             terms.total = terms.total + terms.pseudo
+        if n_pose:
+            d2 = ((pose_pred - pose_v) * REFERENCE_SIDE).pow(2).sum(-1).mean(-1)  # (n_pose,) reference px^2
+            terms.pose = train_config.pose_weight * d2.mean()
+            terms.total = terms.total + terms.pose
         if not torch.isfinite(terms.total):
             raise TrainingError(
                 f"loss became {float(terms.total.detach())} at step {step + 1} ({terms.items()}); "
