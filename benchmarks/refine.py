@@ -9,6 +9,10 @@ training frames, then on the *test* frames compare
   and the frame;
 - ``l2_generated``: the same for the refined frame G(x_rend);
 - ``ratio`` = l2_generated / l2_rendered (the paper's Table 1: 695 / 776 = 0.90; target 0.85);
+  these three use the fits of ``--fit`` (default ``search``: the network followed by the limb
+  search, ``neuralpuppet fit --refine search``); the same with the prefix ``network_`` use the
+  network's prediction alone (``neuralpuppet fit``'s default). G is the same in both, trained
+  on the renderings of the network's fits of the training frames;
 - ``train_seconds``: wall-clock training of the refinement stage; ``deform_seconds`` that of
   the deformation stage before it.
 
@@ -34,7 +38,6 @@ import json
 import sys
 import tempfile
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -49,7 +52,7 @@ from neuralpuppet.deform.model import DeformConfig
 from neuralpuppet.deform.train import TrainConfig, train_deformation
 from neuralpuppet.eval.tables import l2_metrics
 from neuralpuppet.pipeline import render_fits, train_refine_stage
-from neuralpuppet.puppet.build import BuildSettings, build_puppet_from_masks
+from neuralpuppet.puppet.build import BuildSettings
 from neuralpuppet.refine.config import RefineConfig
 from neuralpuppet.refine.train import refine_images
 from neuralpuppet.utils.io import write_image
@@ -72,10 +75,7 @@ def run_character(name: str, args, out_root: Path) -> dict:
     S = args.size
     char = synthesize(SynthConfig(frames=args.frames, size=S, seed=seed, effects=parse_effects(effects),
                                   effects_follow_pose=follow))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        puppet = build_puppet_from_masks(char.reference, list(zip(char.part_names, char.part_masks)),
-                                         BuildSettings(target_edge_px=8.0))
+    puppet = char.build_puppet(BuildSettings(target_edge_px=8.0))
     root = out_root / name
     char_dir = write_character(char, root / "character", force=True)
     frames = load_frames(char_dir / "frames", canvas_size=S)
@@ -95,14 +95,21 @@ def run_character(name: str, args, out_root: Path) -> dict:
     _, test = split_indices(len(frames), seed=tc.seed)
     x, m = to_tensor(frames)
     x, m = x[test], m[test]
-    rendered, _ = render_fits(deform.model, x, m)
-    generated = refine_images(refine.generator, rendered)
     def nhwc(t):  # (N, 3, S, S) [0, 1] -> (N, S, S, 3) uint8, the unit of evaluate's Table 1
         return (t.clamp(0, 1).permute(0, 2, 3, 1).numpy() * 255 + 0.5).astype(np.uint8)
 
     truth = nhwc(x)
-    l2_r = l2_metrics(nhwc(rendered), truth)
-    l2_g = l2_metrics(nhwc(generated), truth)
+    figures = {}
+    for prefix, how in (("network_", "network"), ("", args.fit)):
+        rendered, _ = render_fits(deform.model, x, m, refine_steps=0 if how == "network" else args.search_steps,
+                                  refine="z" if how == "network" else how)
+        generated = refine_images(refine.generator, rendered)
+        l2_r = l2_metrics(nhwc(rendered), truth)
+        l2_g = l2_metrics(nhwc(generated), truth)
+        figures.update({prefix + "l2_rendered": float(l2_r["l2"].mean()), prefix + "l2_generated": float(l2_g["l2"].mean()),
+                        prefix + "ratio": float(l2_g["l2"].mean() / l2_r["l2"].mean()),
+                        prefix + "mse_ratio": float(l2_g["mse"].mean() / l2_r["mse"].mean()),
+                        prefix + "frames_improved": float((l2_r["l2"] > l2_g["l2"]).mean())})
 
     # contact sheet: the test frames with the largest gain first
     gain = l2_r["l2"] - l2_g["l2"]
@@ -119,11 +126,8 @@ def run_character(name: str, args, out_root: Path) -> dict:
     return {
         "character": f"{name}: {description}; {args.frames} frames, {S} px, effects {effects}",
         "test_frames": int(len(test)),
-        "l2_rendered": float(l2_r["l2"].mean()),
-        "l2_generated": float(l2_g["l2"].mean()),
-        "ratio": float(l2_g["l2"].mean() / l2_r["l2"].mean()),
-        "mse_ratio": float(l2_g["mse"].mean() / l2_r["mse"].mean()),
-        "frames_improved": float((gain > 0).mean()),
+        "fit": args.fit,
+        **figures,
         "train_seconds": train_seconds,
         "deform_seconds": deform.train_seconds,
         "deform_steps": args.deform_steps,
@@ -144,6 +148,9 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=80)
     ap.add_argument("--deform-steps", type=int, default=3000)
     ap.add_argument("--refine-steps", type=int, default=600)
+    ap.add_argument("--fit", choices=("search", "vertices", "z", "network"), default="search",
+                    help="how the test frames are fitted for the headline figures (network figures are always added)")
+    ap.add_argument("--search-steps", type=int, default=30, help="test-time refinement steps of --fit")
     ap.add_argument("--sheet-rows", type=int, default=8)
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--out", type=Path, default=None, help="keep runs and sheets here (default: a temporary folder)")
@@ -161,11 +168,13 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps({"characters": results, "note": note}))
         return 0
-    print(f"{'character':<12}{'L2 rendered':>13}{'L2 generated':>14}{'ratio':>8}{'improved':>10}{'refine s':>10}"
-          f"{'deform s':>10}")
+    print(f"{'character':<14}{'fit':<9}{'L2 rendered':>13}{'L2 generated':>14}{'ratio':>8}{'improved':>10}"
+          f"{'refine s':>10}{'deform s':>10}")
     for n, r in results.items():
-        print(f"{n:<12}{r['l2_rendered']:>13.3f}{r['l2_generated']:>14.3f}{r['ratio']:>8.3f}"
-              f"{r['frames_improved']:>10.0%}{r['train_seconds']:>10.0f}{r['deform_seconds']:>10.0f}")
+        for prefix, how in (("", r["fit"]), ("network_", "network")):
+            print(f"{n:<14}{how:<9}{r[prefix + 'l2_rendered']:>13.1f}{r[prefix + 'l2_generated']:>14.1f}"
+                  f"{r[prefix + 'ratio']:>8.3f}{r[prefix + 'frames_improved']:>10.0%}{r['train_seconds']:>10.0f}"
+                  f"{r['deform_seconds']:>10.0f}")
     for n, r in results.items():
         print(f"{r['character']}; contact sheet {r['contact_sheet']}")
     if note:

@@ -29,7 +29,6 @@ import json
 import sys
 import tempfile
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -44,7 +43,7 @@ from neuralpuppet.deform.losses import LossWeights
 from neuralpuppet.deform.model import DeformConfig
 from neuralpuppet.deform.train import TrainConfig, train_deformation
 from neuralpuppet.eval.template import evaluate_template_fit, gt_vertices
-from neuralpuppet.puppet.build import BuildSettings, build_puppet_from_masks
+from neuralpuppet.puppet.build import BuildSettings
 from neuralpuppet.utils.io import write_image
 from neuralpuppet.wild.crops import composite_into, crop_frame, crop_transforms, draw_points, track_boxes
 
@@ -107,13 +106,13 @@ def main(argv=None) -> int:
     for bg, c in chars.items():
         if not np.allclose(c.affines, base.affines):
             raise SystemExit(f"synth: the {bg} character moves differently from the plain one")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        puppet = build_puppet_from_masks(base.reference, list(zip(base.part_names, base.part_masks)),
-                                         BuildSettings(target_edge_px=args.edge_length))
+    puppet = base.build_puppet(BuildSettings(target_edge_px=args.edge_length))
     truth_canvas = gt_vertices(puppet.vertices, puppet.vertex_part, base.affines)  # (N, V, 2) px of the S frame
     _, test = split_indices(N, seed=0)
-    tc = TrainConfig(steps=args.steps, batch_size=args.batch_size, preview_every=args.steps, checkpoint_every=args.steps)
+    # no pose augmentation in any case: it is off in the wild (its renderings are over a plain
+    # background), so the plain reference does without it too and only the loss differs
+    tc = TrainConfig(steps=args.steps, batch_size=args.batch_size, preview_every=args.steps, checkpoint_every=args.steps,
+                     pose_augment=0)
     mc = DeformConfig(canvas_size=S)
     wild_w = LossWeights(mask=0.0, masked=True)
     big, offsets, big_alpha = moving_footage(base, args.seed)

@@ -20,11 +20,12 @@ REFINE_DIR = "refine"
 
 
 def render_fits(model: DeformationModel, images: torch.Tensor, masks: torch.Tensor | None = None,
-                batch_size: int = 16, refine_steps: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+                batch_size: int = 16, refine_steps: int = 0, refine: str = "z") -> tuple[torch.Tensor, torch.Tensor]:
     """Fit and render frames in batches.
 
     Args:
         images: (N, 3, S, S) in [0, 1].
+        refine_steps, refine: test-time refinement, as :func:`~neuralpuppet.deform.fit.fit_frames`.
 
     Returns:
         rendered (N, 3, S, S) over the model's background, vertices (N, V, 2) normalised.
@@ -33,7 +34,7 @@ def render_fits(model: DeformationModel, images: torch.Tensor, masks: torch.Tens
     for i in range(0, len(images), batch_size):
         x = images[i:i + batch_size].to(model.device)
         m = masks[i:i + batch_size].to(model.device) if masks is not None else None
-        fit = fit_frames(model, x, m, refine_steps=refine_steps)
+        fit = fit_frames(model, x, m, refine_steps=refine_steps, refine=refine)
         with torch.no_grad():
             rendered.append(model.render(fit.vertices).rgb)
         verts.append(fit.vertices)

@@ -2,7 +2,6 @@
 test module that needs a run folder on disk; it is trained once per test session and must
 be treated as read-only."""
 
-import warnings
 
 import pytest
 import torch
@@ -11,7 +10,7 @@ from neuralpuppet.data.frames import load_frames
 from neuralpuppet.data.synth import SynthConfig, synthesize, write_character
 from neuralpuppet.deform.model import DeformConfig
 from neuralpuppet.deform.train import TrainConfig, train_deformation
-from neuralpuppet.puppet.build import BuildSettings, build_puppet_from_masks
+from neuralpuppet.puppet.build import BuildSettings
 
 TINY_SIZE = 32
 
@@ -32,10 +31,7 @@ def tiny_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("tiny_run")
     char = synthesize(SynthConfig(frames=16, size=TINY_SIZE, seed=3))
     folder = write_character(char, root / "char")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        puppet = build_puppet_from_masks(char.reference, list(zip(char.part_names, char.part_masks)),
-                                         BuildSettings(target_edge_px=4.0))
+    puppet = char.build_puppet(BuildSettings(target_edge_px=4.0))
     frames = load_frames(folder / "frames", canvas_size=TINY_SIZE)
     mc = DeformConfig(canvas_size=TINY_SIZE, latent_dim=16, encoder_base_channels=8, decoder_hidden=(64,))
     tc = TrainConfig(steps=40, batch_size=8, lr=3e-3, warmup_steps=5, preview_every=40, checkpoint_every=40, seed=1)

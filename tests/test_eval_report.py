@@ -2,7 +2,6 @@
 
 import json
 import shutil
-import warnings
 
 import numpy as np
 import pytest
@@ -16,7 +15,7 @@ from neuralpuppet.deform.losses import LossWeights
 from neuralpuppet.deform.model import DeformConfig
 from neuralpuppet.deform.train import TrainConfig, train_deformation
 from neuralpuppet.eval.report import EvalSettings, evaluate_run
-from neuralpuppet.puppet.build import BuildSettings, build_puppet_from_masks
+from neuralpuppet.puppet.build import BuildSettings
 
 S = 32
 
@@ -27,10 +26,7 @@ def trained(tmp_path_factory):
     root = tmp_path_factory.mktemp("eval")
     char = synthesize(SynthConfig(frames=16, size=S, seed=3))
     write_character(char, root / "char")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        puppet = build_puppet_from_masks(char.reference, list(zip(char.part_names, char.part_masks)),
-                                         BuildSettings(target_edge_px=4.0))
+    puppet = char.build_puppet(BuildSettings(target_edge_px=4.0))
     frames = load_frames(root / "char" / "frames", canvas_size=S)
     tc = TrainConfig(steps=6, batch_size=4, lr=3e-3, warmup_steps=2, preview_every=100, checkpoint_every=100, seed=1)
     mc = DeformConfig(canvas_size=S, latent_dim=16, encoder_base_channels=8, decoder_hidden=(64,))

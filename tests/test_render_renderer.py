@@ -47,17 +47,13 @@ def test_crumpled_fit_renders_within_unit_range(backend):
     # of seed 0 at 64 px; vertices saved exactly, rounding them to 0.01 px hides the case): a
     # sliver pixel beside several edges is blended once per edge pair, and unclamped those blends
     # reached 1.116 and -0.132. The image, alpha and coverage must stay in [0, 1].
-    import warnings
     from pathlib import Path
 
     from neuralpuppet.data.synth import SynthConfig, parse_effects, synthesize
-    from neuralpuppet.puppet.build import BuildSettings, build_puppet_from_masks
+    from neuralpuppet.puppet.build import BuildSettings
 
     char = synthesize(SynthConfig(frames=2, size=64, seed=0, effects=parse_effects("all")))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        puppet = build_puppet_from_masks(char.reference, list(zip(char.part_names, char.part_masks)),
-                                         BuildSettings(target_edge_px=8.0))
+    puppet = char.build_puppet(BuildSettings(target_edge_px=8.0))
     v = np.load(Path(__file__).parent / "fixtures" / "crumpled_fit_synth0_64.npy")
     assert v.shape == (puppet.num_vertices, 2)
     out = PuppetRenderer(puppet)(torch.from_numpy(v)[None], 64, backend=backend)

@@ -33,12 +33,18 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from neuralpuppet.errors import InputError
 from neuralpuppet.utils.io import atomic_dir, read_image, read_json, write_image, write_json
+
+if TYPE_CHECKING:
+    from neuralpuppet.data.frames import FrameSet
+    from neuralpuppet.puppet.build import BuildSettings
+    from neuralpuppet.puppet.model import Puppet
 
 EFFECTS = ("shading", "outline", "redraw", "squash")
 BACKGROUNDS = ("plain", "clutter", "photo")
@@ -225,6 +231,19 @@ class SynthCharacter:
     keypoint_visible: np.ndarray
     motions: tuple[str, ...]
     frame_info: tuple[dict, ...] = field(default_factory=tuple)
+
+    def build_puppet(self, settings: BuildSettings | None = None) -> Puppet:
+        """The character's puppet (paper 3.1), built from its own rest part masks and draw order.
+
+        Args:
+            settings: :class:`~neuralpuppet.puppet.build.BuildSettings` (default settings if None).
+
+        Returns:
+            :class:`~neuralpuppet.puppet.model.Puppet`; its vertices are in reference pixels.
+        """
+        from neuralpuppet.puppet.build import build_puppet_from_masks
+
+        return build_puppet_from_masks(self.reference, list(zip(self.part_names, self.part_masks)), settings)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1004,7 +1023,7 @@ __all__ = ["EFFECTS", "BACKGROUNDS", "SynthConfig", "SynthCharacter", "GroundTru
            "render_parts", "write_character", "load_ground_truth", "parse_effects"]
 
 
-def synth_frameset(char: SynthCharacter) -> "FrameSet":
+def synth_frameset(char: SynthCharacter) -> FrameSet:
     """The character's frames as a :class:`~neuralpuppet.data.frames.FrameSet` on their own canvas.
 
     The frames are already square, so the canvas transform is the identity and the ground
