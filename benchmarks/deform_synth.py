@@ -45,8 +45,7 @@ from neuralpuppet.puppet.build import BuildSettings
 
 def direct_optimisation(model, x, m, steps: int, lr: float = 2e-3) -> torch.Tensor:
     """Per-frame optimisation of the vertices from the rest pose, same losses and coarse-to-fine schedule."""
-    rest = model.network.decoder.rest.detach()
-    v = rest[None].repeat(len(x), 1, 1).clone().requires_grad_(True)
+    v = model.rest_pose(len(x)).requires_grad_(True)
     opt = torch.optim.Adam([v], lr=lr)
     for i in range(steps):
         terms = model.loss(v, x, m, progress=i / steps)
@@ -120,7 +119,7 @@ def main(argv=None) -> int:
            "steps": args.steps, "search_at": list(search_at), "pose_augment": args.pose_augment,
            "threads": torch.get_num_threads(), "train_seconds": res.train_seconds}
     rows = {}
-    rest = model.network.decoder.rest.detach()[None].repeat(len(x), 1, 1)
+    rest = model.rest_pose(len(x))
     rows["rest_"] = measure(model, rest, truth, m, S)
     rows[""] = measure(model, fit_frames(model, x, m).vertices, truth, m, S)
     t = time.perf_counter()

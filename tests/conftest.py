@@ -43,3 +43,11 @@ def tiny_run(tmp_path_factory):
     finally:
         torch.set_num_threads(threads)
     return {"dir": root / "run", "frames": folder / "frames", "root": root}
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tiny_run):
+    """The deformation model of ``tiny_run``, loaded once per module."""
+    from neuralpuppet.deform.train import load_deformation_model
+
+    return load_deformation_model(tiny_run["dir"])

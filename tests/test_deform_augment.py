@@ -9,18 +9,13 @@ from neuralpuppet.deform.arap import arap_energy, joints_energy
 from neuralpuppet.deform.augment import articulate, random_poses
 from neuralpuppet.deform.losses import nmr_coordinates
 from neuralpuppet.deform.search import kinematic_tree, rotate_about
-from neuralpuppet.deform.train import load_deformation_model
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
-def model(tiny_run):
-    return load_deformation_model(tiny_run["dir"])
-
-
-def _rest(model, B=1):
-    return model.network.decoder.rest.detach()[None].repeat(B, 1, 1)
+def model(tiny_model):
+    return tiny_model
 
 
 def _pairwise(u):
@@ -30,7 +25,7 @@ def _pairwise(u):
 
 def test_one_limb_angle_is_the_search_rotation_of_that_subtree(model):
     tree = kinematic_tree(model.puppet)
-    v = _rest(model, 2)
+    v = model.rest_pose(2)
     n = len(tree.order) - 1
     zero = articulate(v, tree, torch.zeros(2, n), torch.zeros(2), torch.zeros(2, 2))
     torch.testing.assert_close(zero, v)
@@ -53,7 +48,7 @@ def test_one_limb_angle_is_the_search_rotation_of_that_subtree(model):
 def test_random_poses_keep_parts_rigid_and_hinges_closed(model):
     P = model.puppet
     tree = kinematic_tree(P)
-    v = _rest(model, 6)
+    v = model.rest_pose(6)
     g = torch.Generator().manual_seed(0)
     poses = random_poses(v, tree, 40.0, 10.0, 0.04, g)
     assert float((poses - v).abs().amax(dim=(1, 2)).min()) > 0.01  # every pose moved

@@ -9,18 +9,13 @@ from neuralpuppet.deform.arap import arap_energy, joints_energy
 from neuralpuppet.deform.fit import fit_frames
 from neuralpuppet.deform.losses import nmr_coordinates
 from neuralpuppet.deform.search import kinematic_tree, limb_search, rigidify, rotate_about
-from neuralpuppet.deform.train import load_deformation_model
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
-def model(tiny_run):
-    return load_deformation_model(tiny_run["dir"])
-
-
-def _rest(model, B=1):
-    return model.network.decoder.rest.detach()[None].repeat(B, 1, 1)
+def model(tiny_model):
+    return tiny_model
 
 
 def test_tree_hangs_every_part_from_the_torso(model):
@@ -47,7 +42,7 @@ def test_subtree_rotation_keeps_the_regularisers(model):
     # everything below it about its hinge: the search may compare frames by image loss alone
     tree = kinematic_tree(model.puppet)
     g = torch.Generator().manual_seed(0)
-    v = _rest(model) + 0.004 * torch.randn(_rest(model).shape, generator=g)
+    v = model.rest_pose() + 0.004 * torch.randn(model.rest_pose().shape, generator=g)
     k = model.puppet.part_names.index("arm_r_upper")
     moving = torch.as_tensor(tree.moves[k])
     r = rotate_about(v, moving, v[:, tree.pivot[k]], np.deg2rad(120.0))
@@ -74,7 +69,7 @@ def test_search_recovers_a_limb_turned_far_from_the_fit(model):
     # from the rest pose, the search must find that turn (it is one of the candidate angles)
     tree = kinematic_tree(model.puppet)
     k = model.puppet.part_names.index("arm_r_upper")
-    rest = _rest(model)
+    rest = model.rest_pose()
     moving = torch.as_tensor(tree.moves[k])
     truth = rotate_about(rest, moving, rest[:, tree.pivot[k]], np.deg2rad(120.0))
     with torch.no_grad():
@@ -107,7 +102,7 @@ def test_fit_with_search_never_raises_the_loss(model, tiny_run):
 
 
 def test_rigidify_returns_the_nearest_rigid_pose_of_each_part(model):
-    rest = _rest(model)
+    rest = model.rest_pose()
     part = torch.as_tensor(model.puppet.vertex_part)
     g = torch.Generator().manual_seed(1)
     posed = rest.clone()

@@ -42,7 +42,7 @@ def test_tiny_training_lowers_loss_and_vertex_error(character, tmp_path):
     res = train_deformation(puppet, frames, tmp_path / "run", small_model(), tc,
                             LossWeights(coarse_fraction=0.3), progress=False)
     model = res.model
-    rest = torch.as_tensor(model.network.decoder.rest)[None].expand(len(frames), -1, -1)
+    rest = model.rest_pose(len(frames))
     x, m = to_tensor(frames)
     with torch.no_grad():
         rest_loss = model.loss(rest, x, m).rec.item()

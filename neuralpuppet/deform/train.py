@@ -170,6 +170,10 @@ class DeformationModel:
     def canvas_size(self) -> int:
         return self.model_config.canvas_size
 
+    def rest_pose(self, batch: int = 1) -> torch.Tensor:
+        """(batch, V, 2) the rest vertices (no deformation), normalised, a new tensor."""
+        return self.network.decoder.rest.detach()[None].repeat(batch, 1, 1)
+
     def render(self, vertices: torch.Tensor, size: int | None = None):
         """Render (B, V, 2) normalised vertices at ``size`` (default the canvas)."""
         return self.renderer(vertices, size or self.canvas_size, background=self.background)
