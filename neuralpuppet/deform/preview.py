@@ -61,7 +61,7 @@ def write_preview(model, images, masks, train_idx, test_idx, path: Path, step: i
 
 
 def write_loss_plot(history: list[dict], path: Path) -> Path:
-    """Loss curves (log scale) of the terms of Eq. 4, one line each."""
+    """Loss curves (log scale) of the terms of Eq. 4, one line each, and of the extra terms when present."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -70,7 +70,8 @@ def write_loss_plot(history: list[dict], path: Path) -> Path:
     steps = np.asarray([h["step"] for h in history])
     fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
     terms = (("total", "L_total (Eq. 4)"), ("rec", "L_rec (Eq. 1)"), ("mask", "mask term"),
-             ("reg", "L_reg (Eq. 2, unweighted)"), ("joints", "L_joints (Eq. 3, unweighted)"))
+             ("reg", "L_reg (Eq. 2, unweighted)"), ("joints", "L_joints (Eq. 3, unweighted)"),
+             ("pseudo", "limb-search pseudo-targets"), ("pose", "pose augmentation"))
     window = max(1, len(history) // 50)
     floor = np.inf  # lower y limit: below the smallest typical value, not the first steps' near-zeros
     for key, label in terms:

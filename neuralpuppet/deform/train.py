@@ -519,10 +519,12 @@ def train_deformation(
                "seconds": prior_seconds + time.perf_counter() - t0}
         history.append(rec)
         bar.set_postfix(total=f"{rec['total']:.1f}", rec=f"{rec['rec']:.1f}", reg=f"{rec['reg']:.2e}",
-                        joints=f"{rec['joints']:.2e}", refresh=False)
+                        joints=f"{rec['joints']:.2e}", **{k: f"{rec[k]:.1f}" for k in ("pseudo", "pose") if k in rec},
+                        refresh=False)
         if writer is not None:
-            for k in ("total", "rec", "reg", "joints", "mask", "lr"):
-                writer.add_scalar(f"deform/{k}", rec[k], step + 1)
+            for k in ("total", "rec", "reg", "joints", "mask", "lr", "pseudo", "pose"):
+                if k in rec:
+                    writer.add_scalar(f"deform/{k}", rec[k], step + 1)
         done = step + 1
         if done % train_config.checkpoint_every == 0 or done == end:
             save(done)
