@@ -49,6 +49,7 @@ from neuralpuppet.data.split import split_indices
 from neuralpuppet.data.synth import SynthConfig, parse_effects, synthesize, write_character
 from neuralpuppet.deform.losses import LossWeights
 from neuralpuppet.deform.model import DeformConfig
+from neuralpuppet.deform.preview import to_uint8
 from neuralpuppet.deform.train import TrainConfig, train_deformation
 from neuralpuppet.eval.tables import l2_metrics
 from neuralpuppet.pipeline import render_fits, train_refine_stage
@@ -63,11 +64,6 @@ CHARACTERS = {
     "synth-face": (3, "shading,redraw", True, "procedural (second seed), shading and a redrawn face, set by the pose"),
     "synth-random": (0, "shading,outline,redraw,squash", False, "procedural, all effects drawn at random per frame"),
 }
-
-
-def _uint8(t: torch.Tensor) -> np.ndarray:
-    """(3, S, S) in [0, 1] -> (S, S, 3) uint8."""
-    return (t.clamp(0, 1).permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
 
 
 def run_character(name: str, args, out_root: Path) -> dict:
@@ -95,17 +91,14 @@ def run_character(name: str, args, out_root: Path) -> dict:
     _, test = split_indices(len(frames), seed=tc.seed)
     x, m = to_tensor(frames)
     x, m = x[test], m[test]
-    def nhwc(t):  # (N, 3, S, S) [0, 1] -> (N, S, S, 3) uint8, the unit of evaluate's Table 1
-        return (t.clamp(0, 1).permute(0, 2, 3, 1).numpy() * 255 + 0.5).astype(np.uint8)
-
-    truth = nhwc(x)
+    truth = to_uint8(x)  # (N, S, S, 3) uint8, the unit of evaluate's Table 1
     figures = {}
     for prefix, how in (("network_", "network"), ("", args.fit)):
         rendered, _ = render_fits(deform.model, x, m, refine_steps=0 if how == "network" else args.search_steps,
                                   refine="z" if how == "network" else how)
         generated = refine_images(refine.generator, rendered)
-        l2_r = l2_metrics(nhwc(rendered), truth)
-        l2_g = l2_metrics(nhwc(generated), truth)
+        l2_r = l2_metrics(to_uint8(rendered), truth)
+        l2_g = l2_metrics(to_uint8(generated), truth)
         figures.update({prefix + "l2_rendered": float(l2_r["l2"].mean()), prefix + "l2_generated": float(l2_g["l2"].mean()),
                         prefix + "ratio": float(l2_g["l2"].mean() / l2_r["l2"].mean()),
                         prefix + "mse_ratio": float(l2_g["mse"].mean() / l2_r["mse"].mean()),
@@ -118,7 +111,7 @@ def run_character(name: str, args, out_root: Path) -> dict:
     for i in order:
         err_r = (rendered[i] - x[i]).abs().mul(3)
         err_g = (generated[i] - x[i]).abs().mul(3)
-        tiles += [_uint8(x[i]), _uint8(rendered[i]), _uint8(generated[i]), _uint8(err_r), _uint8(err_g)]
+        tiles += list(to_uint8(torch.stack([x[i], rendered[i], generated[i], err_r, err_g])))
         labels += [f"input {test[i]}", f"rendered {l2_r['l2'][i]:.1f}", f"generated {l2_g['l2'][i]:.1f}",
                    "|err| x3", "|err| x3"]
     sheet = root / "refine_contact_sheet.png"

@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from neuralpuppet.apps.export import straight_rgba
+from neuralpuppet.deform.preview import to_uint8
 from neuralpuppet.errors import InputError
 
 MIN_SIZE, MAX_SIZE = 32, 2048
@@ -38,5 +39,5 @@ def render_high_res(model, vertices: torch.Tensor, size: int, background=None) -
             if background is None:
                 out.append(straight_rgba(r.rgba))
             else:
-                out.append((r.rgb.clamp(0, 1).permute(0, 2, 3, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8))
+                out.append(to_uint8(r.rgb))
     return np.concatenate(out)

@@ -25,11 +25,10 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from neuralpuppet.deform.arap import rotate2d
-from neuralpuppet.deform.search import KinematicTree
+from neuralpuppet.deform.search import KinematicTree, rotate_about
 
 
 def articulate(vertices: torch.Tensor, tree: KinematicTree, limb_angles: torch.Tensor,
@@ -48,12 +47,9 @@ def articulate(vertices: torch.Tensor, tree: KinematicTree, limb_angles: torch.T
         (B, V, 2) new poses; each part's shape is unchanged and every hinge stays where its two
         parts meet.
     """
-    v = vertices.clone()
+    v = vertices
     for j, k in enumerate(tree.order[1:]):
-        moving = torch.as_tensor(tree.moves[k], device=v.device)
-        pivot = v[:, tree.pivot[k]][:, None]  # (B, 1, 2)
-        a = limb_angles[:, j, None]
-        v[:, moving] = pivot + rotate2d(v[:, moving] - pivot, torch.cos(a), torch.sin(a))
+        v = rotate_about(v, torch.as_tensor(tree.moves[k], device=v.device), v[:, tree.pivot[k]], limb_angles[:, j])
     centre = v.mean(1, keepdim=True)
     a = global_angle[:, None]
     return centre + rotate2d(v - centre, torch.cos(a), torch.sin(a)) + global_shift[:, None]
@@ -82,11 +78,9 @@ def write_pose_sheet(path: Path, frames: torch.Tensor, poses: torch.Tensor) -> N
         frames: (B, 3, S, S) training frames in [0, 1]; poses: (B, 3, S, S) their augmented renderings.
     """
     from neuralpuppet.data.contact import contact_sheet
+    from neuralpuppet.deform.preview import to_uint8
     from neuralpuppet.utils.io import write_image
-
-    def tiles(t):
-        return list((t.detach().clamp(0, 1).permute(0, 2, 3, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8))
 
     n = len(frames)
     labels = [f"frame {i}" for i in range(n)] + [f"new pose {i}" for i in range(n)]
-    write_image(path, contact_sheet(tiles(frames) + tiles(poses), columns=n, labels=labels))
+    write_image(path, contact_sheet(list(to_uint8(frames)) + list(to_uint8(poses)), columns=n, labels=labels))

@@ -94,15 +94,20 @@ def kinematic_tree(puppet) -> KinematicTree:
     return KinematicTree(root, tuple(order), parent, pivot, moves)
 
 
-def rotate_about(vertices: torch.Tensor, moving: torch.Tensor, pivot: torch.Tensor, angle: float) -> torch.Tensor:
+def rotate_about(vertices: torch.Tensor, moving: torch.Tensor, pivot: torch.Tensor,
+                 angle: float | torch.Tensor) -> torch.Tensor:
     """Rotate the ``moving`` vertices of (B, V, 2) by ``angle`` radians about (B, 2) ``pivot``.
 
-    The rotation is in canvas coordinates (x right, y down): positive angles turn clockwise on
-    screen. Returns a new tensor.
+    ``angle`` is one float for all frames or a (B,) tensor, one per frame. The rotation is in
+    canvas coordinates (x right, y down): positive angles turn clockwise on screen. Returns a
+    new tensor.
     """
+    if isinstance(angle, torch.Tensor):
+        c, s = torch.cos(angle)[:, None], torch.sin(angle)[:, None]  # (B, 1): one per frame
+    else:
+        c, s = float(np.cos(angle)), float(np.sin(angle))
     out = vertices.clone()
-    out[:, moving] = pivot[:, None] + rotate2d(vertices[:, moving] - pivot[:, None], float(np.cos(angle)),
-                                               float(np.sin(angle)))
+    out[:, moving] = pivot[:, None] + rotate2d(vertices[:, moving] - pivot[:, None], c, s)
     return out
 
 

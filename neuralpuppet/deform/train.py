@@ -284,6 +284,12 @@ def load_checkpoint(run_dir: Path, puppet: Puppet, map_location="cpu") -> dict:
     return state
 
 
+def _reference_px2(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(B,) mean squared distance between the vertices of (B, V, 2) ``a`` and ``b``, in squared
+    pixels of the 128 x 128 reference canvas (the unit of the pseudo-target and pose terms)."""
+    return ((a - b) * REFERENCE_SIDE).pow(2).sum(-1).mean(-1)
+
+
 def _search_pseudo_targets(model: DeformationModel, images: torch.Tensor, masks: torch.Tensor,
                            config: TrainConfig) -> dict:
     """Run the limb search from the network's fits of the training frames (see TrainConfig)."""
@@ -499,12 +505,11 @@ def train_deformation(
         terms = model.loss(verts, x, m, progress=step / train_config.steps)
         if has_pseudo:
             decay = 1.0 - (step - pseudo["from"]) / max(1, pseudo["to"] - pseudo["from"])
-            d2 = ((verts - pseudo["targets"][rows]) * REFERENCE_SIDE).pow(2).sum(-1).mean(-1)  # (B,) reference px^2
+            d2 = _reference_px2(verts, pseudo["targets"][rows])
             terms.pseudo = train_config.pseudo_weight * decay * (act.to(verts.dtype) * d2).mean()
             terms.total = terms.total + terms.pseudo
         if n_pose:
-            d2 = ((pose_pred - pose_v) * REFERENCE_SIDE).pow(2).sum(-1).mean(-1)  # (n_pose,) reference px^2
-            terms.pose = train_config.pose_weight * d2.mean()
+            terms.pose = train_config.pose_weight * _reference_px2(pose_pred, pose_v).mean()
             terms.total = terms.total + terms.pose
         if not torch.isfinite(terms.total):
             raise TrainingError(
