@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from neuralpuppet.data.frames import load_frames, to_tensor
-from neuralpuppet.data.split import split_indices
+from neuralpuppet.data.split import read_manifest
 from neuralpuppet.data.synth import SynthConfig, parse_effects, synthesize, write_character
 from neuralpuppet.deform.fit import fit_frames
 from neuralpuppet.deform.losses import LossWeights
@@ -90,8 +90,9 @@ def main(argv=None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     S = args.size
+    # random phases: no test pose repeats a training pose
     char = synthesize(SynthConfig(frames=args.frames, size=S, seed=args.seed, effects=parse_effects(args.effects),
-                                  global_motion=not args.no_global_motion))
+                                  global_motion=not args.no_global_motion, random_phases=True))
     puppet = char.build_puppet(BuildSettings(target_edge_px=args.edge_length))
     run_dir = args.out or Path(tempfile.mkdtemp(prefix="deform_synth_")) / "run"
     # the character goes to disk beside the run, so the run's manifest points at real frames and
@@ -109,7 +110,7 @@ def main(argv=None) -> int:
                             frames_source=str(char_dir / "frames"), frames_load={"canvas_size": S},
                             progress=not args.json)
     model = res.model
-    _, test = split_indices(len(frames), seed=tc.seed)
+    test = read_manifest(run_dir).test  # the run's own (honest) split
     x, m = to_tensor(frames)
     x, m = x[test], m[test]
     truth = truth_all[test]

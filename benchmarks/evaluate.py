@@ -64,7 +64,7 @@ def main(argv=None) -> int:
 
     times = {}
     synth = ["synth", "--out", str(work / "char"), "--frames", str(args.frames), "--size", str(args.size),
-             "--seed", str(args.seed)] + (["--effects", args.effects] if args.effects else [])
+             "--seed", str(args.seed), "--random-phases"] + (["--effects", args.effects] if args.effects else [])
     times["synth"] = call(synth)
     times["puppet"] = call(["puppet", "build", "--image", str(work / "char" / "reference.png"),
                             "--parts", str(work / "char" / "parts"), "--out", str(work / "puppet")])

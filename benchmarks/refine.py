@@ -45,7 +45,7 @@ import torch
 
 from neuralpuppet.data.contact import contact_sheet
 from neuralpuppet.data.frames import load_frames, to_tensor
-from neuralpuppet.data.split import split_indices
+from neuralpuppet.data.split import read_manifest
 from neuralpuppet.data.synth import SynthConfig, parse_effects, synthesize, write_character
 from neuralpuppet.deform.losses import LossWeights
 from neuralpuppet.deform.model import DeformConfig
@@ -70,7 +70,7 @@ def run_character(name: str, args, out_root: Path) -> dict:
     seed, effects, follow, description = CHARACTERS[name]
     S = args.size
     char = synthesize(SynthConfig(frames=args.frames, size=S, seed=seed, effects=parse_effects(effects),
-                                  effects_follow_pose=follow))
+                                  effects_follow_pose=follow, random_phases=True))
     puppet = char.build_puppet(BuildSettings(target_edge_px=8.0))
     root = out_root / name
     char_dir = write_character(char, root / "character", force=True)
@@ -88,7 +88,7 @@ def run_character(name: str, args, out_root: Path) -> dict:
     train_seconds = time.perf_counter() - t
 
     # the held-out frames: never seen by either network
-    _, test = split_indices(len(frames), seed=tc.seed)
+    test = read_manifest(run_dir).test
     x, m = to_tensor(frames)
     x, m = x[test], m[test]
     truth = to_uint8(x)  # (N, S, S, 3) uint8, the unit of evaluate's Table 1

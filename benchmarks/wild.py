@@ -36,7 +36,7 @@ import torch
 
 from neuralpuppet.data.contact import contact_sheet
 from neuralpuppet.data.frames import CanvasTransform, FrameSet, to_tensor
-from neuralpuppet.data.split import split_indices
+from neuralpuppet.data.split import read_manifest, split_indices
 from neuralpuppet.data.synth import SynthConfig, synth_frameset, synthesize
 from neuralpuppet.deform.fit import fit_frames
 from neuralpuppet.deform.losses import LossWeights
@@ -100,7 +100,7 @@ def main(argv=None) -> int:
     S, N = args.size, args.frames
     out_dir = args.out or Path(tempfile.mkdtemp(prefix="wild_bench_"))
     out_dir.mkdir(parents=True, exist_ok=True)
-    chars = {bg: synthesize(SynthConfig(frames=N, size=S, seed=args.seed, background=bg))
+    chars = {bg: synthesize(SynthConfig(frames=N, size=S, seed=args.seed, background=bg, random_phases=True))
              for bg in ("plain", "clutter", "photo")}
     base = chars["plain"]
     for bg, c in chars.items():
@@ -156,6 +156,8 @@ def main(argv=None) -> int:
     for name in [c for c in args.cases.split(",") if c]:
         frames, lw, ts, originals, truth, true_alpha = cases[name]
         res = train_deformation(puppet, frames, out_dir / name, mc, tc, lw, progress=False)
+        if not np.array_equal(read_manifest(out_dir / name).test, test):
+            raise SystemExit(f"{name}: the run's split is not the benchmark's (copies among the frames?)")
         model = res.model
         x, _ = to_tensor(frames)
         fit = fit_frames(model, x[test])

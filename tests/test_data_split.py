@@ -74,3 +74,73 @@ def test_manifest_bad(tmp_path):
     with pytest.raises(InputError, match="not a neuralpuppet frames manifest"):
         read_manifest(tmp_path)
 
+
+
+# ---- the honest split ------------------------------------------------------------------------------
+def _distinct_images(n: int, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, (n, 6, 6, 3)).astype(np.uint8)
+
+
+def test_honest_split_without_duplicates_is_the_hash_split():
+    from neuralpuppet.data.split import split_frames
+
+    for n, seed in ((10, 0), (37, 5)):
+        s = split_frames(_distinct_images(n), seed=seed)
+        train, test = split_indices(n, seed=seed)
+        np.testing.assert_array_equal(s.train, train)
+        np.testing.assert_array_equal(s.test, test)
+        assert s.duplicates == {} and s.reference_frames == ()
+
+
+def test_honest_split_keeps_copies_on_one_side_and_the_reference_in_training():
+    from neuralpuppet.data.split import duplicate_groups, split_frames
+
+    ims = _distinct_images(30, seed=1)
+    for copy, of in ((3, 0), (17, 0), (9, 4), (22, 4), (25, 4)):
+        ims[copy] = ims[of]
+    ims[12] = np.clip(ims[8].astype(int) + 1, 0, 255).astype(np.uint8)  # off by one level: the same drawing
+    groups = duplicate_groups(ims)
+    assert groups[3] == groups[17] == 0 and groups[9] == groups[22] == groups[25] == 4 and groups[12] == 8
+    assert len(set(groups.tolist())) == 30 - 6
+    for seed in range(6):
+        s = split_frames(ims, seed=seed, reference=ims[4])
+        assert {4, 9, 22, 25} <= set(s.train.tolist())  # the reference and its copies train
+        assert s.reference_frames == (4, 9, 22, 25)
+        for g in set(groups.tolist()):
+            members = set(np.nonzero(groups == g)[0].tolist())
+            assert members <= set(s.train.tolist()) or members <= set(s.test.tolist())
+        assert set(s.train.tolist()) | set(s.test.tolist()) == set(range(30))
+        # only the first of a tested group counts
+        for t, o in s.duplicates.items():
+            assert groups[t] == groups[o] and o < t and o in s.test
+        assert len(s.distinct_test) == len({int(groups[t]) for t in s.test})
+
+
+def test_chosen_test_frames_report_their_copies():
+    from neuralpuppet.data.split import split_frames
+
+    ims = _distinct_images(8, seed=2)
+    ims[6] = ims[1]
+    s = split_frames(ims, test=np.array([5, 6, 7]), reference=ims[0])
+    np.testing.assert_array_equal(s.test, [5, 6, 7])
+    assert s.method == "chosen" and s.duplicates == {6: 1}
+    with pytest.raises(InputError, match="always a training frame"):
+        split_frames(ims, test=np.array([0]), reference=ims[0])
+    with pytest.raises(InputError, match="leave no training frame"):
+        split_frames(ims, test=np.arange(8))
+
+
+def test_manifest_records_the_honest_split(tmp_path):
+    from neuralpuppet.data.split import split_frames
+
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for i in range(6):
+        img = np.zeros((20, 30, 4), np.uint8)
+        img[5:15, 5 + 2 * (i % 4):15 + 2 * (i % 4)] = (200, 50, 50, 255)  # frames 4, 5 copy 0, 1
+        Image.fromarray(img).save(frames / f"f{i}.png")
+    fs = load_frames(frames, canvas_size=16)
+    s = split_frames(fs.images, seed=0, test=np.array([4, 5]))
+    write_manifest(tmp_path / "run", fs, s, frames)
+    m = read_manifest(tmp_path / "run")
+    assert m.split_method == "chosen" and m.duplicates == {4: 0, 5: 1}

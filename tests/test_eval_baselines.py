@@ -34,8 +34,11 @@ def test_l2_mse_psnr_by_hand():
     np.testing.assert_allclose(m["mse"], [25 / 12, 0.0])
     assert m["psnr"][0] == pytest.approx(10 * np.log10(255 ** 2 / (25 / 12)))
     assert m["psnr"][1] == T.PSNR_CAP  # identical images
-    s = T.summarize_l2(m, reference_l2=10.0)
+    np.testing.assert_allclose(m["sse"], [25 / 255 ** 2, 0.0])  # the same sum in 0..1 units
+    s = T.summarize_l2(m, reference={"l2": 10.0, "sse": 1e-3})
     assert s["l2"] == pytest.approx(2.5) and s["l2_ratio"] == pytest.approx(0.25)
+    # a ratio of mean squares is not a ratio of mean norms
+    assert s["sse"] == pytest.approx(12.5 / 255 ** 2) and s["sse_ratio"] == pytest.approx(12.5 / 255 ** 2 / 1e-3)
 
 
 def test_l2_metrics_bad_input():
@@ -44,21 +47,6 @@ def test_l2_metrics_bad_input():
         T.l2_metrics(a, np.zeros((1, 4, 5, 3), np.uint8))
     with pytest.raises(InputError):
         T.l2_metrics(a.astype(np.float32), a)
-
-
-def test_pair_pck_counts_nan_as_wrong():
-    pp = [T.PairPoints(0, 1, np.zeros((4, 2)), np.array([[0, 0], [3, 0], [0, 9], [1, 1]], float))]
-    carry = lambda a, b, p: np.array([[0, 0], [0, 0], [0, 0], [np.nan, np.nan]])
-    r = T.pair_pck(pp, carry, size=100)  # thresholds 10, 5, 2.5 px; errors 0, 3, 9, NaN
-    assert r["pck@0.1"] == pytest.approx(0.75) and r["pck@0.05"] == pytest.approx(0.5)
-    assert r["pck@0.025"] == pytest.approx(0.25) and r["uncarried"] == 1 and r["points"] == 4
-
-
-def test_select_pairs_matches_template_rule():
-    assert T.select_pairs(3) == [(0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1)]
-    p = T.select_pairs(10, limit=7, seed=4)
-    assert len(p) == 7 == len(set(p)) and all(a != b for a, b in p)
-    assert p == T.select_pairs(10, limit=7, seed=4)
 
 
 # ---- flow ---------------------------------------------------------------------------------------

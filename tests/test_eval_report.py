@@ -46,7 +46,7 @@ def report(trained):
 
 def test_report_files_and_html_is_self_contained(report):
     for name in ("report.md", "report.html", "results.json", "sheet_compare.png", "sheet_worst.png",
-                 "sheet_reference.png", "sheet_dis.png", "sheet_dae.png", "sheet_rendered.png"):
+                 "sheet_reference.png", "sheet_dis.png", "sheet_dae.png", "sheet_rendered.png", "sheet_fits.png"):
         assert (report / name).is_file(), name
     html = (report / "report.html").read_text()
     assert 'src="data:image/png;base64,' in html
@@ -54,39 +54,85 @@ def test_report_files_and_html_is_self_contained(report):
     assert srcs == html.count('src="data:') and srcs >= 5  # nothing external
     assert "href=" not in html and "<link" not in html
     md = (report / "report.md").read_text()
-    assert "Table 1" in md and "Table 2a" in md and "PWC-Net" in md
+    assert "Table 1" in md and "(Table 2)" in md and "reference -> each test frame" in md and "PWC-Net" in md
 
 
 def test_results_json_tables(report, trained):
     r = json.loads((report / "results.json").read_text())
     assert r["format"] == "neuralpuppet.evaluation"
     manifest = read_manifest(trained / "run")
-    assert len(r["test_frames"]) == len(manifest.test)
+    n = len(manifest.test) - len(r["split"]["excluded"])
+    assert len(r["test_frames"]) == n
     t1 = r["table1"]
     assert list(t1) == ["reference", "dis", "dae", "rendered"]  # no refinement stage in this run
-    assert t1["reference"]["l2_ratio"] == pytest.approx(1.0)
     for row in t1.values():
-        assert len(row["per_frame_l2"]) == len(manifest.test)
-        assert row["mse"] == pytest.approx(np.mean(np.square(row["per_frame_l2"])) / (3 * S * S), rel=1e-9)
-    assert r["ground_truth"].endswith("char")  # found beside the frames
-    m = r["table2"]["methods"]
-    assert set(m) == {"identity", "dis", "dae", "ours"}
-    for row in m.values():
-        for name in ("dense", "keypoints"):
-            assert 0.0 <= row[name]["pck@0.025"] <= row[name]["pck@0.05"] <= row[name]["pck@0.1"] <= 1.0
-            assert row[name]["points"] > 0
-    assert r["table2"]["pairs"] == 4
-    assert len(r["worst_frames"]) == min(5, len(manifest.test))
+        l2 = np.asarray(row["per_frame_l2"])
+        assert len(l2) == n
+        assert row["mse"] == pytest.approx(np.mean(l2 ** 2) / (3 * S * S), rel=1e-9)
+        assert row["sse"] == pytest.approx(np.mean(l2 ** 2) / 255 ** 2, rel=1e-9)
+        assert row["l2_ratio"] == pytest.approx(row["l2"] / t1["reference"]["l2"])
+        assert row["sse_ratio"] == pytest.approx(row["sse"] / t1["reference"]["sse"])
+    assert r["ground_truth"].endswith("ground_truth.json") and "synth" in r["ground_truth_note"]
+    corr = r["correspondence"]
+    assert set(corr["sets"]) == {"template", "keypoints"}
+    assert set(corr["sets"]["template"]["pairs"]) == {"identity", "dis", "dae", "ours"}
+    assert corr["pairs"] == 4 and len(r["worst_frames"]) == min(5, n)
     assert "weights" in r["baselines"]["pwc_net"]
+    tf = r["template_fit"]
+    assert tf["pck_005"] == corr["sets"]["template"]["reference"]["ours"]["pck@0.05"]
 
 
-def test_flow_and_template_rows_agree_with_direct_computation(trained):
-    """The report's ours / no-motion pair PCK uses the same pairs as the lead's template fit."""
-    ev = evaluate_run(trained / "run", settings=EvalSettings(flow_methods=(), dae=False, pair_limit=4))
-    r = ev.results
-    assert set(r["table1"]) == {"reference", "rendered"}
-    assert r["template_fit"]["pairs"] == r["table2"]["pairs"] == 4
-    np.testing.assert_array_equal(ev.recon["reference"][0], ev.recon["reference"][-1])
+def test_identity_rows_agree_with_the_rig_computed_directly(report, trained):
+    """The no-motion row, recomputed here from the synth ground truth's affine maps and label maps."""
+    from neuralpuppet.data.synth import load_ground_truth
+    from neuralpuppet.data.truth import label_at, load_truth, template_points
+    from neuralpuppet.eval import correspondence as C
+
+    r = json.loads((report / "results.json").read_text())
+    manifest = read_manifest(trained / "run")
+    gt = load_ground_truth(trained / "char")
+    pts, parts = template_points(load_truth(trained / "char").rig, r["settings"]["template_points"])
+    ids = [gt.frame_files.index(f"frames/{n}") for n in r["test_frames"]]
+    L = r["correspondence"]["L"]["character"]
+    tr = manifest.transform
+    per_frame = []
+    for n in ids:
+        q = gt.map_points(n, pts, parts)
+        vis = label_at(gt.labels(n), q) == parts + 1
+        err = np.linalg.norm(tr.to_canvas(q[vis]) - tr.to_canvas(pts[vis]), axis=-1)
+        per_frame.append(np.mean(err <= 0.1 * L))
+    got = r["correspondence"]["sets"]["template"]["reference"]["identity"]["pck@0.1"]
+    assert got == pytest.approx(np.mean(per_frame))
+    # and the L is the character's box at the canvas
+    fs = load_frames(trained / "char" / "frames", canvas_size=S, transform=manifest.transform)
+    assert L == C.character_box_side(fs.masks)
+
+
+def test_duplicate_test_frames_are_left_out(tmp_path):
+    """Frames of a cycle that repeats every 4 frames: the split keeps copies on one side, and
+    evaluate leaves out test frames that copy each other unless told to keep them."""
+    char = synthesize(SynthConfig(frames=20, size=S, seed=2, period=4, cyclic_fraction=1.0, global_motion=False))
+    write_character(char, tmp_path / "char")
+    puppet = char.build_puppet(BuildSettings(target_edge_px=4.0))
+    frames = load_frames(tmp_path / "char" / "frames", canvas_size=S)
+    tc = TrainConfig(steps=2, batch_size=4, warmup_steps=1, preview_every=100, checkpoint_every=100, seed=0,
+                     search_at=(), pose_augment=0)
+    mc = DeformConfig(canvas_size=S, latent_dim=8, encoder_base_channels=8, decoder_hidden=(32,))
+    train_deformation(puppet, frames, tmp_path / "run", mc, tc, progress=False,
+                      frames_source=str(tmp_path / "char" / "frames"), frames_load={"canvas_size": S})
+    m = read_manifest(tmp_path / "run")
+    from neuralpuppet.data.split import duplicate_groups
+
+    groups = duplicate_groups(frames.images)
+    assert len(set(groups.tolist())) < 20  # the cycle repeats
+    assert not {int(groups[t]) for t in m.test} & {int(groups[t]) for t in m.train}
+    plain = dict(flow_methods=(), dae=False, pair_limit=4)
+    ev = evaluate_run(tmp_path / "run", settings=EvalSettings(**plain))
+    kept = evaluate_run(tmp_path / "run", settings=EvalSettings(**plain, keep_duplicates=True))
+    names = ev.results["test_frames"]
+    assert len(set(int(groups[frames.names.index(n)]) for n in names)) == len(names)  # no two copies
+    assert len(kept.results["test_frames"]) == len(m.test) > len(names)
+    assert len(ev.results["split"]["excluded"]) == len(m.test) - len(names)
 
 
 def test_bad_inputs_exit_2(trained, tmp_path, capsys):

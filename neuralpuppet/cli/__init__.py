@@ -24,6 +24,7 @@ COMMANDS: tuple[str, ...] = (
     "train",
     "fit",
     "evaluate",
+    "keypoints",
     "inbetween",
     "deform",
     "correspond",

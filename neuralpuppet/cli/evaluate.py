@@ -18,7 +18,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("run", type=Path, help="run folder from `neuralpuppet train`")
     p.add_argument("--frames", type=Path, default=None, help="the run's frames, if they moved since training")
     p.add_argument("--ground-truth", type=Path, default=None,
-                   help="folder with ground_truth.json (default: looked for in the frames folder and its parent)")
+                   help="ground truth: point tracks JSON, COCO keypoints JSON, a rig's ground_truth.json (gbot or "
+                   "brawler style) or a synth character folder (default: ground_truth.json in the frames folder or "
+                   "its parent)")
     p.add_argument("--out", type=Path, required=True, help="report folder")
     p.add_argument("--json", action="store_true", help="also print results.json to stdout")
     p.add_argument("--dae-steps", type=int, default=None, help="DAE training steps (default: the run's deformation steps)")
@@ -27,6 +29,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--flow", default="dis,tvl1", help="flow baselines, comma-separated: dis, tvl1 (default both)")
     p.add_argument("--pair-limit", type=int, default=100, help="at most this many test-frame pairs for Table 2 (default 100)")
     p.add_argument("--refine-steps", type=int, default=0, help="test-time refinement steps for ours (default 0)")
+    p.add_argument("--refine", choices=("z", "vertices", "search"), default="z",
+                   help="what ours' test-time refinement optimises (as `neuralpuppet fit`; default z)")
+    p.add_argument("--keep-duplicates", action="store_true",
+                   help="also score test frames that copy a training frame or another test frame (left out by default)")
+    p.add_argument("--template-points", type=int, default=300,
+                   help="rigs: about this many template points on the reference frame (default 300)")
     p.add_argument("--seed", type=int, default=0, help="seed of the DAE and of the pair sample")
     p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     p.add_argument("--quiet", action="store_true", help="no progress messages")
@@ -42,7 +50,8 @@ def run(args) -> int:
     flows = tuple(m.strip() for m in args.flow.split(",") if m.strip())
     settings = EvalSettings(flow_methods=flows, dae=not args.no_dae, dae_steps=args.dae_steps,
                             dae_seconds=args.dae_seconds, pair_limit=args.pair_limit, pair_seed=args.seed,
-                            refine_steps=args.refine_steps, seed=args.seed, device=args.device)
+                            refine=args.refine, refine_steps=args.refine_steps, keep_duplicates=args.keep_duplicates,
+                            template_points=args.template_points, seed=args.seed, device=args.device)
     ev = evaluate_run(args.run, frames=args.frames, ground_truth=args.ground_truth, settings=settings,
                       progress=not args.quiet)
     paths = write_report(ev, args.out)
@@ -50,9 +59,10 @@ def run(args) -> int:
         print(json.dumps(ev.results, indent=1))
     s = ev.results["summary"]
     msg = ", ".join(f"{k} {v:.0f}" for k, v in s["l2"].items())
-    print(f"L2 of the test frames: {msg}", file=sys.stderr)
-    if "pair_pck@0.05_dense" in s:
-        print("pair PCK@0.05 (dense): " + ", ".join(f"{k} {100 * v:.1f}%" for k, v in s["pair_pck@0.05_dense"].items()
-                                                    if v is not None), file=sys.stderr)
+    print(f"L2 of the {len(ev.names)} test frames: {msg}", file=sys.stderr)
+    for key, title in (("reference_pck@0.05", "reference -> frame"), ("pair_pck@0.05", "between test pairs")):
+        if s.get(key):
+            print(f"PCK@0.05 {title}: " + ", ".join(f"{k} {100 * v:.1f}%" for k, v in s[key].items() if v is not None),
+                  file=sys.stderr)
     print(f"report: {paths['report.md']}, {paths['report.html']}, {paths['results.json']}", file=sys.stderr)
     return 0

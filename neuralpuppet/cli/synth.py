@@ -27,6 +27,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="plain (transparent RGBA frames), clutter (random shapes) or photo (textured gradient)")
     p.add_argument("--no-global-motion", action="store_true",
                    help="keep the torso in place (no global translation, rotation or scale per frame)")
+    p.add_argument("--random-phases", action="store_true",
+                   help="each frame of the walk and the wave at a random phase, so that no pose repeats (the "
+                   "regular cycles repeat every 12 frames)")
     p.add_argument("--force", action="store_true", help="replace --out if it exists")
     p.set_defaults(func=run)
     return p
@@ -36,7 +39,8 @@ def run(args: argparse.Namespace) -> int:
     from neuralpuppet.data.synth import SynthConfig, parse_effects, synthesize, write_character
 
     cfg = SynthConfig(frames=args.frames, size=args.size, seed=args.seed, effects=parse_effects(args.effects),
-                      background=args.background, global_motion=not args.no_global_motion)
+                      background=args.background, global_motion=not args.no_global_motion,
+                      random_phases=args.random_phases)
     t0 = time.perf_counter()
     char = synthesize(cfg)
     t1 = time.perf_counter()

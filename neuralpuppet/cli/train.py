@@ -40,6 +40,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    "rendered, and the encoder taught to recover them (default 8; 0 for the paper's training "
                    "alone; not used --in-the-wild)")
     p.add_argument("--pose-degrees", type=float, default=40.0, help="largest random limb turn of --pose-augment")
+    p.add_argument("--test-frames", default=None, metavar="NAMES",
+                   help="the test frames: comma-separated names or patterns, e.g. 'run_*,jump_*' to hold out whole "
+                   "animations (default: a random 70/30 split; identical frames stay on one side, and the frames "
+                   "that show the puppet's reference always train)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     w = p.add_argument_group("characters in the wild (paper 4.4)")
     w.add_argument("--in-the-wild", action="store_true",
@@ -83,7 +87,8 @@ def _model_and_train_config(args, size: int):
     tc = TrainConfig(steps=args.steps if args.steps is not None else 3000, batch_size=args.batch_size, lr=args.lr,
                      seed=args.seed, preview_every=args.preview_every, checkpoint_every=args.checkpoint_every,
                      tensorboard=args.tensorboard, search_at=_fractions(args.search_at),
-                     pose_augment=args.pose_augment, pose_limb_degrees=args.pose_degrees)
+                     pose_augment=args.pose_augment, pose_limb_degrees=args.pose_degrees,
+                     test_frames=args.test_frames)
     return mc, tc
 
 

@@ -513,6 +513,28 @@ def normalize_frame(frame: np.ndarray, transform: CanvasTransform, background) -
     return image, mask, how
 
 
+def reference_on_canvas(reference: np.ndarray, transform: CanvasTransform, source_size=None,
+                        background=(255, 255, 255)) -> np.ndarray:
+    """A puppet's reference frame placed on the canvas like a frame of its footage.
+
+    Args:
+        reference: (H, W, 4) uint8 RGBA reference frame.
+        transform: the frames' shared original -> canvas transform.
+        source_size: (W, H) of the frames; a reference of another size (same aspect ratio) is
+            resized to it first.
+
+    Returns:
+        (S, S, 3) uint8.
+    """
+    import cv2
+
+    ref = np.asarray(reference)
+    if source_size is not None and (ref.shape[1], ref.shape[0]) != tuple(source_size):
+        ref = cv2.resize(ref, tuple(int(v) for v in source_size), interpolation=cv2.INTER_AREA)
+    image, _, _ = normalize_frame(ref, transform, background)
+    return image
+
+
 def _parse_background(background) -> np.ndarray:
     try:
         bg = np.asarray([int(v) for v in background], dtype=np.int64)

@@ -3,6 +3,18 @@
 The split is a pure function of ``(n, seed, train_fraction)``: frame i's rank is the SHA-256
 of ``"{seed}:{i}"``, so it is the same on every machine and every numpy version. It is written
 once to ``manifest.json`` in the run folder, and every later command reads it from there.
+
+An honest split (:func:`split_frames`, what ``train`` uses):
+
+* frames that are identical or nearly identical at the training canvas (RMS difference at
+  most :data:`DUPLICATE_RMS` in 0..255 units: cycles that repeat, holds, animations that start
+  from the same pose) form one group, and a group goes to the training or the test side as a
+  whole, so no test frame copies a training frame; of a group in the test split only its first
+  frame counts, the others are listed as duplicates;
+* the frames that show the reference the puppet was built from (the same test) are always
+  training frames;
+* or the test frames are chosen (``--test-frames``: names or patterns, e.g. whole
+  animations), and test frames that copy a training frame are listed as duplicates.
 """
 
 from __future__ import annotations
@@ -18,6 +30,8 @@ from neuralpuppet.errors import InputError
 from neuralpuppet.utils.io import read_json, write_json
 
 MANIFEST_NAME = "manifest.json"
+#: RMS difference (0..255, at the training canvas) up to which two frames are the same drawing
+DUPLICATE_RMS = 1.0
 MANIFEST_FORMAT = "neuralpuppet.frames_manifest"
 MANIFEST_VERSION = 1
 
@@ -46,6 +60,140 @@ def split_indices(n: int, seed: int = 0, train_fraction: float = 0.7) -> tuple[n
     return train, test
 
 
+def _rms_matrix(images: np.ndarray, others: np.ndarray | None = None) -> np.ndarray:
+    """(N, M) RMS difference between (N, S, S, C) and (M, S, S, C) uint8 images (0..255)."""
+    a = np.asarray(images, np.float64).reshape(len(images), -1)
+    b = a if others is None else np.asarray(others, np.float64).reshape(len(others), -1)
+    d2 = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * a @ b.T
+    return np.sqrt(np.maximum(d2, 0.0) / a.shape[1])
+
+
+def duplicate_groups(images: np.ndarray, threshold: float = DUPLICATE_RMS) -> np.ndarray:
+    """Groups of (nearly) identical frames.
+
+    Two frames are linked when their RMS difference is at most ``threshold``; a group is a
+    connected set of links.
+
+    Args:
+        images: (N, S, S, C) uint8 frames on the canvas.
+
+    Returns:
+        (N,) int64: each frame's group, the index of the group's first frame.
+    """
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(images)
+    if n == 0:
+        return np.zeros(0, np.int64)
+    d = _rms_matrix(images)
+    _, comp = connected_components(csr_matrix(d <= threshold), directed=False)
+    first = {}
+    for i, c in enumerate(comp):
+        first.setdefault(int(c), i)
+    return np.asarray([first[int(c)] for c in comp], np.int64)
+
+
+def matching_frames(images: np.ndarray, image: np.ndarray, threshold: float = DUPLICATE_RMS) -> np.ndarray:
+    """Indices of the frames (N, S, S, C) that show ``image`` (S, S, C), RMS <= threshold."""
+    if len(images) == 0:
+        return np.zeros(0, np.int64)
+    return np.nonzero(_rms_matrix(images, np.asarray(image)[None])[:, 0] <= threshold)[0].astype(np.int64)
+
+
+@dataclass(frozen=True)
+class Split:
+    """A train/test split and what the honest protocol found.
+
+    Attributes:
+        train, test: sorted int64 frame indices.
+        duplicates: test frame -> the frame it copies (a training frame, or an earlier test
+            frame of the same group); these do not count in the headline figures.
+        reference_frames: the frames that show the puppet's reference (all in ``train``).
+        method: "random" (the 70/30 protocol over groups of identical frames) or "chosen".
+    """
+
+    train: np.ndarray
+    test: np.ndarray
+    duplicates: dict[int, int]
+    reference_frames: tuple[int, ...] = ()
+    method: str = "random"
+
+    @property
+    def distinct_test(self) -> np.ndarray:
+        """The test frames that count: no copy of a training frame or of another test frame."""
+        return np.asarray([t for t in self.test if int(t) not in self.duplicates], np.int64)
+
+
+def split_frames(images: np.ndarray, seed: int = 0, train_fraction: float = 0.7, reference: np.ndarray | None = None,
+                 test: np.ndarray | None = None, threshold: float = DUPLICATE_RMS) -> Split:
+    """The honest train/test split of a character's frames (see the module docstring).
+
+    Args:
+        images: (N, S, S, C) uint8 frames on the training canvas.
+        seed, train_fraction: as :func:`split_indices` (with no duplicates and no reference
+            among the frames, the split is exactly :func:`split_indices`'s).
+        reference: (S, S, C) uint8 the puppet's reference frame on the canvas, or None.
+        test: chosen test frame indices (``--test-frames``), or None for the random split.
+
+    Raises:
+        InputError: fewer than 2 frames, or a chosen test set that leaves no training frame.
+    """
+    n = len(images)
+    groups = duplicate_groups(images, threshold)
+    ref = set()
+    if reference is not None:
+        for i in matching_frames(images, reference, threshold):
+            ref.update(np.nonzero(groups == groups[i])[0].tolist())
+    if test is not None:
+        chosen = sorted(set(int(t) for t in np.asarray(test).reshape(-1)) - ref)
+        if not chosen:
+            raise InputError("--test-frames: every chosen frame shows the puppet's reference frame, "
+                             "which is always a training frame")
+        train = np.asarray(sorted(set(range(n)) - set(chosen)), np.int64)
+        if len(train) == 0:
+            raise InputError("--test-frames: the chosen test frames leave no training frame")
+        test_idx = np.asarray(chosen, np.int64)
+        method = "chosen"
+    else:
+        if n < 2:
+            raise InputError(f"need at least 2 frames to split into train and test, got {n}")
+        if not 0.0 < train_fraction < 1.0:
+            raise InputError(f"train fraction must lie strictly between 0 and 1, got {train_fraction}")
+        n_train = min(max(int(np.floor(train_fraction * n + 0.5)), 1), n - 1)
+        ref_groups = {int(groups[i]) for i in ref}
+        reps = [r for r in sorted(set(groups.tolist())) if r not in ref_groups]
+        if not reps:
+            raise InputError(f"all {n} frames show the puppet's reference frame: nothing is left to test on")
+        reps.sort(key=lambda r: hashlib.sha256(f"{int(seed)}:{r}".encode()).digest())
+        train_set = set(ref)
+        added = []
+        for r in reps:
+            if len(train_set) >= n_train:
+                break
+            added.append(r)
+            train_set.update(np.nonzero(groups == r)[0].tolist())
+        if len(train_set) == n:  # the last group taken would leave no test frame: it is tested
+            train_set -= set(np.nonzero(groups == added[-1])[0].tolist())
+        train = np.asarray(sorted(train_set), np.int64)
+        test_idx = np.asarray(sorted(set(range(n)) - train_set), np.int64)
+        method = "random"
+    duplicates: dict[int, int] = {}
+    train_of = {}
+    for i in train:
+        train_of.setdefault(int(groups[i]), int(i))
+    first_test: dict[int, int] = {}
+    for t in test_idx:
+        g = int(groups[t])
+        if g in train_of:
+            duplicates[int(t)] = train_of[g]
+        elif g in first_test:
+            duplicates[int(t)] = first_test[g]
+        else:
+            first_test[g] = int(t)
+    return Split(train, test_idx, duplicates, tuple(sorted(ref)), method)
+
+
 @dataclass(frozen=True)
 class Manifest:
     """What ``manifest.json`` records about the frames of a run.
@@ -59,6 +207,10 @@ class Manifest:
         train, test: int64 index arrays into ``names``.
         seed, train_fraction: how the split was drawn.
         load: the :func:`load_frames` settings (canvas_size, background, sheet_grid, margin...).
+        duplicates: test frame -> the frame it copies (see :class:`Split`); empty in
+            manifests written before the honest split (evaluation checks again).
+        reference_frames: the frames that show the puppet's reference.
+        split_method: "random" or "chosen".
     """
 
     source: str
@@ -71,6 +223,9 @@ class Manifest:
     seed: int | None
     train_fraction: float | None
     load: dict
+    duplicates: dict = None
+    reference_frames: tuple = ()
+    split_method: str = "random"
 
     def load_frames(self) -> FrameSet:
         """Reload the frames with the recorded settings, checking they are the same frames."""
@@ -97,6 +252,12 @@ def write_manifest(run_dir, frameset: FrameSet, split, source, *, seed: int | No
             :meth:`Manifest.load_frames` reloads the same frames; defaults to the frame
             set's canvas size and background.
     """
+    extra = {}
+    if isinstance(split, Split):
+        extra = {"method": split.method,
+                 "duplicates": {frameset.names[t]: frameset.names[o] for t, o in split.duplicates.items()},
+                 "reference_frames": [frameset.names[i] for i in split.reference_frames]}
+        split = (split.train, split.test)
     train, test = (np.asarray(s, dtype=np.int64).reshape(-1) for s in split)
     n = len(frameset)
     both = np.concatenate([train, test])
@@ -116,7 +277,7 @@ def write_manifest(run_dir, frameset: FrameSet, split, source, *, seed: int | No
         "mask_sources": list(frameset.mask_sources),
         "transform": frameset.transform.to_dict(),
         "split": {"seed": seed, "train_fraction": train_fraction,
-                  "train": train.tolist(), "test": test.tolist()},
+                  "train": train.tolist(), "test": test.tolist(), **extra},
     }
     return write_json(Path(run_dir) / MANIFEST_NAME, doc)
 
@@ -136,6 +297,7 @@ def read_manifest(run_dir) -> Manifest:
                          f"(this neuralpuppet reads version {MANIFEST_VERSION})")
     try:
         sp = doc["split"]
+        names = list(doc["names"])
         return Manifest(
             source=str(doc["source"]),
             names=tuple(doc["names"]),
@@ -147,6 +309,9 @@ def read_manifest(run_dir) -> Manifest:
             seed=sp.get("seed"),
             train_fraction=sp.get("train_fraction"),
             load=dict(doc.get("load", {})),
+            duplicates={int(names.index(t)): int(names.index(o)) for t, o in sp.get("duplicates", {}).items()},
+            reference_frames=tuple(names.index(f) for f in sp.get("reference_frames", [])),
+            split_method=str(sp.get("method", "random")),
         )
-    except (KeyError, TypeError, ValueError) as exc:
+    except (KeyError, TypeError, ValueError) as exc:  # ValueError: a listed name not among the frames
         raise InputError(f"{path}: incomplete manifest ({exc.__class__.__name__}: {exc})") from None

@@ -146,6 +146,10 @@ class SynthConfig:
         cyclic_fraction: share of the frames in cyclic motions (first a walk cycle, then a
             wave); the rest are random poses within the joint limits.
         period: frames per cycle of the cyclic motions.
+        random_phases: draw each cyclic frame's phase at random instead of stepping it by
+            1 / period, so that no two frames repeat a pose (regular phases repeat every
+            ``period`` frames, and a random 70/30 split then tests on copies of training
+            frames: the benchmarks use random phases).
         effects_follow_pose: the effects are set by the pose instead of drawn at random, as
             an animator's shading and redraws follow the motion: the light turns with the
             front arm and brightens with the left leg, the outline thickens as the back arm
@@ -163,6 +167,7 @@ class SynthConfig:
     cyclic_fraction: float = 0.6
     period: int = 12
     effects_follow_pose: bool = False
+    random_phases: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "effects", frozenset(self.effects))
@@ -184,7 +189,8 @@ class SynthConfig:
         return {"frames": int(self.frames), "size": int(self.size), "seed": int(self.seed),
                 "effects": sorted(self.effects), "background": self.background,
                 "global_motion": bool(self.global_motion), "cyclic_fraction": float(self.cyclic_fraction),
-                "period": int(self.period), "effects_follow_pose": bool(self.effects_follow_pose)}
+                "period": int(self.period), "effects_follow_pose": bool(self.effects_follow_pose),
+                "random_phases": bool(self.random_phases)}
 
 
 @dataclass(frozen=True, eq=False)
@@ -468,17 +474,20 @@ def _poses(cfg: SynthConfig, rng: np.random.Generator) -> tuple[list[dict[str, f
     n_walk = int(round(n_cyc * 2 / 3)) if n_cyc > 1 else n_cyc
     poses, motions = [], []
     P = float(cfg.period)
+    # random phases come from their own generator, so the rest of the character is unchanged
+    phase = (np.random.default_rng([int(cfg.seed), 7]).uniform(0, P, N) if cfg.random_phases
+             else np.arange(N, dtype=np.float64))
     for n in range(N):
         a = {k: 0.0 for k in JOINT_LIMITS}
         if n < n_walk:
-            ph = 2 * np.pi * n / P
+            ph = 2 * np.pi * phase[n] / P
             s = np.sin(ph)
             a.update(leg_l=28 * s, leg_r=-28 * s, arm_l_upper=-30 * s, arm_r_upper=-30 * s,
                      arm_l_lower=25 + 15 * s, arm_r_lower=-25 + 15 * s, head=4 * np.sin(2 * ph),
                      tail=25 * np.sin(ph + 1.0), ear_l=8 * np.sin(2 * ph), ear_r=-8 * np.sin(2 * ph))
             motions.append("walk")
         elif n < n_cyc:
-            ph = 2 * np.pi * (n - n_walk) / P
+            ph = 2 * np.pi * (phase[n] - (0 if cfg.random_phases else n_walk)) / P
             a.update(arm_r_upper=-120 + 8 * np.sin(ph), arm_r_lower=-45 + 40 * np.sin(2 * ph),
                      arm_l_upper=10, arm_l_lower=20, head=-8 + 6 * np.sin(ph), tail=15 * np.sin(ph),
                      ear_l=10 * np.sin(2 * ph), ear_r=10 * np.sin(2 * ph))

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from neuralpuppet.data.frames import CanvasTransform, FrameSet, to_tensor
-from neuralpuppet.data.split import split_indices, write_manifest
+from neuralpuppet.data.split import split_frames, write_manifest
 from neuralpuppet.deform.arap import ArapTerms
 from neuralpuppet.deform.losses import (REFERENCE_SIDE, LossTerms, LossWeights, coverage_area, deformation_loss,
                                         nmr_coordinates)
@@ -77,6 +77,9 @@ class TrainConfig:
         pose_weight: weight of the pose-augmentation term, mean squared vertex distance in
             pixels of the 128 x 128 reference canvas (a fit 2 px off everywhere adds 40; the
             full-resolution L_rec of a well-fitted training frame is about 50-100).
+        test_frames: the test frames, as comma-separated names or patterns (``run_*,jump_*``:
+            hold out whole animations); None: the random 70/30 split over groups of identical
+            frames (:func:`~neuralpuppet.data.split.split_frames`).
     """
 
     steps: int = 3000
@@ -98,6 +101,7 @@ class TrainConfig:
     pose_global_degrees: float = 10.0
     pose_shift: float = 0.04
     pose_weight: float = 10.0
+    test_frames: str | None = None
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "preview_every", "checkpoint_every"):
@@ -309,6 +313,29 @@ def _search_pseudo_targets(model: DeformationModel, images: torch.Tensor, masks:
             "seconds": time.perf_counter() - t0}
 
 
+def _honest_split(puppet: Puppet, frames: FrameSet, config: TrainConfig, source_size, progress: bool = True):
+    """The run's split (:func:`~neuralpuppet.data.split.split_frames`): the frames that show the
+    puppet's reference are training frames, identical frames stay on one side."""
+    import sys
+
+    from neuralpuppet.data.frames import reference_on_canvas
+    from neuralpuppet.data.truth import select_frames
+
+    ref = reference_on_canvas(puppet.reference, frames.transform, source_size, frames.background)
+    chosen = select_frames(frames.names, config.test_frames) if config.test_frames else None
+    split = split_frames(frames.images, seed=config.seed, reference=ref, test=chosen)
+    notes = []
+    if split.reference_frames:
+        notes.append(f"{len(split.reference_frames)} frame(s) show the reference and train "
+                     f"({', '.join(frames.names[i] for i in split.reference_frames[:3])})")
+    if split.duplicates:
+        notes.append(f"{len(split.duplicates)} of {len(split.test)} test frames copy another frame and are left "
+                     "out of the evaluation's headline figures")
+    if notes and progress:
+        print("split: " + "; ".join(notes), file=sys.stderr)
+    return split
+
+
 def train_deformation(
     puppet: Puppet,
     frames: FrameSet,
@@ -385,7 +412,6 @@ def train_deformation(
     net = model.network
     optimizer = torch.optim.Adam(net.parameters(), lr=train_config.lr)
     gen = torch.Generator().manual_seed(train_config.seed)
-    train_idx, test_idx = split_indices(len(frames), seed=train_config.seed)
     images, masks = to_tensor(frames, device=device)
 
     history: list[dict] = []
@@ -394,6 +420,10 @@ def train_deformation(
     # have one, and the step range over which their weight decays to 0
     pseudo = {"targets": None, "active": None, "from": 0, "to": 0}
     if resume:
+        from neuralpuppet.data.split import read_manifest
+
+        recorded = read_manifest(run_dir)
+        train_idx, test_idx = recorded.train, recorded.test
         state = load_checkpoint(run_dir, puppet, map_location=device)
         net.load_state_dict(state["network"])
         optimizer.load_state_dict(state["optimizer"])
@@ -405,10 +435,12 @@ def train_deformation(
             pseudo = {"targets": state["pseudo_targets"].to(device), "active": state["pseudo_active"].to(device),
                       "from": int(p_from), "to": int(p_to)}
     else:
+        split = _honest_split(puppet, frames, train_config, source_size, progress)
+        train_idx, test_idx = split.train, split.test
         run_dir.mkdir(parents=True, exist_ok=True)
         save_puppet(puppet, run_dir / "puppet")
-        write_manifest(run_dir, frames, (train_idx, test_idx), frames_source, seed=train_config.seed,
-                       train_fraction=0.7, load=frames_load)
+        write_manifest(run_dir, frames, split, frames_source, seed=train_config.seed,
+                       train_fraction=None if split.method == "chosen" else 0.7, load=frames_load)
         write_json(run_dir / CONFIG, {
             "format": "neuralpuppet.run",
             "version": 1,

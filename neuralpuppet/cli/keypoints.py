@@ -1,0 +1,129 @@
+"""`neuralpuppet keypoints`: read any ground truth, write it as point tracks, draw it over frames.
+
+    neuralpuppet keypoints convert GROUND_TRUTH --out tracks.json [--points 300]
+    neuralpuppet keypoints show GROUND_TRUTH [--frames DIR] --out sheet.png [--count 8]
+
+GROUND_TRUTH is a point-tracks JSON file, a COCO keypoint file, a rig's ground_truth.json
+(gbot or brawler style) or a synth character folder (see :mod:`neuralpuppet.data.truth`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("keypoints", help="ground truth as point tracks: convert, or draw over the frames",
+                       description="Read ground truth in any supported format (neuralpuppet point tracks, COCO "
+                       "keypoints, a gbot-style mesh rig, a brawler-style cut-out rig, a synth character) and "
+                       "write it as point tracks, or draw it over the frames to check it.")
+    s = p.add_subparsers(dest="keypoints_command", metavar="ACTION", required=True)
+    c = s.add_parser("convert", help="write point tracks JSON (a rig: template points carried into every frame)")
+    c.add_argument("truth", type=Path, help="ground-truth file, or a folder holding ground_truth.json")
+    c.add_argument("--out", type=Path, required=True, help="point-tracks JSON to write")
+    c.add_argument("--points", type=int, default=300,
+                   help="rigs: about this many template points on a grid over the reference frame (default 300)")
+    c.add_argument("--reference", default=None,
+                   help="rigs: the frame the template points are placed on (default: the rig's rest frame)")
+    c.add_argument("--force", action="store_true", help="replace --out if it exists")
+    c.set_defaults(func=run_convert)
+    w = s.add_parser("show", help="draw the points over frames (a contact sheet)")
+    w.add_argument("truth", type=Path, help="ground-truth file, or a folder holding ground_truth.json")
+    w.add_argument("--frames", type=Path, default=None,
+                   help="the frames folder (default: frames/ beside the ground truth, else its own folder)")
+    w.add_argument("--out", type=Path, required=True, help="PNG contact sheet to write")
+    w.add_argument("--count", type=int, default=8, help="frames shown, spread over the sequence (default 8)")
+    w.add_argument("--points", type=int, default=100, help="rigs: about this many template points (default 100)")
+    w.add_argument("--size", type=int, default=256, help="each frame's longer side on the sheet in pixels (default 256)")
+    w.set_defaults(func=run_show)
+    return p
+
+
+def _tracks(path: Path, points: int, reference: str | None = None):
+    from dataclasses import replace
+
+    from neuralpuppet.data.truth import load_truth, rig_tracks
+
+    truth = load_truth(path)
+    if truth.rig is None:
+        return truth, truth.tracks
+    rig = truth.rig
+    if reference is not None:
+        rig = replace(rig, reference_frame=rig.frame_names[rig.index(reference)])
+    return truth, rig_tracks(rig, count=points)
+
+
+def run_convert(args) -> int:
+    from neuralpuppet.errors import InputError
+    from neuralpuppet.utils.io import write_json
+
+    if args.out.exists() and not args.force:
+        raise InputError(f"{args.out}: exists (use --force to replace it)")
+    if args.points < 1:
+        raise InputError(f"--points must be at least 1, got {args.points}")
+    truth, tr = _tracks(args.truth, args.points, args.reference)
+    write_json(args.out, tr.to_json())
+    seen = tr.visible.sum(0)
+    print(f"{truth.path}: {truth.kind}; wrote {args.out}: {len(tr.names)} points over {len(tr.frames)} frames, "
+          f"visible in {100 * tr.visible.mean():.1f} % of (frame, point) pairs "
+          f"(every point in {int(seen.min())} to {int(seen.max())} frames)", file=sys.stderr)
+    return 0
+
+
+def _frame_folder(truth, given: Path | None) -> Path:
+    if given is not None:
+        return given
+    base = truth.path.parent
+    return base / "frames" if (base / "frames").is_dir() else base
+
+
+def run_show(args) -> int:
+    import numpy as np
+    from PIL import Image, ImageDraw
+
+    from neuralpuppet.data.contact import contact_sheet
+    from neuralpuppet.errors import InputError
+    from neuralpuppet.utils.io import read_image, write_image
+
+    if args.count < 1 or args.size < 16:
+        raise InputError("--count must be at least 1 and --size at least 16")
+    truth, tr = _tracks(args.truth, args.points)
+    folder = _frame_folder(truth, args.frames)
+    annotated = [i for i in range(len(tr.frames)) if np.isfinite(tr.xy[i]).any()]
+    if not annotated:
+        raise InputError(f"{truth.path}: no frame has an annotated point")
+    pick = [annotated[int(round(j))] for j in np.linspace(0, len(annotated) - 1, min(args.count, len(annotated)))]
+    # one colour per part (or per point when parts are unknown)
+    groups = [p if p is not None else n for n, p in zip(tr.names, tr.parts)]
+    uniq = list(dict.fromkeys(groups))
+    rng = np.random.default_rng(0)
+    palette = {g: tuple(int(c) for c in rng.integers(40, 230, 3)) for g in uniq}
+    tiles, labels = [], []
+    for i in pick:
+        path = folder / tr.frames[i]
+        if not path.is_file():
+            raise InputError(f"{path}: frame of the ground truth not found (pass --frames where the frames are)")
+        rgba = read_image(path, "RGBA")
+        im = Image.new("RGBA", (rgba.shape[1], rgba.shape[0]), (255, 255, 255, 255))
+        im.alpha_composite(Image.fromarray(rgba))
+        k = args.size / max(im.size)
+        im = im.convert("RGB").resize((max(1, round(im.size[0] * k)), max(1, round(im.size[1] * k))), Image.LANCZOS)
+        d = ImageDraw.Draw(im)
+        r = max(1.5, args.size / 128)
+        for j, g in enumerate(groups):
+            x, y = tr.xy[i, j] * k
+            if not (np.isfinite(x) and np.isfinite(y)):
+                continue
+            box = (x - r, y - r, x + r, y + r)
+            if tr.visible[i, j]:
+                d.ellipse(box, fill=palette[g], outline=(0, 0, 0))
+            else:
+                d.ellipse(box, outline=palette[g])
+        tiles.append(np.asarray(im))
+        labels.append(f"{tr.frames[i]} {int(tr.visible[i].sum())}/{len(tr.names)} visible")
+    write_image(args.out, contact_sheet(tiles, labels=labels))
+    print(f"{truth.path}: {truth.kind}, {len(tr.names)} points; drew {len(pick)} frames into {args.out} "
+          "(filled: visible, ring: hidden)", file=sys.stderr)
+    return 0

@@ -1,0 +1,114 @@
+"""Points on triangle meshes: which triangle holds a point, its barycentric coordinates, and
+where it lands on another deformation of the same mesh.
+
+Layouts as in :mod:`neuralpuppet.geometry.mesh`: ``vertices`` (V, 2), ``faces`` (F, 3) int,
+``points`` (N, 2), all in the same units.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def barycentric(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Barycentric coordinates of every point in every triangle.
+
+    Returns:
+        (N, F, 3) float64; NaN for degenerate (zero-area) triangles.
+    """
+    v = np.asarray(vertices, float)
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    p = np.asarray(points, float).reshape(-1, 2)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]  # (F, 2)
+    det = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])  # (F,)
+    det = np.where(np.abs(det) < 1e-15, np.nan, det)
+    dx = p[:, None, 0] - a[None, :, 0]  # (N, F)
+    dy = p[:, None, 1] - a[None, :, 1]
+    l1 = (dx * (c[:, 1] - a[:, 1]) - dy * (c[:, 0] - a[:, 0])) / det
+    l2 = ((b[:, 0] - a[:, 0]) * dy - (b[:, 1] - a[:, 1]) * dx) / det
+    return np.stack([1 - l1 - l2, l1, l2], -1)
+
+
+def locate_points(vertices: np.ndarray, faces: np.ndarray, face_layer: np.ndarray, points: np.ndarray,
+                  eps: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+    """Find, for each point, the top-most triangle of a layered mesh under it.
+
+    The same rule as the renderer decides: highest layer first, then highest face index.
+
+    Args:
+        vertices: (V, 2) mesh vertices.
+        faces: (F, 3) int.
+        face_layer: (F,) int draw order (higher = in front).
+        points: (N, 2) query points, same units as ``vertices``.
+
+    Returns:
+        face: (N,) int64 face index, -1 where no triangle covers the point.
+        bary: (N, 3) barycentric coordinates in that face (zeros where face is -1).
+    """
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    p = np.asarray(points, float).reshape(-1, 2)
+    lam = barycentric(vertices, f, p)  # (N, F, 3)
+    inside = (lam >= -eps).all(-1)  # NaN compares False
+    key = np.asarray(face_layer, np.int64)[None, :] * (len(f) + 1) + np.arange(len(f))[None, :]
+    key = np.where(inside, key, -1)
+    best = key.argmax(1) if len(f) else np.zeros(len(p), np.int64)
+    hit = key[np.arange(len(p)), best] >= 0 if len(f) else np.zeros(len(p), bool)
+    face = np.where(hit, best, -1)
+    bary = np.zeros((len(p), 3))
+    rows = np.nonzero(hit)[0]
+    bary[rows] = lam[rows, best[rows]]
+    return face, bary
+
+
+def locate_nearest(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
+                   eps: float = 1e-9) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For each point, a triangle that holds it, else the nearest triangle.
+
+    Where several triangles hold a point (a mesh that overlaps itself) the highest face
+    index wins. A point outside the mesh gets the triangle nearest to it and barycentric
+    coordinates that extrapolate that triangle's affine map (some are negative).
+
+    Returns:
+        face: (N,) int64 (-1 only when there are no usable triangles).
+        bary: (N, 3) float64, summing to 1.
+        inside: (N,) bool, the point lies in ``face``.
+    """
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    p = np.asarray(points, float).reshape(-1, 2)
+    N = len(p)
+    if len(f) == 0:
+        return np.full(N, -1, np.int64), np.zeros((N, 3)), np.zeros(N, bool)
+    lam = barycentric(vertices, f, p)  # (N, F, 3)
+    ok = np.isfinite(lam).all(-1)  # (N, F): non-degenerate
+    inside = ok & (lam >= -eps).all(-1)
+    idx = np.arange(len(f))[None, :]
+    best_in = np.where(inside, idx, -1).max(1)
+    # distance to a triangle: 0 inside, else to its nearest edge
+    v = np.asarray(vertices, float)
+    tri = v[f]  # (F, 3, 2)
+    d = np.full((N, len(f)), np.inf)
+    for e in range(3):
+        a, b = tri[:, e], tri[:, (e + 1) % 3]  # (F, 2)
+        ab = b - a
+        t = ((p[:, None] - a[None]) * ab[None]).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-300)[None]
+        q = a[None] + np.clip(t, 0, 1)[..., None] * ab[None]
+        d = np.minimum(d, np.linalg.norm(p[:, None] - q, axis=-1))
+    d = np.where(ok, d, np.inf)
+    nearest = d.argmin(1)
+    hit = best_in >= 0
+    face = np.where(hit, best_in, nearest)
+    usable = ok[np.arange(N), face]
+    face = np.where(usable, face, -1)
+    bary = np.zeros((N, 3))
+    rows = np.nonzero(face >= 0)[0]
+    bary[rows] = lam[rows, face[rows]]
+    return face, bary, hit & usable
+
+
+def carry_points(face: np.ndarray, bary: np.ndarray, faces: np.ndarray, vertices_b: np.ndarray) -> np.ndarray:
+    """Positions of located points on another deformation of the same mesh, (N, 2); NaN where face is -1."""
+    out = np.full((len(face), 2), np.nan)
+    ok = face >= 0
+    tri = np.asarray(vertices_b, float)[np.asarray(faces)[face[ok]]]  # (n, 3, 2)
+    out[ok] = (bary[ok, :, None] * tri).sum(1)
+    return out
