@@ -511,7 +511,8 @@ def train_deformation(
             if progress:
                 bar.write(msg)
             history_note = {"search_step": step, "search_improved": found["improved"],
-                            "search_loss_before": found["before"], "search_loss_after": found["after"]}
+                            "search_loss_before": found["before"], "search_loss_after": found["after"],
+                            "search_seconds": found["seconds"]}
         else:
             history_note = {}
         pick = train_t[torch.randint(len(train_t), (min(train_config.batch_size, len(train_t)),), generator=gen)]

@@ -1,0 +1,206 @@
+"""The real characters end to end, as a new user runs them (issues 15 and 16).
+
+For each character of ``--datasets`` (``gbot``, ``brawler``: frames/, masks/, ground_truth.json):
+
+1. ``neuralpuppet puppet build`` from ``frames/rest_000.png`` and ``masks/rest_000.png``, the
+   part names in label order from ground_truth.json, every other setting the default;
+2. ``neuralpuppet train`` with the defaults (``--stage deform``, then ``--stage refine``
+   unless ``--no-refine``), timed per stage; the limb searches' share comes from the run's
+   history;
+3. ``neuralpuppet evaluate`` with the ground truth: ours with the default test-time fit and
+   with the network alone, the unwarped reference, DIS and TV-L1 flow, the DAE, on the same
+   honest test frames and pairs.
+
+Prints one table per character with ours beside the baselines, and with ``--json`` the
+figures under the keys of issue 15 (``vertex_error_pct``, ``pck_01`` ... ``train_seconds``;
+``net_`` for the network alone). ``--test-frames 'run_*,jump_*'`` holds out whole animations.
+
+    .venv/bin/python benchmarks/real.py [--characters gbot,brawler] [--work DIR] [--json]
+
+Runs on ``--threads`` torch / OpenCV threads (default 2, the whole machine: run it alone).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+DATASETS = Path(__file__).resolve().parents[1].parent / "shared" / "datasets"
+
+
+def _call(cli, argv: list[str]) -> float:
+    print("$ neuralpuppet " + " ".join(argv), file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    if cli(argv) != 0:
+        raise SystemExit(f"failed: neuralpuppet {' '.join(argv)}")
+    return time.perf_counter() - t0
+
+
+def figures(results: dict, timing: dict) -> dict:
+    """The issue's keys from an evaluation's results.json."""
+    t1 = results["table1"]
+    out = {}
+    for prefix, fit in (("", results.get("template_fit") or {}), ("net_", (results.get("template_fit") or {}).get("net"))):
+        if prefix and fit is None:  # the default fit is the network alone
+            fit = results.get("template_fit") or {}
+        for k in ("vertex_error_pct", "pck_01", "pck_005", "pck_0025", "pair_pck_01", "pair_pck_005",
+                  "pair_pck_0025", "iou"):
+            out[prefix + k] = fit.get(k)
+        suffix = "" if not prefix or "rendered_net" not in t1 else "_net"
+        out[prefix + "l2_rendered"] = t1.get("rendered" + suffix, {}).get("l2")
+        out[prefix + "l2_generated"] = t1.get("generated" + suffix, {}).get("l2")
+        out[prefix + "sse_rendered"] = t1.get("rendered" + suffix, {}).get("sse")
+        out[prefix + "sse_generated"] = t1.get("generated" + suffix, {}).get("sse")
+    for k in ("tvl1", "dis", "dae"):
+        out[f"l2_{k}"] = t1.get(k, {}).get("l2")
+        out[f"sse_{k}"] = t1.get(k, {}).get("sse")
+    out["l2_identity"] = t1["reference"]["l2"]
+    out["sse_identity"] = t1["reference"]["sse"]
+    corr = results.get("correspondence") or {}
+    tmpl = (corr.get("sets") or {}).get("template", {})
+    for m in ("dis", "tvl1", "identity", "dae"):
+        for part, pre in (("pairs", "pair_"), ("reference", "")):
+            r = tmpl.get(part, {}).get(m)
+            for a, key in ((0.1, "01"), (0.05, "005"), (0.025, "0025")):
+                out[f"{pre}pck_{key}_{m}"] = None if r is None else r[f"pck@{a:g}"]
+            if part == "reference":
+                out[f"vertex_error_pct_{m}"] = None if r is None else r["mean_error_pct"]
+    out["test_frames"] = len(results["test_frames"])
+    out["excluded_test_frames"] = len(results["split"]["excluded"])
+    out["L_px"] = corr.get("L", {}).get("character")
+    out.update(timing)
+    return out
+
+
+def table(name: str, f: dict) -> str:
+    pct = lambda v: "n/a" if v is None else f"{100 * v:.1f}"
+    num = lambda v, fmt="{:.0f}": "n/a" if v is None else fmt.format(v)
+    rows = [f"## {name}: {f['test_frames']} test frames ({f['excluded_test_frames']} copies left out), "
+            f"L = {num(f['L_px'], '{:.1f}')} px", "",
+            "| | error % of L | PCK@0.1 / 0.05 / 0.025 ref -> frame | PCK@0.1 / 0.05 / 0.025 between pairs | "
+            "L2 rendered | L2 generated |", "|---|---:|---:|---:|---:|---:|"]
+    for label, pre, suf in (("ours (default fit)", "", ""), ("ours (network alone)", "net_", "")):
+        rows.append(f"| {label} | {num(f[pre + 'vertex_error_pct'], '{:.2f}')} | "
+                    f"{pct(f[pre + 'pck_01'])} / {pct(f[pre + 'pck_005'])} / {pct(f[pre + 'pck_0025'])} | "
+                    f"{pct(f[pre + 'pair_pck_01'])} / {pct(f[pre + 'pair_pck_005'])} / {pct(f[pre + 'pair_pck_0025'])} | "
+                    f"{num(f[pre + 'l2_rendered'])} | {num(f[pre + 'l2_generated'])} |")
+    for label, m, l2 in (("DIS flow", "dis", "l2_dis"), ("TV-L1 flow", "tvl1", "l2_tvl1"), ("DAE", "dae", "l2_dae"),
+                         ("rest pose / unwarped reference", "identity", "l2_identity")):
+        rows.append(f"| {label} | {num(f.get(f'vertex_error_pct_{m}'), '{:.2f}')} | "
+                    f"{pct(f.get(f'pck_01_{m}'))} / {pct(f.get(f'pck_005_{m}'))} / {pct(f.get(f'pck_0025_{m}'))} | "
+                    f"{pct(f.get(f'pair_pck_01_{m}'))} / {pct(f.get(f'pair_pck_005_{m}'))} / "
+                    f"{pct(f.get(f'pair_pck_0025_{m}'))} | {num(f.get(l2))} | |")
+    best = min((f[k], k) for k in ("l2_dis", "l2_tvl1") if f.get(k))
+    ratio = lambda v: "n/a" if v is None else f"{v / best[0]:.3f}"
+    sbest = f["sse_" + best[1][3:]]
+    sratio = lambda v: "n/a" if v is None or not sbest else f"{v / sbest:.3f}"
+    rows += ["", f"rendered / best flow ({best[1][3:]}): L2 {ratio(f['l2_rendered'])}, SSE {sratio(f['sse_rendered'])}; "
+             f"generated / best flow: L2 {ratio(f['l2_generated'])}, SSE {sratio(f['sse_generated'])}",
+             f"time: deformation stage {num(f['deform_seconds'])} s ({f['deform_steps']} steps, limb searches "
+             f"{num(f['search_seconds'])} s), refinement stage {num(f.get('refine_seconds'))} s, "
+             f"train_seconds {num(f['train_seconds'])}; evaluate {num(f['evaluate_seconds'])} s"]
+    return "\n".join(rows)
+
+
+def run_character(cli, name: str, folder: Path, work: Path, args) -> dict:
+    import torch
+
+    gt = json.loads((folder / "ground_truth.json").read_text())
+    order = ",".join(p["name"] for p in sorted(gt["parts"], key=lambda p: int(p["label"])))
+    out = work / name
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    timing = {}
+    timing["puppet_seconds"] = _call(cli, ["puppet", "build", "--image", str(folder / "frames" / "rest_000.png"),
+                                           "--parts", str(folder / "masks" / "rest_000.png"), "--order", order,
+                                           "--out", str(out / "puppet"), *args.build_args.split()])
+    train = ["train", "--puppet", str(out / "puppet"), "--frames", str(folder / "frames"), "--out", str(out / "run"),
+             "--device", args.device, "--quiet"]
+    if args.steps:
+        train += ["--steps", str(args.steps)]
+    if args.test_frames:
+        train += ["--test-frames", args.test_frames]
+    train += args.train_args.split()
+    timing["deform_seconds"] = _call(cli, train)
+    state = torch.load(out / "run" / "checkpoint.pt", map_location="cpu", weights_only=True)
+    hist = json.loads(state["history"])
+    timing["deform_steps"] = len(hist)
+    timing["search_seconds"] = sum(h.get("search_seconds", 0.0) for h in hist)
+    if not args.no_refine:
+        refine = ["train", "--out", str(out / "run"), "--stage", "refine", "--device", args.device, "--quiet"]
+        if args.refine_steps:
+            refine += ["--refine-steps", str(args.refine_steps)]
+        timing["refine_seconds"] = _call(cli, refine)
+    timing["train_seconds"] = timing["deform_seconds"] + timing.get("refine_seconds", 0.0)
+    ev = ["evaluate", str(out / "run"), "--out", str(out / "report"), "--pair-limit", str(args.pair_limit),
+          "--device", args.device, "--quiet"]
+    if args.dae_seconds:
+        ev += ["--dae-seconds", str(args.dae_seconds)]
+    if args.no_dae:
+        ev += ["--no-dae"]
+    timing["evaluate_seconds"] = _call(cli, ev)
+    results = json.loads((out / "report" / "results.json").read_text())
+    if args.images:
+        args.images.mkdir(parents=True, exist_ok=True)
+        for sheet in ("sheet_fits.png", "sheet_compare.png", "sheet_worst.png"):
+            if (out / "report" / sheet).exists():
+                shutil.copy(out / "report" / sheet, args.images / f"{name}_{sheet.replace('sheet_', '')}")
+    return figures(results, timing)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--characters", default="gbot,brawler")
+    ap.add_argument("--datasets", type=Path, default=DATASETS)
+    ap.add_argument("--work", type=Path, default=None, help="keep everything here (default: a temporary folder)")
+    ap.add_argument("--steps", type=int, default=None, help="deformation steps (default: train's default)")
+    ap.add_argument("--refine-steps", type=int, default=None, help="refinement steps (default: train's default)")
+    ap.add_argument("--no-refine", action="store_true", help="skip the refinement stage")
+    ap.add_argument("--test-frames", default=None, help="hold out these frames (names or patterns, e.g. 'run_*,jump_*')")
+    ap.add_argument("--train-args", default="", help="more `train` options, for ablations (e.g. '--search-at none')")
+    ap.add_argument("--build-args", default="", help="more `puppet build` options, for ablations")
+    ap.add_argument("--pair-limit", type=int, default=100)
+    ap.add_argument("--dae-seconds", type=float, default=None, help="cap on the DAE's training time")
+    ap.add_argument("--no-dae", action="store_true")
+    ap.add_argument("--images", type=Path, default=None, help="copy each character's fit sheets here")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+
+    import cv2
+    import torch
+
+    torch.set_num_threads(args.threads)
+    cv2.setNumThreads(args.threads)
+    from neuralpuppet.cli import main as cli
+
+    work = args.work or Path(tempfile.mkdtemp(prefix="np-real-"))
+    work.mkdir(parents=True, exist_ok=True)
+    out, names = {}, []
+    for name in [c.strip() for c in args.characters.split(",") if c.strip()]:
+        folder = args.datasets / name
+        if not (folder / "ground_truth.json").is_file():
+            raise SystemExit(f"{folder}: not a character folder (frames/, masks/, ground_truth.json)")
+        out[name] = run_character(cli, name, folder, work, args)
+        names.append(name)
+        print(table(name, out[name]), file=sys.stderr, flush=True)
+    out["settings"] = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+    out["work"] = str(work)
+    if args.json:
+        print(json.dumps(out, indent=1))
+    else:
+        for name in names:
+            print(table(name, out[name]))
+            print()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
