@@ -3,6 +3,7 @@ test module that needs a run folder on disk; it is trained once per test session
 be treated as read-only."""
 
 
+import numpy as np
 import pytest
 import torch
 
@@ -51,3 +52,35 @@ def tiny_model(tiny_run):
     from neuralpuppet.deform.train import load_deformation_model
 
     return load_deformation_model(tiny_run["dir"])
+
+
+@pytest.fixture(scope="module")
+def free_hand_model():
+    """An untrained deformation model of a 64 px puppet: a body, an arm hinged to it and a hand
+    that floats free (no overlap, so no joint), in flat colours."""
+    import warnings
+
+    from neuralpuppet.data.frames import CanvasTransform
+    from neuralpuppet.deform.losses import LossWeights
+    from neuralpuppet.deform.model import DeformConfig
+    from neuralpuppet.deform.train import build_model
+    from neuralpuppet.puppet.build import BuildSettings, build_puppet_from_masks
+
+    S = 64
+    ref = np.zeros((S, S, 4), np.uint8)
+    masks = {}
+    for name, (y0, y1, x0, x1), colour in (("body", (14, 44, 18, 36), (200, 60, 60)),
+                                           ("arm", (20, 26, 34, 50), (60, 160, 60)),
+                                           ("hand", (30, 38, 50, 58), (60, 60, 200))):
+        m = np.zeros((S, S), bool)
+        m[y0:y1, x0:x1] = True
+        ref[m] = (*colour, 255)
+        masks[name] = m
+    ref[20:24, 22:26, :3] = 255  # some texture inside the body
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        puppet = build_puppet_from_masks(ref, list(masks.items()), BuildSettings(target_edge_px=4.0))
+    model = build_model(puppet, CanvasTransform(1.0, (0.0, 0.0), S), (S, S),
+                        DeformConfig(canvas_size=S, latent_dim=8, encoder_base_channels=8, decoder_hidden=(32,)),
+                        LossWeights(pyramid_levels=0))
+    return model

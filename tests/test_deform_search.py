@@ -27,7 +27,7 @@ def test_tree_hangs_every_part_from_the_torso(model):
     parent = {names[k]: names[p] for k, p in tree.parent.items() if p is not None}
     assert parent["arm_r_lower"] == "arm_r_upper" and parent["arm_r_upper"] == "torso"
     assert parent["ear_l"] == "head"
-    for k in tree.order[1:]:
+    for k in tree.limbs:
         assert P.vertex_part[tree.pivot[k]] == k  # the pivot is the part's own hinge vertex
         # a joint ties the pivot to a vertex of the parent at the same rest position
         pairs = [(p, q) for p, q in P.joints if tree.pivot[k] in (p, q)]
@@ -117,3 +117,36 @@ def test_rigidify_returns_the_nearest_rigid_pose_of_each_part(model):
     e = arap_energy(model.arap, nmr_coordinates(fixed), reduction="sum")
     assert float(e) < 1e-8  # rigid within every part again
     assert float((fixed - posed).norm(dim=-1).mean()) < float((bent - posed).norm(dim=-1).mean())
+
+
+def test_search_turns_the_whole_character(model):
+    # a spin: the whole puppet turned by 90 degrees about the torso's centre
+    tree = kinematic_tree(model.puppet)
+    rest = model.rest_pose()
+    part = torch.as_tensor(model.puppet.vertex_part)
+    every = torch.ones(rest.shape[1], dtype=torch.bool)
+    truth = rotate_about(rest, every, rest[:, part == tree.root].mean(1), np.deg2rad(90.0))
+    with torch.no_grad():
+        out = model.renderer(truth, model.canvas_size, background=model.background)
+    v, cost = limb_search(model, rest, out.rgb, out.mask)
+    err = (v - truth).norm(dim=-1)[0] * model.canvas_size
+    assert float(err.max()) < 0.5, float(err.max())
+
+
+def test_free_parts_are_roots_and_the_search_moves_them(free_hand_model):
+    model = free_hand_model
+    names = model.puppet.part_names
+    tree = kinematic_tree(model.puppet)
+    assert names[tree.root] == "body" and [names[k] for k in tree.free] == ["hand"]
+    assert [names[k] for k in tree.limbs] == ["arm"] and sorted(tree.order) == [0, 1, 2]
+    rest = model.rest_pose()
+    hand = torch.as_tensor(tree.moves[names.index("hand")])
+    truth = rest.clone()
+    d = 12.0 / np.sqrt(2)
+    truth[:, hand] += torch.tensor([-d, d]) / 128  # thrown to the lower left, off the arm (a candidate shift)
+    with torch.no_grad():
+        out = model.renderer(truth, model.canvas_size, background=model.background)
+    v, cost = limb_search(model, rest, out.rgb, out.mask)
+    err = (v - truth).norm(dim=-1)[0] * model.canvas_size
+    assert float(err[hand].max()) < 0.5, float(err[hand].max())
+    assert float(cost[0]) < 1e-3

@@ -67,7 +67,10 @@ def test_joints_are_vertex_pairs_at_overlap_centroids(toy, puppet):
         centroid = np.array([xs.mean() + 0.5, ys.mean() + 0.5])
         assert np.hypot(*(puppet.vertices[p] - centroid)) <= 1.0
         got.add((min(a, b), max(a, b)))
-    assert got == overlapping
+    # a tree over the overlapping parts (one fewer joint than parts), the rest suggested
+    suggested = {tuple(sorted(puppet.part_names.index(n) for n in j["parts"])) for j in puppet.meta["suggested_joints"]}
+    assert got <= overlapping and got | suggested == overlapping and not got & suggested
+    assert len(got) == len({k for pair in overlapping for k in pair}) - 1
 
 
 def test_atlas_and_uvs(toy, puppet):
@@ -220,10 +223,67 @@ def test_specks_dropped_with_warning():
     assert p.meta["quality"]["parts"][0]["coverage"] >= 0.98
 
 
-def test_two_pieces_is_an_error():
+def test_part_in_two_pieces_moves_as_one():
+    """Two eyes on one layer: one part, one mesh a piece, tied together by ARAP."""
+    import torch
+
+    from neuralpuppet.deform.arap import ArapTerms, arap_energy, tie_edges
+
     m = _rect(40, 40, 2, 15, 2, 15) | _rect(40, 40, 25, 38, 25, 38)
-    with pytest.raises(PuppetError, match=r"'arm' is in 2 separate pieces.*split it into separate parts or connect the pieces"):
-        build_puppet_from_masks(REF, [("arm", m)])
+    with pytest.warns(PuppetWarning, match="'eyes' is in 2 separate pieces.*move as one part"):
+        p = build_puppet_from_masks(REF, [("eyes", m)], BuildSettings(target_edge_px=4.0))
+    assert (p.vertex_part == 0).all()
+    n, comp = connected_components(p.num_vertices, p.faces)
+    assert n == 2
+    ties = tie_edges(p.vertices, p.faces, p.vertex_part)
+    assert len(ties) == 3 and all(comp[a] != comp[b] for a, b in ties)
+    tied = ArapTerms.from_mesh(p.vertices, p.faces, vertex_part=p.vertex_part, dtype=torch.float64)
+    free = ArapTerms.from_mesh(p.vertices, p.faces, dtype=torch.float64)
+    v = torch.as_tensor(p.vertices)[None].clone()
+    apart = v.clone()
+    apart[0, torch.as_tensor(comp == comp[0])] += torch.tensor([6.0, -4.0])  # one piece moves away from the other
+    th = 0.4
+    R = torch.tensor([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]], dtype=torch.float64)
+    turned = v @ R.T + 3.0  # the whole part turned and moved rigidly
+    assert float(arap_energy(free, apart)) < 1e-9  # untied, the pieces drift apart for free
+    assert float(arap_energy(tied, apart)) > 0.1  # tied: moving one piece away costs energy
+    assert float(arap_energy(tied, turned)) < 1e-9
+
+
+def test_joints_form_a_tree_and_other_overlaps_are_suggested():
+    # a torso, two arms that hang over a leg: every overlap would glue the arm to the leg
+    torso = _rect(40, 40, 10, 30, 14, 26)
+    arm = _rect(40, 40, 12, 34, 24, 30)  # overlaps the torso and the leg
+    leg = _rect(40, 40, 28, 39, 20, 28)  # overlaps the torso and the arm
+    parts = [("leg", leg), ("torso", torso), ("arm", arm)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tree = build_puppet_from_masks(REF, parts, BuildSettings(target_edge_px=4.0))
+        every = build_puppet_from_masks(REF, parts, BuildSettings(target_edge_px=4.0, joint_rule="overlaps"))
+    pairs = lambda p: sorted(tuple(sorted(p.part_names[p.vertex_part[i]] for i in j)) for j in p.joints)
+    assert pairs(tree) == [("arm", "torso"), ("leg", "torso")]
+    assert [j["parts"] for j in tree.meta["suggested_joints"]] == [["leg", "arm"]]
+    assert pairs(every) == [("arm", "leg"), ("arm", "torso"), ("leg", "torso")]
+    assert every.meta["suggested_joints"] == []
+
+
+def test_mesh_density_follows_the_training_canvas():
+    """The same drawing at 1x and 3x the resolution gets about the same mesh by default."""
+    def puppet(scale, **kw):
+        H = 40 * scale
+        ref = np.full((H, H, 4), 255, np.uint8)
+        body = _rect(H, H, 4 * scale, 36 * scale, 8 * scale, 30 * scale)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return build_puppet_from_masks(ref, [("body", body)], BuildSettings(canvas_size=64, **kw))
+    small, big = puppet(1), puppet(3)
+    assert 0.6 < big.num_vertices / small.num_vertices < 1.5
+    # an edge length in reference pixels gives the finer drawing many times the vertices
+    assert puppet(3, target_edge_px=3.0).num_vertices > 5 * puppet(1, target_edge_px=3.0).num_vertices
+    assert big.meta["target_edge_px"] == pytest.approx(3 * small.meta["target_edge_px"], rel=0.02)
+    # in canvas pixels the edge is the asked 8: the 32 px box fills 90 % of the 64 px canvas
+    assert small.meta["target_edge_px"] * small.meta["canvas_px_per_reference_px"] == pytest.approx(8.0)
+    assert small.meta["canvas_px_per_reference_px"] == pytest.approx(0.9 * 64 / 32, rel=1e-6)  # rows 4..35
 
 
 def test_empty_part_is_an_error():
@@ -243,21 +303,31 @@ def test_mask_size_mismatch_and_duplicate_names():
 
 def test_joints_file_add_move_remove(tmp_path):
     parts = [("a", _rect(40, 40, 2, 22, 2, 22)), ("b", _rect(40, 40, 12, 32, 12, 32)), ("c", _rect(40, 40, 18, 38, 16, 38))]
-    base = build_puppet_from_masks(REF, parts)
+    every = BuildSettings(joint_rule="overlaps")
+    base = build_puppet_from_masks(REF, parts, every)
     assert len(base.joints) == 3
+    # the tree rule makes two of the three overlaps hinges; the joints file edits either
+    tree = build_puppet_from_masks(REF, parts)
+    assert len(tree.joints) == 2 and len(tree.meta["suggested_joints"]) == 1
     f = tmp_path / "joints.json"
     f.write_text(json.dumps({"joints": [
         {"parts": ["a", "b"], "at": [14.5, 14.5]},
         {"parts": ["b", "c"], "remove": True},
     ]}))
-    p = build_puppet_from_masks(REF, parts, joints=read_joints_file(f))
+    p = build_puppet_from_masks(REF, parts, every, joints=read_joints_file(f))
     pairs = {tuple(sorted((p.part_names[p.vertex_part[i]], p.part_names[p.vertex_part[j]]))): p.vertices[i] for i, j in p.joints}
     assert set(pairs) == {("a", "b"), ("a", "c")}
     assert np.allclose(pairs[("a", "b")], [14.5, 14.5])
     f.write_text(json.dumps({"auto": False, "joints": [{"parts": ["c", "a"], "at": [19.0, 20.0]}]}))
     with pytest.warns(PuppetWarning, match="'b' has no joint left"):
-        p = build_puppet_from_masks(REF, parts, joints=read_joints_file(f))
+        p = build_puppet_from_masks(REF, parts, every, joints=read_joints_file(f))
     assert len(p.joints) == 1
+    # with the tree rule: the suggested joint can be added, and removing it when not made is no error
+    sugg = tree.meta["suggested_joints"][0]
+    f.write_text(json.dumps({"joints": [{"parts": sugg["parts"], "at": sugg["at"]}]}))
+    assert len(build_puppet_from_masks(REF, parts, joints=read_joints_file(f)).joints) == 3
+    f.write_text(json.dumps({"joints": [{"parts": sugg["parts"], "remove": True}]}))
+    assert len(build_puppet_from_masks(REF, parts, joints=read_joints_file(f)).joints) == 2
 
 
 @pytest.mark.parametrize(
@@ -276,4 +346,4 @@ def test_joints_file_errors(tmp_path, doc, match):
     f.write_text(json.dumps(doc))
     with pytest.raises(InputError, match=match), warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        build_puppet_from_masks(REF, parts, joints=read_joints_file(f))
+        build_puppet_from_masks(REF, parts, BuildSettings(joint_rule="overlaps"), joints=read_joints_file(f))

@@ -93,7 +93,7 @@ def test_existing_output_needs_force(run, inputs, tmp_path, capsys):
     assert (out / "puppet.json").exists()
 
 
-@pytest.mark.parametrize("case", ["missing_image", "corrupt_image", "bad_size", "two_pieces", "empty", "order"])
+@pytest.mark.parametrize("case", ["missing_image", "corrupt_image", "bad_size", "empty", "order"])
 def test_bad_input_one_line_no_output(run, inputs, tmp_path, capsys, case):
     masks = tmp_path / "masks"
     masks.mkdir()
@@ -111,12 +111,6 @@ def test_bad_input_one_line_no_output(run, inputs, tmp_path, capsys, case):
     elif case == "bad_size":
         Image.fromarray(np.zeros((10, 20), np.uint8)).save(masks / "01_arm.png")
         expect = "01_arm.png"
-    elif case == "two_pieces":
-        b = np.zeros((64, 64), np.uint8)
-        b[2:8, 40:60] = 255
-        b[50:60, 40:60] = 255
-        Image.fromarray(b).save(masks / "01_arm.png")
-        expect = "split it into separate parts"
     elif case == "empty":
         Image.fromarray(np.zeros((64, 64), np.uint8)).save(masks / "01_arm.png")
         expect = "empty"

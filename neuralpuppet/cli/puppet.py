@@ -30,13 +30,25 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     b.add_argument("--force", action="store_true", help="overwrite the output folder if it exists")
     b.add_argument("--joints", metavar="FILE", help="JSON file adding, moving or removing joints by part names")
     size = b.add_mutually_exclusive_group()
-    size.add_argument("--edge-length", metavar="PX", type=float, default=8.0, help="target triangle edge length in pixels (default 8)")
+    size.add_argument("--edge-length", metavar="PX", type=float, default=None,
+                      help="target triangle edge length in reference pixels (default: --canvas-edge pixels of the "
+                      "training canvas)")
+    size.add_argument("--canvas-edge", metavar="PX", type=float, default=8.0,
+                      help="target edge length in pixels of the --canvas-size training canvas that the character fills "
+                      "(default 8: the mesh density follows what the network sees, whatever the reference's resolution)")
     size.add_argument("--target-vertices", metavar="N", type=int, help="choose the edge length for about N vertices in all")
+    b.add_argument("--canvas-size", metavar="S", type=int, default=128,
+                   help="the training canvas the mesh density is chosen for (train --size; default 128)")
+    b.add_argument("--joint-rule", choices=("tree", "overlaps"), default="tree",
+                   help="tree (default): each part hinges to one parent, the overlapping part nearest the torso, and "
+                   "the other overlaps are listed as suggestions; overlaps: every overlap of two parts is a hinge")
     b.add_argument("--subdivide", metavar="N", type=int, default=0, help="midpoint subdivision steps (default 0)")
     b.add_argument("--triangulator", choices=("delaunay", "triangle"), default="delaunay",
                    help="delaunay: built in (default); triangle: Shewchuk's Triangle (pip install 'neuralpuppet[triangle]', non-commercial licence)")
     b.add_argument("--min-angle", metavar="DEG", type=float, default=25.0, help="smallest triangle angle, 20..30 (default 25)")
-    b.add_argument("--simplify", metavar="PX", type=float, default=0.5, help="outline simplification tolerance (default 0.5)")
+    b.add_argument("--simplify", metavar="PX", type=float, default=0.5,
+                   help="outline simplification tolerance, in canvas pixels (reference pixels with --edge-length); "
+                   "default 0.5")
     b.add_argument("--grow-under", metavar="PX", type=int,
                    help="grow parts under the parts in front so touching parts overlap (default: 3 for label maps, else 0)")
     b.set_defaults(func=cmd_build)
@@ -72,6 +84,9 @@ def cmd_build(args: argparse.Namespace) -> int:
         raise InputError(f"{out}: exists and is not a folder")
     settings = BuildSettings(
         target_edge_px=args.edge_length,
+        canvas_edge_px=args.canvas_edge,
+        canvas_size=args.canvas_size,
+        joint_rule=args.joint_rule,
         target_vertices=args.target_vertices,
         min_angle_deg=args.min_angle,
         subdivide=args.subdivide,
@@ -94,6 +109,10 @@ def cmd_build(args: argparse.Namespace) -> int:
         f"wrote {out}: {len(puppet.part_names)} parts, {puppet.num_vertices} vertices, {puppet.num_faces} triangles, "
         f"{len(puppet.joints)} joints ({time.perf_counter() - t0:.2f} s)"
     )
+    sugg = puppet.meta.get("suggested_joints", [])
+    if sugg:
+        print(f"suggested joints, not made (the parts also overlap there; add one with --joints FILE): "
+              + ", ".join(f"{a}-{b}" for a, b in (j['parts'] for j in sugg)))
     return 0
 
 

@@ -40,6 +40,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    "rendered, and the encoder taught to recover them (default 8; 0 for the paper's training "
                    "alone; not used --in-the-wild)")
     p.add_argument("--pose-degrees", type=float, default=40.0, help="largest random limb turn of --pose-augment")
+    p.add_argument("--keep-joints", action="store_true",
+                   help="keep every joint of the puppet (default: at 30 %% of training the frames review them, and a "
+                   "joint whose parts the fits show apart in more than 10 %% of the frames is released; RUN/joints.json)")
     p.add_argument("--test-frames", default=None, metavar="NAMES",
                    help="the test frames: comma-separated names or patterns, e.g. 'run_*,jump_*' to hold out whole "
                    "animations (default: a random 70/30 split; identical frames stay on one side, and the frames "
@@ -88,7 +91,7 @@ def _model_and_train_config(args, size: int):
                      seed=args.seed, preview_every=args.preview_every, checkpoint_every=args.checkpoint_every,
                      tensorboard=args.tensorboard, search_at=_fractions(args.search_at),
                      pose_augment=args.pose_augment, pose_limb_degrees=args.pose_degrees,
-                     test_frames=args.test_frames)
+                     test_frames=args.test_frames, release_at=None if args.keep_joints else 0.3)
     return mc, tc
 
 
@@ -142,6 +145,19 @@ def run_deform_stage(args) -> None:
     last = result.history[-1] if result.history else {}
     print(f"deformation stage: {result.steps} steps in {result.train_seconds:.0f} s, final loss "
           f"{last.get('total', float('nan')):.2f}; previews and checkpoint in {run_dir}", file=sys.stderr)
+    _print_joints(result.model)
+
+
+def _print_joints(model) -> None:
+    P = model.puppet
+    if not len(P.joints):
+        return
+    name = lambda j: "-".join(P.part_names[P.vertex_part[v]] for v in P.joints[j])
+    kept = [name(j) for j in range(len(P.joints)) if j not in model.released]
+    out = f"joints: kept {', '.join(kept) or 'none'}"
+    if model.released:
+        out += f"; released (the frames show those parts apart) {', '.join(name(j) for j in model.released)}"
+    print(out, file=sys.stderr)
 
 
 def _run_wild_deform_stage(args, saved) -> None:

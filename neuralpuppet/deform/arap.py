@@ -18,7 +18,10 @@ R_i depends on v; by the envelope theorem the gradient of L_reg is the same whet
 treated as a constant or not, and we let autograd differentiate through it.
 
 Because puppet triangles never straddle two parts, the edges of the rest mesh only connect
-vertices of the same part, so "within each part" is automatic.
+vertices of the same part, so "within each part" is automatic. A part drawn in several pieces
+(two eyes on one layer) has one mesh a piece; :func:`tie_edges` adds a few edges from each
+smaller piece to the largest (beyond the paper), so that the pieces keep their places
+relative to each other and the part moves as one.
 """
 
 from __future__ import annotations
@@ -73,6 +76,50 @@ def cotangent_weights(vertices: np.ndarray, faces: np.ndarray, clamp_min: float 
     return edges, weights
 
 
+def tie_edges(vertices: np.ndarray, faces: np.ndarray, vertex_part: np.ndarray, ties: int = 3) -> np.ndarray:
+    """Edges that tie the pieces of a part drawn in several pieces to its largest piece.
+
+    From each smaller piece, ``ties`` of its vertices spread over it (farthest-point order,
+    starting nearest the largest piece) are joined to their nearest vertex of the largest
+    piece: with two or more ties, the pieces' relative position and turn are held.
+
+    Returns:
+        (T, 2) int64 edges, ``edges[:, 0] < edges[:, 1]`` (empty for parts in one piece).
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components as cc
+
+    v = np.asarray(vertices, float)
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    part = np.asarray(vertex_part, np.int64)
+    V = len(v)
+    if V == 0 or len(f) == 0:
+        return np.zeros((0, 2), np.int64)
+    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
+    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
+    _, comp = cc(coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(V, V)), directed=False)
+    out = []
+    for k in np.unique(part):
+        comps = np.unique(comp[part == k])
+        if len(comps) < 2:
+            continue
+        sizes = [(comp == c).sum() for c in comps]
+        main = np.nonzero(comp == comps[int(np.argmax(sizes))])[0]
+        for c in comps:
+            piece = np.nonzero(comp == c)[0]
+            if c == comps[int(np.argmax(sizes))]:
+                continue
+            d = np.linalg.norm(v[piece][:, None] - v[main][None], axis=-1)  # (n, m)
+            chosen = [int(np.argmin(d.min(1)))]
+            while len(chosen) < min(ties, len(piece)):
+                far = np.linalg.norm(v[piece][:, None] - v[piece][chosen][None], axis=-1).min(1)
+                chosen.append(int(np.argmax(far)))
+            for i in chosen:
+                a, b = int(piece[i]), int(main[np.argmin(d[i])])
+                out.append((min(a, b), max(a, b)))
+    return np.asarray(sorted(set(out)), np.int64).reshape(-1, 2)
+
+
 @dataclass(frozen=True, eq=False)
 class ArapTerms:
     """What ARAP needs of the rest mesh, as tensors.
@@ -97,8 +144,18 @@ class ArapTerms:
         return self.rest[self.src] - self.rest[self.dst]
 
     @staticmethod
-    def from_mesh(rest: np.ndarray, faces: np.ndarray, device="cpu", dtype=torch.float32, clamp_min: float | None = 0.0) -> "ArapTerms":
+    def from_mesh(rest: np.ndarray, faces: np.ndarray, device="cpu", dtype=torch.float32, clamp_min: float | None = 0.0,
+                  vertex_part: np.ndarray | None = None) -> "ArapTerms":
+        """The terms of a rest mesh; with ``vertex_part``, parts in several pieces are tied
+        (:func:`tie_edges`, each tie weighted as the part's median cotangent weight)."""
         edges, w = cotangent_weights(rest, faces, clamp_min=clamp_min)
+        if vertex_part is not None:
+            ties = tie_edges(rest, faces, vertex_part)
+            if len(ties):
+                part = np.asarray(vertex_part)
+                tw = [float(np.median(w[part[edges[:, 0]] == part[t[0]]])) if len(w) else 1.0 for t in ties]
+                edges = np.concatenate([edges, ties])
+                w = np.concatenate([w, np.asarray(tw)])
         src = np.concatenate([edges[:, 0], edges[:, 1]])
         dst = np.concatenate([edges[:, 1], edges[:, 0]])
         ww = np.concatenate([w, w])

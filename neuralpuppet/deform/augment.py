@@ -32,23 +32,38 @@ from neuralpuppet.deform.search import KinematicTree, rotate_about
 
 
 def articulate(vertices: torch.Tensor, tree: KinematicTree, limb_angles: torch.Tensor,
-               global_angle: torch.Tensor, global_shift: torch.Tensor) -> torch.Tensor:
-    """Turn each limb about its hinge, then move the whole puppet rigidly.
+               global_angle: torch.Tensor, global_shift: torch.Tensor, free_angles: torch.Tensor | None = None,
+               free_shifts: torch.Tensor | None = None, vertex_part=None) -> torch.Tensor:
+    """Turn each limb about its hinge and each free part about its centre, move the free parts,
+    then move the whole puppet rigidly.
 
     Args:
         vertices: (B, V, 2) poses to start from.
         tree: the puppet's kinematic tree.
-        limb_angles: (B, len(tree.order) - 1) radians, one per non-root part in ``tree.order``
+        limb_angles: (B, len(tree.limbs)) radians, one per hinged part in ``tree.limbs``
             (positive turns clockwise on screen, as in :func:`~neuralpuppet.deform.search.rotate_about`).
         global_angle: (B,) radians, about the centroid of each pose.
         global_shift: (B, 2) normalised translation.
+        free_angles, free_shifts: (B, len(tree.free)) radians and (B, len(tree.free), 2)
+            normalised shifts of the free parts (with what hangs from them), or None.
+        vertex_part: (V,) the puppet's vertex parts (needed with free parts: their centres).
 
     Returns:
         (B, V, 2) new poses; each part's shape is unchanged and every hinge stays where its two
         parts meet.
     """
     v = vertices
-    for j, k in enumerate(tree.order[1:]):
+    if free_angles is not None and tree.free:
+        from neuralpuppet.deform.search import part_centres
+
+        vp = torch.as_tensor(vertex_part, device=v.device)
+        for j, r in enumerate(tree.free):
+            moving = torch.as_tensor(tree.moves[r], device=v.device)
+            v = rotate_about(v, moving, part_centres(v, vp == r), free_angles[:, j])
+            if free_shifts is not None:
+                v = v.clone()
+                v[:, moving] += free_shifts[:, j, None]
+    for j, k in enumerate(tree.limbs):
         v = rotate_about(v, torch.as_tensor(tree.moves[k], device=v.device), v[:, tree.pivot[k]], limb_angles[:, j])
     centre = v.mean(1, keepdim=True)
     a = global_angle[:, None]
@@ -56,19 +71,27 @@ def articulate(vertices: torch.Tensor, tree: KinematicTree, limb_angles: torch.T
 
 
 def random_poses(vertices: torch.Tensor, tree: KinematicTree, limb_degrees: float, global_degrees: float,
-                 global_shift: float, generator: torch.Generator) -> torch.Tensor:
+                 global_shift: float, generator: torch.Generator, vertex_part=None,
+                 free_shift: float = 0.08) -> torch.Tensor:
     """:func:`articulate` with angles uniform in +-``limb_degrees`` per limb, +-``global_degrees``
-    for the whole puppet and a shift uniform in +-``global_shift`` (normalised) per axis.
+    for the whole puppet and a shift uniform in +-``global_shift`` (normalised) per axis; free
+    parts also turn by up to +-``limb_degrees`` about their centres and move by up to
+    +-``free_shift`` per axis.
 
     The random numbers come from ``generator`` on the CPU, so a resumed run draws the same poses.
     """
-    B, n = len(vertices), len(tree.order) - 1
+    B, n = len(vertices), len(tree.limbs)
 
     def uniform(*shape):
         return (torch.rand(*shape, generator=generator) * 2 - 1).to(vertices)
 
-    return articulate(vertices, tree, uniform(B, n) * math.radians(limb_degrees),
-                      uniform(B) * math.radians(global_degrees), uniform(B, 2) * global_shift)
+    limb, glob, shift = uniform(B, n) * math.radians(limb_degrees), uniform(B) * math.radians(global_degrees), \
+        uniform(B, 2) * global_shift
+    free_a = free_s = None
+    if tree.free and vertex_part is not None:
+        free_a = uniform(B, len(tree.free)) * math.radians(limb_degrees)
+        free_s = uniform(B, len(tree.free), 2) * free_shift
+    return articulate(vertices, tree, limb, glob, shift, free_a, free_s, vertex_part)
 
 
 def write_pose_sheet(path: Path, frames: torch.Tensor, poses: torch.Tensor) -> None:

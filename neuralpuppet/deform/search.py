@@ -11,9 +11,13 @@ hinge joint that ties it to its parent, and keeps a rotation where it lowers the
 
 1. the puppet's joints make a tree of parts (:func:`kinematic_tree`); the root is the part
    with the most joints (the torso), each other part hangs from the part it was reached from;
-2. parts are visited root-outwards; for each, the rotations in ``angles`` (degrees) are
-   tried on all frames at once (one batched rendering per angle) and each frame keeps the
-   best; the parts below follow, so a whole arm turns about the shoulder;
+   parts that no joint reaches (a floating hand) are roots of their own, free parts;
+2. first the whole character turns about the root's centre (a spin, a body lying on its
+   back), then each free part moves on a grid of shifts (``shifts``, canvas pixels: a hand
+   thrown far from the body in an attack) and turns about its own centre, then the
+   limbs are visited root-outwards; for each move the candidates in ``angles`` (degrees)
+   are tried on all frames at once (one batched rendering per candidate) and each frame
+   keeps the best; the parts below follow, so a whole arm turns about the shoulder;
 3. the rotations are rigid per part and leave every hinge closed, so L_reg (Eq. 2) and
    L_joints (Eq. 3) do not change and the comparison is of the full loss of Eq. 4 per frame
    (:meth:`~neuralpuppet.deform.train.DeformationModel.frame_losses`).
@@ -39,6 +43,9 @@ from neuralpuppet.deform.model import frozen
 VERTEX_LR = 2e-3
 #: candidate rotations in degrees (every 30 degrees but 0)
 DEFAULT_ANGLES = (-150.0, -120.0, -90.0, -60.0, -30.0, 30.0, 60.0, 90.0, 120.0, 150.0, 180.0)
+#: candidate shifts of a free part, in pixels of a 128 px canvas: 8 directions at 3 distances
+DEFAULT_SHIFTS = tuple((r * np.cos(a), r * np.sin(a)) for r in (6.0, 12.0, 24.0)
+                       for a in np.deg2rad(np.arange(0, 360, 45)))
 
 
 @dataclass(frozen=True)
@@ -47,10 +54,13 @@ class KinematicTree:
 
     Attributes:
         root: index of the root part (most joints; ties broken by vertex count).
-        order: (K',) part indices root first, breadth first (parts reached through joints).
-        parent: dict part -> parent part (None for the root).
+        order: (K,) every part index: each tree root first and its parts breadth first, the
+            main tree (``root``'s) first.
+        parent: dict part -> parent part (None for a root).
         pivot: dict part -> vertex index of its hinge with its parent (a vertex of the part).
         moves: dict part -> (V,) bool, the vertices of the part and of every part below it.
+        roots: the roots, ``root`` first, then the free parts (parts no joint reaches from
+            ``root``, larger first), each with its own tree.
     """
 
     root: int
@@ -58,30 +68,52 @@ class KinematicTree:
     parent: dict
     pivot: dict
     moves: dict
+    roots: tuple[int, ...] = ()
+
+    @property
+    def limbs(self) -> tuple[int, ...]:
+        """The parts with a parent (hinged), in ``order``."""
+        return tuple(k for k in self.order if self.parent.get(k) is not None)
+
+    @property
+    def free(self) -> tuple[int, ...]:
+        """The roots other than ``root``: parts that float free of the main tree."""
+        return tuple(self.roots[1:])
 
 
-def kinematic_tree(puppet) -> KinematicTree:
-    """Build the tree of parts from the puppet's joints (pairs of vertices of two parts)."""
+def kinematic_tree(puppet, joints: np.ndarray | None = None) -> KinematicTree:
+    """Build the tree of parts from the puppet's joints (pairs of vertices of two parts).
+
+    ``joints``: (J, 2) the joints to use instead of the puppet's (a run that released some,
+    :mod:`neuralpuppet.deform.joints`)."""
     part = np.asarray(puppet.vertex_part)
     K = len(puppet.part_names)
     adj: dict[int, dict[int, int]] = {k: {} for k in range(K)}  # a -> {b: vertex of b at the hinge a-b}
-    for p, q in np.asarray(puppet.joints).reshape(-1, 2):
+    for p, q in np.asarray(puppet.joints if joints is None else joints).reshape(-1, 2):
         a, b = int(part[p]), int(part[q])
         adj[a].setdefault(b, int(q))
         adj[b].setdefault(a, int(p))
     counts = np.bincount(part, minlength=K)
-    root = max(range(K), key=lambda k: (len(adj[k]), counts[k]))
-    parent: dict[int, int | None] = {root: None}
+    ranked = sorted(range(K), key=lambda k: (-len(adj[k]), -counts[k]))
+    parent: dict[int, int | None] = {}
     pivot: dict[int, int] = {}
-    order = [root]
-    i = 0
-    while i < len(order):
-        a = order[i]
-        i += 1
-        for b in sorted(adj[a]):
-            if b not in parent:
-                parent[b], pivot[b] = a, adj[a][b]
-                order.append(b)
+    order: list[int] = []
+    roots: list[int] = []
+    for r in ranked:  # the main tree, then one tree per part no joint reaches
+        if r in parent or counts[r] == 0:
+            continue
+        roots.append(r)
+        parent[r] = None
+        i = len(order)
+        order.append(r)
+        while i < len(order):
+            a = order[i]
+            i += 1
+            for b in sorted(adj[a]):
+                if b not in parent:
+                    parent[b], pivot[b] = a, adj[a][b]
+                    order.append(b)
+    root = roots[0]
     children = {k: [c for c in order if parent.get(c) == k] for k in order}
 
     def below(k: int) -> list[int]:
@@ -91,7 +123,54 @@ def kinematic_tree(puppet) -> KinematicTree:
         return out
 
     moves = {k: np.isin(part, below(k)) for k in order}
-    return KinematicTree(root, tuple(order), parent, pivot, moves)
+    return KinematicTree(root, tuple(order), parent, pivot, moves, tuple(roots))
+
+
+def part_centres(vertices: torch.Tensor, part_mask: torch.Tensor) -> torch.Tensor:
+    """(B, 2) centroid of the vertices selected by the (V,) bool ``part_mask`` in each pose."""
+    return vertices[:, part_mask].mean(1)
+
+
+def search_moves(tree: KinematicTree, vertex_part: np.ndarray, angles=DEFAULT_ANGLES, shifts=DEFAULT_SHIFTS,
+                 canvas: float = 128.0) -> list[tuple]:
+    """The moves of one search pass, in order: ``(what, part, mask, kind, value)``.
+
+    ``kind`` "turn" (``value`` radians about ``what``: "centre" of ``part``'s vertices or its
+    hinge "pivot") or "shift" (``value`` a normalised (dx, dy)); ``mask`` (V,) bool, the
+    vertices that move.
+    """
+    part = np.asarray(vertex_part)
+    every = np.ones(len(part), bool)
+    moves = [("centre", tree.root, every, "turn", float(np.deg2rad(a))) for a in angles]
+    for r in tree.free:  # where it is first, then how it is turned
+        moves += [("centre", r, tree.moves[r], "shift", (dx / canvas, dy / canvas)) for dx, dy in shifts]
+        moves += [("centre", r, tree.moves[r], "turn", float(np.deg2rad(a))) for a in angles]
+    for k in tree.limbs:
+        moves += [("pivot", k, tree.moves[k], "turn", float(np.deg2rad(a))) for a in angles]
+    return moves
+
+
+def _groups(moves: list[tuple]) -> list[list[tuple]]:
+    """Consecutive moves of the same part and kind: alternatives, tried from one pose."""
+    out: list[list[tuple]] = []
+    for m in moves:
+        if out and (out[-1][0][0], out[-1][0][1], out[-1][0][3]) == (m[0], m[1], m[3]):
+            out[-1].append(m)
+        else:
+            out.append([m])
+    return out
+
+
+def apply_move(vertices: torch.Tensor, move: tuple, tree: KinematicTree, vertex_part: torch.Tensor) -> torch.Tensor:
+    """One move of :func:`search_moves` applied to (B, V, 2) vertices (a new tensor)."""
+    what, k, mask, kind, value = move
+    moving = torch.as_tensor(mask, device=vertices.device)
+    if kind == "shift":
+        out = vertices.clone()
+        out[:, moving] += torch.as_tensor(value, dtype=vertices.dtype, device=vertices.device)
+        return out
+    pivot = vertices[:, tree.pivot[k]] if what == "pivot" else part_centres(vertices, vertex_part == k)
+    return rotate_about(vertices, moving, pivot, value)
 
 
 def rotate_about(vertices: torch.Tensor, moving: torch.Tensor, pivot: torch.Tensor,
@@ -112,9 +191,10 @@ def rotate_about(vertices: torch.Tensor, moving: torch.Tensor, pivot: torch.Tens
 
 
 def limb_search(model, vertices: torch.Tensor, images: torch.Tensor, masks: torch.Tensor | None = None,
-                angles=DEFAULT_ANGLES, tree: KinematicTree | None = None, batch_size: int = 32
-                ) -> tuple[torch.Tensor, torch.Tensor]:
-    """One pass of the search over every non-root part (see the module doc).
+                angles=DEFAULT_ANGLES, tree: KinematicTree | None = None, batch_size: int = 32,
+                shifts=DEFAULT_SHIFTS) -> tuple[torch.Tensor, torch.Tensor]:
+    """One pass of the search: the whole character's turns, the free parts' turns and shifts,
+    and every limb's turns (see the module doc).
 
     Args:
         model: a :class:`~neuralpuppet.deform.train.DeformationModel`.
@@ -126,18 +206,20 @@ def limb_search(model, vertices: torch.Tensor, images: torch.Tensor, masks: torc
         vertices (B, V, 2) after the pass and their per-frame losses (B,); a frame's loss never
         rises (a rotation is kept only where it lowers it).
     """
-    tree = tree or kinematic_tree(model.puppet)
+    tree = tree or model.kinematic_tree()
     dev = vertices.device
+    vpart = torch.as_tensor(np.asarray(model.puppet.vertex_part), device=dev)
+    moves = search_moves(tree, model.puppet.vertex_part, angles, shifts)
     out_v, out_c = [], []
     for i in range(0, len(vertices), batch_size):
         v = vertices[i:i + batch_size].detach().clone()
         x = images[i:i + batch_size]
         m = None if masks is None else masks[i:i + batch_size]
         best = model.frame_losses(v, x, m)
-        for k in tree.order[1:]:
-            moving = torch.as_tensor(tree.moves[k], device=dev)
-            for a in angles:
-                cand = rotate_about(v, moving, v[:, tree.pivot[k]], np.deg2rad(a))
+        for group in _groups(moves):  # the candidates of one move start from the same pose
+            start = v.clone()
+            for move in group:
+                cand = apply_move(start, move, tree, vpart)
                 cost = model.frame_losses(cand, x, m)
                 better = cost < best
                 if bool(better.any()):
@@ -194,7 +276,7 @@ def search_and_refine(model, vertices: torch.Tensor, images: torch.Tensor, masks
     from neuralpuppet.deform.fit import refine_adam
 
     with frozen(model.network):
-        tree = kinematic_tree(model.puppet)
+        tree = model.kinematic_tree()
         v = vertices.detach()
         for r in range(rounds):
             cand, _ = limb_search(model, v, images, masks, angles, tree)

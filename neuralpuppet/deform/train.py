@@ -28,6 +28,7 @@ import torch
 from neuralpuppet.data.frames import CanvasTransform, FrameSet, to_tensor
 from neuralpuppet.data.split import split_frames, write_manifest
 from neuralpuppet.deform.arap import ArapTerms
+from neuralpuppet.deform.joints import JOINTS_FILE
 from neuralpuppet.deform.losses import (REFERENCE_SIDE, LossTerms, LossWeights, coverage_area, deformation_loss,
                                         nmr_coordinates)
 from neuralpuppet.deform.model import DeformationNetwork, DeformConfig
@@ -77,6 +78,12 @@ class TrainConfig:
         pose_weight: weight of the pose-augmentation term, mean squared vertex distance in
             pixels of the 128 x 128 reference canvas (a fit 2 px off everywhere adds 40; the
             full-resolution L_rec of a well-fitted training frame is about 50-100).
+        release_at: fraction of training at which the frames review the joints
+            (:mod:`neuralpuppet.deform.joints`, beyond the paper): a joint whose two parts the
+            fits show apart by more than ``release_gap_px`` in more than ``release_fraction``
+            of the training frames is released. None: every joint is kept.
+        release_gap_px, release_fraction: that rule's thresholds (pixels of the 128 x 128
+            reference canvas; a fraction of the training frames).
         test_frames: the test frames, as comma-separated names or patterns (``run_*,jump_*``:
             hold out whole animations); None: the random 70/30 split over groups of identical
             frames (:func:`~neuralpuppet.data.split.split_frames`).
@@ -101,6 +108,9 @@ class TrainConfig:
     pose_global_degrees: float = 10.0
     pose_shift: float = 0.04
     pose_weight: float = 10.0
+    release_at: float | None = 0.3
+    release_gap_px: float = 3.0
+    release_fraction: float = 0.1
     test_frames: str | None = None
 
     def __post_init__(self) -> None:
@@ -114,9 +124,19 @@ class TrainConfig:
             raise InputError(f"search_at: fractions of training strictly between 0 and 1, got {list(self.search_at)}")
         if self.search_steps < 0 or self.pseudo_weight < 0 or self.search_min_gain < 0:
             raise InputError("search_steps, search_min_gain and pseudo_weight must be >= 0")
+        if self.release_at is not None and not 0.0 < self.release_at < 1.0:
+            raise InputError(f"release_at: a fraction of training strictly between 0 and 1, got {self.release_at}")
+        if self.release_gap_px <= 0 or not 0.0 <= self.release_fraction < 1.0:
+            raise InputError("release_gap_px must be > 0 and release_fraction in [0, 1)")
         for name in ("pose_augment", "pose_limb_degrees", "pose_global_degrees", "pose_shift", "pose_weight"):
             if getattr(self, name) < 0:
                 raise InputError(f"{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
+
+    def release_step(self) -> int | None:
+        """The optimisation step (0-based) before which the joints are reviewed, or None."""
+        if self.release_at is None:
+            return None
+        return max(1, int(round(self.release_at * self.steps)))
 
     def search_steps_at(self) -> list[int]:
         """The optimisation steps (0-based) before which the limb search runs."""
@@ -169,10 +189,28 @@ class DeformationModel:
     device: torch.device
     source_size: tuple[int, int] | None = None  # (W, H) of the original frames the transform is for
     rest_area: float | None = None  # A_init of Eq. 11 (reference-canvas pixels), for masked losses only
+    released: tuple[int, ...] = ()  # indices of the puppet's joints the frames released (deform.joints)
+    _tree: object = field(default=None, repr=False)
 
     @property
     def canvas_size(self) -> int:
         return self.model_config.canvas_size
+
+    def kinematic_tree(self):
+        """The parts as a tree hung from the joints the run keeps (built once)."""
+        if self._tree is None:
+            from neuralpuppet.deform.search import kinematic_tree
+
+            self._tree = kinematic_tree(self.puppet, self.joints.cpu().numpy())
+        return self._tree
+
+    def release(self, released) -> None:
+        """Drop the puppet's joints with these indices from the joints term and the tree."""
+        self.released = tuple(sorted(int(j) for j in released))
+        keep = [j for j in range(len(self.puppet.joints)) if j not in set(self.released)]
+        self.joints = torch.as_tensor(np.asarray(self.puppet.joints, np.int64).reshape(-1, 2)[keep],
+                                      dtype=torch.long, device=self.device)
+        self._tree = None
 
     def rest_pose(self, batch: int = 1) -> torch.Tensor:
         """(batch, V, 2) the rest vertices (no deformation), normalised, a new tensor."""
@@ -205,7 +243,8 @@ def build_model(puppet: Puppet, transform: CanvasTransform, source_size, model_c
         raise InputError(f"frames are on a {transform.canvas_size} canvas but the model expects {model_config.canvas_size}")
     rest = rest_in_canvas(puppet, transform, source_size)
     net = DeformationNetwork(model_config, rest, puppet.vertex_part, len(puppet.part_names)).to(device)
-    arap = ArapTerms.from_mesh(nmr_coordinates(torch.as_tensor(rest)).numpy(), puppet.faces, device=device)
+    arap = ArapTerms.from_mesh(nmr_coordinates(torch.as_tensor(rest)).numpy(), puppet.faces, device=device,
+                               vertex_part=puppet.vertex_part)
     joints = torch.as_tensor(puppet.joints, dtype=torch.long, device=device)
     renderer = PuppetRenderer(puppet, device=device)
     rest_area = None
@@ -292,6 +331,17 @@ def _reference_px2(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """(B,) mean squared distance between the vertices of (B, V, 2) ``a`` and ``b``, in squared
     pixels of the 128 x 128 reference canvas (the unit of the pseudo-target and pose terms)."""
     return ((a - b) * REFERENCE_SIDE).pow(2).sum(-1).mean(-1)
+
+
+def _review_joints(model: DeformationModel, images: torch.Tensor, config: TrainConfig):
+    """The frames' review of the joints (:mod:`neuralpuppet.deform.joints`) from the network's fits."""
+    from neuralpuppet.deform.joints import joint_gaps, review_joints
+
+    all_joints = torch.as_tensor(np.asarray(model.puppet.joints, np.int64).reshape(-1, 2), device=model.device)
+    with torch.no_grad():
+        fits = torch.cat([model.network(images[i:i + 32]) for i in range(0, len(images), 32)])
+    gaps = joint_gaps(fits, all_joints).cpu().numpy()
+    return review_joints(gaps, config.release_gap_px, config.release_fraction)
 
 
 def _search_pseudo_targets(model: DeformationModel, images: torch.Tensor, masks: torch.Tensor,
@@ -390,7 +440,7 @@ def train_deformation(
         saved = json.loads((run_dir / CONFIG).read_text())
         model_config = DeformConfig.from_dict(saved["model"])
         # runs written before the limb search or the pose augmentation existed did without them: keep them so
-        train_config = TrainConfig(**{"search_at": (), "pose_augment": 0, **saved["train"],
+        train_config = TrainConfig(**{"search_at": (), "pose_augment": 0, "release_at": None, **saved["train"],
                                       **({"steps": train_config.steps} if train_config else {})})
         loss_weights = LossWeights(**saved["loss"])
     model_config = model_config or DeformConfig(canvas_size=S)
@@ -416,6 +466,7 @@ def train_deformation(
 
     history: list[dict] = []
     start = 0
+    reviewed = False
     # pseudo-targets of the limb search: (N_train, V, 2) normalised vertices, which frames
     # have one, and the step range over which their weight decays to 0
     pseudo = {"targets": None, "active": None, "from": 0, "to": 0}
@@ -430,6 +481,10 @@ def train_deformation(
         _set_rng_state(state["rng"], gen)
         history = json.loads(state["history"])
         start = int(state["step"])
+        extra_state = json.loads(state.get("extra", "{}"))
+        if extra_state.get("released_joints"):
+            model.release(extra_state["released_joints"])
+        reviewed = bool(extra_state.get("joints_reviewed", False))
         if state.get("pseudo_targets") is not None:
             p_from, p_to = json.loads(state["extra"]).get("pseudo_span", [0, 0])
             pseudo = {"targets": state["pseudo_targets"].to(device), "active": state["pseudo_active"].to(device),
@@ -482,15 +537,13 @@ def train_deformation(
     row_of = torch.full((len(frames),), -1, dtype=torch.long)
     row_of[train_t] = torch.arange(len(train_t))
     n_pose = min(train_config.pose_augment, train_config.batch_size)
-    tree = None
     if n_pose:
         from neuralpuppet.deform.augment import random_poses, write_pose_sheet
-        from neuralpuppet.deform.search import kinematic_tree
-
-        tree = kinematic_tree(puppet)
+    release_step = train_config.release_step()
 
     def save(done: int) -> None:
-        extra = {"pseudo_span": [pseudo["from"], pseudo["to"]]}
+        extra = {"pseudo_span": [pseudo["from"], pseudo["to"]], "joints_reviewed": reviewed,
+                 "released_joints": list(model.released)}
         tensors = None
         if pseudo["targets"] is not None:
             tensors = {"pseudo_targets": pseudo["targets"].cpu(), "pseudo_active": pseudo["active"].cpu()}
@@ -499,6 +552,21 @@ def train_deformation(
     for step in bar:
         for g in optimizer.param_groups:
             g["lr"] = train_config.lr_at(step)
+        history_note = {}
+        if step == release_step and not reviewed and len(puppet.joints):
+            net.eval()
+            review = _review_joints(model, images[train_t], train_config)
+            net.train()
+            reviewed = True
+            model.release(review.released)
+            write_json(run_dir / JOINTS_FILE, review.to_json(puppet))
+            names = [f"{puppet.part_names[puppet.vertex_part[p]]}-{puppet.part_names[puppet.vertex_part[q]]}"
+                     for p, q in np.asarray(puppet.joints)[list(review.released)]]
+            msg = (f"joints at step {step}: kept {len(puppet.joints) - len(review.released)} of {len(puppet.joints)}"
+                   + (f", released {', '.join(names)} (the frames show those parts apart)" if names else ""))
+            if progress:
+                bar.write(msg)
+            history_note["released_joints"] = list(model.released)
         if step in search_steps:
             net.eval()
             found = _search_pseudo_targets(model, images[train_t], masks[train_t], train_config)
@@ -510,11 +578,9 @@ def train_deformation(
                    f"(mean loss {found['before']:.1f} -> {found['after']:.1f}) in {found['seconds']:.0f} s")
             if progress:
                 bar.write(msg)
-            history_note = {"search_step": step, "search_improved": found["improved"],
-                            "search_loss_before": found["before"], "search_loss_after": found["after"],
-                            "search_seconds": found["seconds"]}
-        else:
-            history_note = {}
+            history_note.update({"search_step": step, "search_improved": found["improved"],
+                                 "search_loss_before": found["before"], "search_loss_after": found["after"],
+                                 "search_seconds": found["seconds"]})
         pick = train_t[torch.randint(len(train_t), (min(train_config.batch_size, len(train_t)),), generator=gen)]
         x, m = images[pick], masks[pick]
         has_pseudo = pseudo["targets"] is not None and step < pseudo["to"]
@@ -529,8 +595,9 @@ def train_deformation(
                 base = verts[:n_pose].detach()
                 if has_pseudo:
                     base = torch.where(act[:n_pose, None, None], pseudo["targets"][rows[:n_pose]], base)
-                pose_v = random_poses(base, tree, train_config.pose_limb_degrees, train_config.pose_global_degrees,
-                                      train_config.pose_shift, gen)
+                pose_v = random_poses(base, model.kinematic_tree(), train_config.pose_limb_degrees,
+                                      train_config.pose_global_degrees,
+                                      train_config.pose_shift, gen, vertex_part=puppet.vertex_part)
                 pose_x = model.render(pose_v).rgba[:, :3].clamp(0, 1)
             if step == 0:
                 write_pose_sheet(run_dir / "pose_augment.png", x[:n_pose], pose_x)
@@ -604,4 +671,7 @@ def load_deformation_model(run_dir: str | Path, device: str = "cpu") -> Deformat
     state = load_checkpoint(run_dir, puppet, map_location=device)
     model.network.load_state_dict(state["network"])
     model.network.eval()
+    released = json.loads(state.get("extra", "{}")).get("released_joints")
+    if released:
+        model.release(released)
     return model

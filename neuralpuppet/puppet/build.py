@@ -33,7 +33,7 @@ from neuralpuppet import __version__
 from neuralpuppet.errors import InputError, PuppetError
 from neuralpuppet.geometry.mesh import connected_components, mask_quality, midpoint_subdivide, min_angle_deg
 from neuralpuppet.geometry.polygon import mask_pieces, mask_to_polygon, pixel_region, remove_specks
-from neuralpuppet.geometry.triangulate import BACKENDS, triangulate_polygon
+from neuralpuppet.geometry.triangulate import BACKENDS, TriMesh, triangulate_polygon
 from neuralpuppet.puppet.atlas import pack_atlas, vertex_uvs
 from neuralpuppet.puppet.inpaint import fill_hidden
 from neuralpuppet.puppet.model import Puppet
@@ -45,13 +45,26 @@ class PuppetWarning(UserWarning):
     """Something the user should know about a built puppet (a part without joint...)."""
 
 
+JOINT_RULES = ("tree", "overlaps")
+
+
 @dataclass(frozen=True)
 class BuildSettings:
     """How a puppet is built. Saved in ``Puppet.meta["settings"]``.
 
     Attributes:
-        target_edge_px: target triangle edge length in reference pixels; 8 gives a 128 px
-            character a few hundred vertices.
+        target_edge_px: target triangle edge length in reference pixels; None (the default):
+            ``canvas_edge_px`` pixels of the training canvas, so that the mesh density follows
+            what the network sees and not the resolution the reference was drawn at.
+        canvas_edge_px: the default edge length, in pixels of a ``canvas_size`` canvas that the
+            character's box fills as the frames loader fits it (90 %: a 5 % margin each side).
+            8 px at 128, with the outline simplified to half a canvas pixel, gives the 128 px
+            demo character about 500 vertices and gbot's 471 px drawing about 760 (3058 when
+            the same 8 px were reference pixels). Most vertices lie on the outlines, whose
+            detail finer than half a canvas pixel the network cannot see; an edge is 1/14 of a
+            canvas-filling character, so every limb is several triangles long and can bend.
+            The outline tolerance ``simplify_px`` is then in canvas pixels too.
+        canvas_size: the training canvas the density is chosen for (``train --size``).
         target_vertices: if set, ``target_edge_px`` is ignored and chosen so the whole
             puppet (after subdivision) has about this many vertices.
         min_angle_deg: smallest angle allowed in any triangle (at least 20, at most 30).
@@ -63,10 +76,19 @@ class BuildSettings:
             maps (which cannot hold overlaps) and 0 for every other input.
         min_speck_px: pieces and holes smaller than this are dropped with a warning.
         min_overlap_px: two parts overlapping in fewer pixels get no automatic joint.
+        joint_rule: "tree" (default): the joints form a kinematic tree: the part that
+            overlaps the most others is the root (the torso), and every other part hinges to
+            the overlapping part closest to the root (fewest hinges; ties: the larger
+            overlap), so a limb hangs from the torso even where it also crosses another
+            limb; the other overlaps are listed as suggested joints (``meta
+            ["suggested_joints"]``), not made. "overlaps": every overlap is a hinge (the
+            paper's rule).
         atlas_pad_px: edge-colour padding around each part in the atlas.
     """
 
-    target_edge_px: float = 8.0
+    target_edge_px: float | None = None
+    canvas_edge_px: float = 8.0
+    canvas_size: int = 128
     target_vertices: int | None = None
     min_angle_deg: float = 25.0
     subdivide: int = 0
@@ -76,11 +98,16 @@ class BuildSettings:
     min_speck_px: int = 4
     min_overlap_px: int = 2
     atlas_pad_px: int = 4
+    joint_rule: str = "tree"
 
     def validate(self) -> "BuildSettings":
         """Raise InputError naming the first bad setting; return self."""
         checks = [
-            (self.target_edge_px > 0 and math.isfinite(self.target_edge_px), f"--edge-length must be > 0 pixels, got {self.target_edge_px}"),
+            (self.target_edge_px is None or (self.target_edge_px > 0 and math.isfinite(self.target_edge_px)),
+             f"--edge-length must be > 0 pixels, got {self.target_edge_px}"),
+            (self.canvas_edge_px > 0 and math.isfinite(self.canvas_edge_px), f"--canvas-edge must be > 0 pixels, got {self.canvas_edge_px}"),
+            (16 <= self.canvas_size <= 4096, f"--canvas-size must lie in [16, 4096], got {self.canvas_size}"),
+            (self.joint_rule in JOINT_RULES, f"--joint-rule must be one of {', '.join(JOINT_RULES)}, got {self.joint_rule!r}"),
             (self.target_vertices is None or self.target_vertices >= 3, f"--target-vertices must be >= 3, got {self.target_vertices}"),
             (20 <= self.min_angle_deg <= 30, f"--min-angle must lie in [20, 30] degrees, got {self.min_angle_deg}"),
             (0 <= self.subdivide <= 4, f"--subdivide must lie in [0, 4], got {self.subdivide}"),
@@ -238,24 +265,28 @@ def build_puppet(
                 notes.append(f"{l.origin}: part {l.name!r} is cut in {len(sizes)} pieces by the parts in front of it; joined them underneath")
                 m = joined
                 labels, sizes = mask_pieces(m)
-        if len(sizes) > 1:
-            order = np.argsort(-sizes)
-            ys, xs = np.nonzero(labels == order[1] + 1)
-            raise PuppetError(
-                f"{l.origin}: part {l.name!r} is in {len(sizes)} separate pieces "
-                f"({', '.join(str(int(s)) for s in sizes[order][:4])} px; the second near x={xs.mean():.0f}, y={ys.mean():.0f}): "
-                f"split it into separate parts or connect the pieces"
-            )
+        if len(sizes) > 1:  # two eyes on one layer, buttons: meshed piece by piece, moved as one part
+            notes.append(f"{l.origin}: part {l.name!r} is in {len(sizes)} separate pieces "
+                         f"({', '.join(str(int(s)) for s in np.sort(sizes)[::-1][:4])} px); they are meshed separately "
+                         "and move as one part (tied together by the ARAP term)")
         masks.append(m)
     grow = settings.grow_under_px if settings.grow_under_px is not None else (3 if source.modal else 0)
     if grow:
         masks = grow_under(masks, grow)
 
+    # the mesh density follows the training canvas (BuildSettings.canvas_edge_px)
+    px_scale = canvas_pixel_size(masks, settings.canvas_size) if settings.target_edge_px is None else 1.0
+    h = settings.target_edge_px if settings.target_edge_px is not None else settings.canvas_edge_px * px_scale
+
     # 2. polygons and joints
-    polys = [mask_to_polygon(m, settings.simplify_px) for m in masks]
-    joint_list = _find_joints(masks, settings.min_overlap_px)
-    overlapping = {k for (a, b, _) in joint_list for k in (a, b)}
-    joint_list = _edit_joints(joint_list, joints, names, polys, masks)
+    polys = [_part_polygon(m, settings.simplify_px * px_scale) for m in masks]
+    overlaps = _find_joints(masks, settings.min_overlap_px)
+    overlapping = {k for (a, b, _, _) in overlaps for k in (a, b)}
+    joint_list, suggested = (kinematic_joints(overlaps, masks) if settings.joint_rule == "tree"
+                             else ([(a, b, p) for a, b, p, _ in overlaps], []))
+    joint_list = _edit_joints(joint_list, joints, names, polys, masks, {(a, b) for a, b, _, _ in suggested})
+    made = {(a, b) for a, b, _ in joint_list}
+    suggested = [j for j in suggested if (j[0], j[1]) not in made]
     joint_list = _place_joints(joint_list, polys, names, notes)
     has_joint = {k for (a, b, _) in joint_list for k in (a, b)}
     if len(layers) > 1:
@@ -266,7 +297,6 @@ def build_puppet(
                 notes.append(f"{layers[k].origin}: part {n!r} has no joint left after the joints file (it will move freely)")
 
     # 3. triangulate (choosing the edge length for a vertex budget if asked)
-    h = settings.target_edge_px
     if settings.target_vertices:
         budget = settings.target_vertices / 4.0**settings.subdivide
         area = sum(p.area for p in polys)
@@ -329,7 +359,7 @@ def build_puppet(
         remap[sel] = np.arange(len(sel))
         fk = remap[F[VP[F[:, 0]] == k]]
         n_comp, _ = connected_components(len(sel), fk)
-        if n_comp != 1:  # pragma: no cover - guarded by the one-piece check above
+        if n_comp != len(getattr(polys[k], "geoms", [polys[k]])):  # pragma: no cover - one mesh per piece
             raise PuppetError(f"{layers[k].origin}: the mesh of part {names[k]!r} fell into {n_comp} pieces (internal error)")
         quality.append(mask_quality(V[sel], fk, masks[k], region=pixel_region(masks[k])))
     min_ang = min_angle_deg(V, F)
@@ -345,6 +375,10 @@ def build_puppet(
         "settings": asdict(resolved),
         "triangulator": settings.triangulator,
         "target_edge_px": float(h),
+        "canvas_px_per_reference_px": float(1.0 / px_scale) if settings.target_edge_px is None else None,
+        "joint_rule": settings.joint_rule,
+        "suggested_joints": [{"parts": [names[a], names[b]], "at": [round(float(p[0]), 2), round(float(p[1]), 2)],
+                              "overlap_px": int(n)} for a, b, p, n in suggested],
         "subdivide": settings.subdivide,
         "warnings": notes,
         "atlas_tiles": [t.to_json() for t in tiles],
@@ -406,8 +440,65 @@ def grow_under(masks: list[np.ndarray], px: int) -> list[np.ndarray]:
     return out
 
 
-def _find_joints(masks: list[np.ndarray], min_px: int) -> list[tuple[int, int, np.ndarray]]:
-    """(a, b, (2,) centroid) for every pair of parts overlapping in >= min_px pixels."""
+def canvas_pixel_size(masks: list[np.ndarray], canvas_size: int, fill: float = 0.9) -> float:
+    """Reference pixels per pixel of a ``canvas_size`` training canvas.
+
+    The frames loader fits the character's box into the canvas with a 5 % margin each side
+    (``fill`` = 0.9 of the side); the reference's box of all parts stands in for the box of
+    the footage (a character that moves beyond it is fitted smaller, so the mesh is, if
+    anything, a little finer than asked).
+    """
+    union = np.zeros_like(masks[0], dtype=bool)
+    for m in masks:
+        union |= m
+    rows, cols = np.nonzero(union.any(1))[0], np.nonzero(union.any(0))[0]
+    side = max(rows[-1] - rows[0] + 1, cols[-1] - cols[0] + 1)
+    return float(side) / (fill * canvas_size)
+
+
+def kinematic_joints(overlaps, masks: list[np.ndarray]):
+    """The joints of the kinematic tree among overlapping parts (``BuildSettings.joint_rule``).
+
+    Args:
+        overlaps: (a, b, (2,) centroid, overlap pixels) of each overlapping pair.
+        masks: the parts' masks (their areas break ties for the root).
+
+    Returns:
+        joints [(a, b, centroid)] of the tree (a forest where parts do not all connect), and
+        the other overlaps [(a, b, centroid, pixels)] as suggestions.
+    """
+    K = len(masks)
+    adj: dict[int, dict[int, tuple]] = {k: {} for k in range(K)}
+    for a, b, p, n in overlaps:
+        adj[a][b] = adj[b][a] = (a, b, p, n)
+    area = [int(m.sum()) for m in masks]
+    joints, used = [], set()
+    seen: set[int] = set()
+    # one tree per connected group of parts, rooted at its part with the most neighbours
+    for root in sorted(range(K), key=lambda k: (-len(adj[k]), -area[k])):
+        if root in seen:
+            continue
+        seen.add(root)
+        frontier = [root]
+        while frontier:  # breadth first: each new part hinges to a part one hinge nearer the root
+            nxt = {}
+            for u in frontier:
+                for v, e in adj[u].items():
+                    if v in seen:
+                        continue
+                    if v not in nxt or e[3] > nxt[v][3]:  # ties in hinge count: the larger overlap
+                        nxt[v] = e
+            for v, e in sorted(nxt.items()):
+                seen.add(v)
+                joints.append((e[0], e[1], e[2]))
+                used.add((e[0], e[1]))
+            frontier = sorted(nxt)
+    suggested = [o for o in overlaps if (o[0], o[1]) not in used]
+    return sorted(joints, key=lambda j: (j[0], j[1])), suggested
+
+
+def _find_joints(masks: list[np.ndarray], min_px: int) -> list[tuple[int, int, np.ndarray, int]]:
+    """(a, b, (2,) centroid, overlap pixels) for every pair of parts overlapping in >= min_px pixels."""
     out = []
     boxes = [ndimage.find_objects(m.astype(np.uint8))[0] for m in masks]
     for a in range(len(masks)):
@@ -422,11 +513,11 @@ def _find_joints(masks: list[np.ndarray], min_px: int) -> list[tuple[int, int, n
             if ov.sum() < min_px:
                 continue
             ys, xs = np.nonzero(ov)
-            out.append((a, b, np.array([xs.mean() + x0 + 0.5, ys.mean() + y0 + 0.5])))
+            out.append((a, b, np.array([xs.mean() + x0 + 0.5, ys.mean() + y0 + 0.5]), int(ov.sum())))
     return out
 
 
-def _edit_joints(joint_list, joints, names, polys, masks):
+def _edit_joints(joint_list, joints, names, polys, masks, suggested=frozenset()):
     if joints is None:
         return joint_list
     auto, edits = joints
@@ -438,6 +529,8 @@ def _edit_joints(joint_list, joints, names, polys, masks):
                 raise InputError(f"{e.where}: no part named {n!r} (parts: {', '.join(names)})")
         a, b = sorted((index[e.parts[0]], index[e.parts[1]]))
         if e.at is None:
+            if (a, b) not in current and (a, b) in suggested:
+                continue  # an overlap the tree rule did not make a hinge: nothing to remove
             if (a, b) not in current:
                 raise InputError(f"{e.where}: there is no joint between {names[a]!r} and {names[b]!r} to remove")
             del current[(a, b)]
@@ -500,6 +593,33 @@ def _steiner_slots(joint_list, n_parts):
     return slots
 
 
+def _part_polygon(mask: np.ndarray, simplify_px: float):
+    """A part's outline: a Polygon, or a MultiPolygon (one polygon a piece) for a part in pieces."""
+    labels, sizes = mask_pieces(mask)
+    if len(sizes) == 1:
+        return mask_to_polygon(mask, simplify_px)
+    return shapely.MultiPolygon([mask_to_polygon(labels == i + 1, simplify_px) for i in range(len(sizes))])
+
+
+def _triangulate_part(poly, h, pts: np.ndarray, settings) -> TriMesh:
+    """One part's mesh; a part in pieces gets one mesh a piece, packed together (each joint
+    point goes to the piece that holds it)."""
+    if poly.geom_type == "Polygon":
+        return triangulate_polygon(poly, h, settings.min_angle_deg, pts, backend=settings.triangulator)
+    pieces = list(poly.geoms)
+    owner = np.array([int(np.argmin([g.distance(shapely.Point(q)) for g in pieces])) for q in pts], np.int64)
+    verts, faces, steiner, base, complete = [], [], np.zeros(len(pts), np.int64), 0, True
+    for i, g in enumerate(pieces):
+        mine = np.nonzero(owner == i)[0]
+        m = triangulate_polygon(g, h, settings.min_angle_deg, pts[mine].reshape(-1, 2), backend=settings.triangulator)
+        verts.append(m.vertices)
+        faces.append(m.faces + base)
+        steiner[mine] = m.steiner + base
+        base += len(m.vertices)
+        complete &= m.complete
+    return TriMesh(np.concatenate(verts), np.concatenate(faces), steiner, complete)
+
+
 def _triangulate_all(polys, joint_list, h, settings):
     points = [[] for _ in polys]
     for (a, b, p), (ia, ib) in zip(joint_list, _steiner_slots(joint_list, len(polys))):
@@ -507,7 +627,5 @@ def _triangulate_all(polys, joint_list, h, settings):
             points[a].append(p)
         if ib == len(points[b]):
             points[b].append(p)
-    return [
-        triangulate_polygon(poly, h, settings.min_angle_deg, np.asarray(pts).reshape(-1, 2), backend=settings.triangulator)
-        for poly, pts in zip(polys, points)
-    ]
+    return [_triangulate_part(poly, h, np.asarray(pts, np.float64).reshape(-1, 2), settings)
+            for poly, pts in zip(polys, points)]

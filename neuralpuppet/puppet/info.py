@@ -70,6 +70,9 @@ def describe(puppet: Puppet) -> dict:
         "triangulator": meta.get("triangulator"),
         "target_edge_px": meta.get("target_edge_px"),
         "subdivide": meta.get("subdivide"),
+        "canvas_px_per_reference_px": meta.get("canvas_px_per_reference_px"),
+        "joint_rule": meta.get("joint_rule", "overlaps"),
+        "suggested_joints": meta.get("suggested_joints", []),
         "source": meta.get("source"),
         "warnings": meta.get("warnings", []),
         "per_part": per_part,
@@ -81,7 +84,10 @@ def format_summary(info: dict) -> str:
     lines = [
         f"{len(info['parts'])} parts, {info['vertices']} vertices, {info['triangles']} triangles, {len(info['joints'])} joints",
         f"image {info['image_size'][0]}x{info['image_size'][1]}, atlas {info['atlas_size'][0]}x{info['atlas_size'][1]}, "
-        f"triangulator {info['triangulator']}, edge {info['target_edge_px'] and round(info['target_edge_px'], 2)} px, subdivide {info['subdivide']}",
+        f"triangulator {info['triangulator']}, edge {info['target_edge_px'] and round(info['target_edge_px'], 2)} px"
+        + (f" ({info['target_edge_px'] * info['canvas_px_per_reference_px']:.1f} px of the training canvas)"
+           if info.get("canvas_px_per_reference_px") and info["target_edge_px"] else "")
+        + f", subdivide {info['subdivide']}",
         f"min angle {info['min_angle_deg']:.1f} deg"
         + (f", coverage {100 * info['coverage']:.2f} %, outside {100 * info['outside']:.2f} % (max {info['outside_max_px']:.2f} px)"
            if info["coverage"] is not None else ""),
@@ -93,6 +99,11 @@ def format_summary(info: dict) -> str:
     lines.append("joints:" if info["joints"] else "joints: none")
     for a, b, x, y in info["joints"]:
         lines.append(f"  {a} - {b} at ({x:.1f}, {y:.1f})")
+    if info["suggested_joints"]:
+        lines.append(f"suggested joints (overlaps the {info['joint_rule']} rule did not make hinges):")
+        for j in info["suggested_joints"]:
+            lines.append(f"  {j['parts'][0]} - {j['parts'][1]} at ({j['at'][0]:.1f}, {j['at'][1]:.1f}), "
+                         f"{j['overlap_px']} px of overlap")
     for w in info["warnings"]:
         lines.append(f"warning: {w}")
     return "\n".join(lines)
