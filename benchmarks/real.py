@@ -108,15 +108,17 @@ def table(name: str, f: dict) -> str:
 
 
 def run_character(cli, name: str, folder: Path, work: Path, args) -> dict:
-    import torch
-
     gt = json.loads((folder / "ground_truth.json").read_text())
     order = ",".join(p["name"] for p in sorted(gt["parts"], key=lambda p: int(p["label"])))
     out = work / name
+    timing = {}
+    if args.evaluate_only:  # the run is there: its stages' times come from its records
+        if not (out / "run" / "checkpoint.pt").is_file():
+            raise SystemExit(f"{out / 'run'}: no trained run to evaluate")
+        return _evaluate(cli, name, out, args, _recorded_timing(out / "run"))
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)
-    timing = {}
     timing["puppet_seconds"] = _call(cli, ["puppet", "build", "--image", str(folder / "frames" / "rest_000.png"),
                                            "--parts", str(folder / "masks" / "rest_000.png"), "--order", order,
                                            "--out", str(out / "puppet"), *args.build_args.split()])
@@ -128,16 +130,34 @@ def run_character(cli, name: str, folder: Path, work: Path, args) -> dict:
         train += ["--test-frames", args.test_frames]
     train += args.train_args.split()
     timing["deform_seconds"] = _call(cli, train)
-    state = torch.load(out / "run" / "checkpoint.pt", map_location="cpu", weights_only=True)
-    hist = json.loads(state["history"])
-    timing["deform_steps"] = len(hist)
-    timing["search_seconds"] = sum(h.get("search_seconds", 0.0) for h in hist)
+    timing.update({k: v for k, v in _recorded_timing(out / "run").items() if k in ("deform_steps", "search_seconds")})
     if not args.no_refine:
         refine = ["train", "--out", str(out / "run"), "--stage", "refine", "--device", args.device, "--quiet"]
         if args.refine_steps:
             refine += ["--refine-steps", str(args.refine_steps)]
         timing["refine_seconds"] = _call(cli, refine)
     timing["train_seconds"] = timing["deform_seconds"] + timing.get("refine_seconds", 0.0)
+    return _evaluate(cli, name, out, args, timing)
+
+
+def _recorded_timing(run: Path) -> dict:
+    """Stage times from a run's own records (training history, refinement losses)."""
+    import torch
+
+    state = torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=True)
+    hist = json.loads(state["history"])
+    t = {"deform_steps": len(hist), "deform_seconds": hist[-1]["seconds"] if hist else None,
+         "search_seconds": sum(h.get("search_seconds", 0.0) for h in hist)}
+    losses = run / "refine" / "losses.json"
+    if losses.is_file():
+        rh = json.loads(losses.read_text()).get("history", [])
+        if rh and "seconds" in rh[-1]:
+            t["refine_seconds"] = rh[-1]["seconds"]
+    t["train_seconds"] = (t["deform_seconds"] or 0.0) + t.get("refine_seconds", 0.0)
+    return t
+
+
+def _evaluate(cli, name: str, out: Path, args, timing: dict) -> dict:
     ev = ["evaluate", str(out / "run"), "--out", str(out / "report"), "--pair-limit", str(args.pair_limit),
           "--device", args.device, "--quiet"]
     if args.dae_seconds:
@@ -162,6 +182,7 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=None, help="deformation steps (default: train's default)")
     ap.add_argument("--refine-steps", type=int, default=None, help="refinement steps (default: train's default)")
     ap.add_argument("--no-refine", action="store_true", help="skip the refinement stage")
+    ap.add_argument("--evaluate-only", action="store_true", help="evaluate the runs already in --work again")
     ap.add_argument("--test-frames", default=None, help="hold out these frames (names or patterns, e.g. 'run_*,jump_*')")
     ap.add_argument("--train-args", default="", help="more `train` options, for ablations (e.g. '--search-at none')")
     ap.add_argument("--build-args", default="", help="more `puppet build` options, for ablations")

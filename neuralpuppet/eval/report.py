@@ -65,10 +65,10 @@ def report_images(ev: Evaluation) -> dict[str, tuple[str, np.ndarray]]:
         from neuralpuppet.puppet.show import draw_wireframe
 
         faces, vpart, joints = ev.mesh
-        scale = max(1, int(math.ceil(192 / ev.truth.shape[1])))
-        tiles = [draw_wireframe(ev.truth[i], ev.fits[i], faces, vpart, joints, scale=scale, fill_alpha=0.15)
-                 for i in sel]
-        out["sheet_fits.png"] = ("Ours: the fitted puppet's mesh over the same test frames (joints as circles).",
+        scale = max(1, int(math.ceil(256 / ev.truth.shape[1])))
+        tiles = [draw_wireframe(ev.truth[i], ev.fits[i], faces, vpart, joints, scale=scale, fill_alpha=0.0,
+                                outline_only=True) for i in sel]
+        out["sheet_fits.png"] = ("Ours: the outline of each fitted part over the same test frames (joints as circles).",
                                  contact_sheet(tiles, labels=[ev.names[i] for i in sel]))
     ours = ev.results["worst_frames"][0]["method"] if ev.results["worst_frames"] else "rendered"
     tiles, labels = [], []

@@ -57,6 +57,7 @@ def draw_wireframe(
     scale: float = 1.0,
     labels: list[str] | None = None,
     fill_alpha: float = 0.2,
+    outline_only: bool = False,
 ) -> np.ndarray:
     """Draw a layered mesh over an image.
 
@@ -71,6 +72,8 @@ def draw_wireframe(
         scale: the output is the image upscaled by this factor (nearest), lines stay thin.
         labels: optional name of each part; "k name" is written at each part's centre.
         fill_alpha: opacity of the faces' part-coloured fill (0 = edges only).
+        outline_only: draw only each part's outline (its boundary edges), not every triangle:
+            legible over a small frame with a fine mesh.
 
     Returns:
         (round(H * scale), round(W * scale), 3) uint8 RGB.
@@ -97,7 +100,13 @@ def draw_wireframe(
             layer = out.copy()
             cv2.fillPoly(layer, tris, col, lineType=cv2.LINE_AA, shift=shift)
             out = cv2.addWeighted(layer, fill_alpha, out, 1 - fill_alpha, 0)
-        cv2.polylines(out, tris, True, col, 1, lineType=cv2.LINE_AA, shift=shift)
+        if outline_only:
+            e = np.sort(np.concatenate([fk[:, [0, 1]], fk[:, [1, 2]], fk[:, [2, 0]]]), axis=1)
+            uniq, count = np.unique(e, axis=0, return_counts=True)
+            segs = [pts[b].reshape(-1, 1, 2) for b in uniq[count == 1]]
+            cv2.polylines(out, segs, False, col, 1, lineType=cv2.LINE_AA, shift=shift)
+        else:
+            cv2.polylines(out, tris, True, col, 1, lineType=cv2.LINE_AA, shift=shift)
     r = max(2, int(round(1.5 * max(scale, 1.0))))
     if joints is not None:
         for p, q in np.asarray(joints, dtype=np.int64).reshape(-1, 2):

@@ -63,7 +63,7 @@ class RefineResult:
         run_dir: the run folder.
         checkpoint: path of the last checkpoint written.
         steps: generator steps done in total (including those before a resume).
-        history: one dict of floats per step: step, critic, wasserstein, gp, adversarial, l1.
+        history: one dict of floats per step: step, critic, wasserstein, gp, adversarial, l1, seconds.
         l1_rendered: mean L1 between renderings and frames over the training set (the baseline).
         l1_generated: the same for G's outputs at the end.
         seconds: wall time of this call.
@@ -429,6 +429,8 @@ def train_refinement(
 
     generator.train()
     critic.train()
+    prior_seconds = float(history[-1].get("seconds", 0.0)) if history else 0.0
+    t_loop = time.perf_counter()
     bar = tqdm(total=config.steps, initial=start, desc="refine", disable=not progress, dynamic_ncols=True)
     try:
         for step in range(start + 1, config.steps + 1):
@@ -467,6 +469,7 @@ def train_refinement(
                 "gp": float(parts_d["gp"]),
                 "adversarial": float(parts_g["adversarial"]),
                 "l1": float(parts_g["l1"]),
+                "seconds": prior_seconds + time.perf_counter() - t_loop,  # training time so far, resumes included
             }
             history.append(record)
             bar.update(1)
