@@ -328,7 +328,9 @@ def test_resume_after_kill_matches_uninterrupted(tmp_path):
     resumed = train_refinement(rendered, target, target, config, tmp_path / "cut", progress=False, resume=True)
 
     assert resumed.steps == 6
-    assert resumed.history == full.history
+    timeless = lambda h: [{k: v for k, v in r.items() if k != "seconds"} for r in h]  # wall time differs
+    assert timeless(resumed.history) == timeless(full.history)
+    assert all(b["seconds"] >= a["seconds"] for a, b in zip(resumed.history, resumed.history[1:]))
     a, b = _weights(full.generator), _weights(resumed.generator)
     assert all(torch.equal(a[k], b[k]) for k in a)
     sa = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=True)
