@@ -13,19 +13,19 @@ import torch
 
 from neuralpuppet.data.frames import to_tensor
 from neuralpuppet.data.split import read_manifest
-from neuralpuppet.deform.fit import fit_frames
+from neuralpuppet.deform.fit import FitSettings, fit_frames
 from neuralpuppet.deform.train import DeformationModel, load_deformation_model
 
 REFINE_DIR = "refine"
 
 
 def render_fits(model: DeformationModel, images: torch.Tensor, masks: torch.Tensor | None = None,
-                batch_size: int = 16, refine_steps: int = 0, refine: str = "z") -> tuple[torch.Tensor, torch.Tensor]:
+                batch_size: int = 16, fit: FitSettings | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Fit and render frames in batches.
 
     Args:
         images: (N, 3, S, S) in [0, 1].
-        refine_steps, refine: test-time refinement, as :func:`~neuralpuppet.deform.fit.fit_frames`.
+        fit: the test-time fit (default :data:`~neuralpuppet.deform.fit.DEFAULT_FIT`).
 
     Returns:
         rendered (N, 3, S, S) over the model's background, vertices (N, V, 2) normalised.
@@ -34,10 +34,10 @@ def render_fits(model: DeformationModel, images: torch.Tensor, masks: torch.Tens
     for i in range(0, len(images), batch_size):
         x = images[i:i + batch_size].to(model.device)
         m = masks[i:i + batch_size].to(model.device) if masks is not None else None
-        fit = fit_frames(model, x, m, refine_steps=refine_steps, refine=refine)
+        out = fit_frames(model, x, m, settings=fit)
         with torch.no_grad():
-            rendered.append(model.render(fit.vertices).rgb)
-        verts.append(fit.vertices)
+            rendered.append(model.render(out.vertices).rgb)
+        verts.append(out.vertices)
     return torch.cat(rendered), torch.cat(verts)
 
 
@@ -46,7 +46,8 @@ def train_refine_stage(run_dir: str | Path, config, device: str = "cpu", resume:
     """Train the refinement network of a run whose deformation stage is trained.
 
     The fitted puppet is rendered once for every training frame (the deformation network is
-    frozen); those renderings are G's inputs, the frames its L1 targets and the critic's
+    frozen), fitted as at test time (:data:`~neuralpuppet.deform.fit.DEFAULT_FIT`), so that G
+    learns on renderings like those it will refine; those renderings are G's inputs, the frames its L1 targets and the critic's
     real samples. Results go to ``RUN/refine/``. In a run in the wild (masked losses) the
     rendered coverage R(V, F, I^1) masks the critic's inputs and the L1 term (supplementary).
     """
@@ -58,7 +59,7 @@ def train_refine_stage(run_dir: str | Path, config, device: str = "cpu", resume:
     frames = manifest.load_frames()
     images, masks = to_tensor(frames)
     train = torch.as_tensor(manifest.train, dtype=torch.long)
-    rendered, verts = render_fits(model, images[train])
+    rendered, verts = render_fits(model, images[train], None if model.loss_weights.masked else masks[train])
     targets = images[train]
     cover = None
     if model.loss_weights.masked:  # in the wild: the critic sees frames masked by the rendered coverage
@@ -99,8 +100,9 @@ class Pipeline:
                 generated = refine_images(self.generator, rendered)
         return PipelineOutput(vertices, rendered, generated)
 
-    def __call__(self, images: torch.Tensor, masks: torch.Tensor | None = None, refine_steps: int = 0,
-                 refine: str = "z") -> PipelineOutput:
-        """Fit, render and refine; ``refine_steps`` / ``refine`` as :func:`~neuralpuppet.deform.fit.fit_frames`."""
-        fit = fit_frames(self.model, images.to(self.model.device), masks, refine_steps=refine_steps, refine=refine)
-        return self.from_vertices(fit.vertices)
+    def __call__(self, images: torch.Tensor, masks: torch.Tensor | None = None,
+                 fit: FitSettings | None = None) -> PipelineOutput:
+        """Fit (``fit``: default :data:`~neuralpuppet.deform.fit.DEFAULT_FIT`), render and refine."""
+        m = None if masks is None else masks.to(self.model.device)
+        out = fit_frames(self.model, images.to(self.model.device), m, settings=fit)
+        return self.from_vertices(out.vertices)

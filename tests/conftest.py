@@ -35,7 +35,9 @@ def tiny_run(tmp_path_factory):
     puppet = char.build_puppet(BuildSettings(target_edge_px=4.0))
     frames = load_frames(folder / "frames", canvas_size=TINY_SIZE)
     mc = DeformConfig(canvas_size=TINY_SIZE, latent_dim=16, encoder_base_channels=8, decoder_hidden=(64,))
-    tc = TrainConfig(steps=40, batch_size=8, lr=3e-3, warmup_steps=5, preview_every=40, checkpoint_every=40, seed=1)
+    # every joint kept: 40 steps are too few for the frames to review them (test_deform_joints does)
+    tc = TrainConfig(steps=40, batch_size=8, lr=3e-3, warmup_steps=5, preview_every=40, checkpoint_every=40, seed=1,
+                     release_at=None)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:

@@ -63,8 +63,18 @@ def test_inbetween_ends_are_the_keyframe_fits_and_nearest_neighbours(run):
     train = torch.arange(0, 16, 2)
     res = inbetween(run["pipe"], keys, steps=3, train_images=x[train], train_indices=train)
     assert res.vertices.shape[0] == 5 and res.generated is None
-    fit = fit_frames(model, keys).vertices
-    torch.testing.assert_close(res.vertices[[0, -1]], fit, atol=1e-5, rtol=0)
+    fit = fit_frames(model, keys)
+    torch.testing.assert_close(res.vertices[[0, -1]], fit.vertices, atol=1e-5, rtol=0)
+    # in between: the latents' decoding plus the keyframes' residuals, blended linearly
+    with torch.no_grad():
+        r = fit.vertices - model.network.decode(fit.z)
+        mid = model.network.decode(0.5 * (fit.z[:1] + fit.z[1:]))[0] + 0.5 * (r[0] + r[1])
+    torch.testing.assert_close(inbetween(run["pipe"], keys, steps=1).vertices[1], mid, atol=1e-5, rtol=0)
+    # with the network alone (the paper) the ends are D(E(x)) exactly
+    from neuralpuppet.deform.fit_settings import FitSettings
+
+    net = inbetween(run["pipe"], keys, steps=3, fit=FitSettings("none", 0))
+    torch.testing.assert_close(net.vertices[[0, -1]], fit_frames(model, keys, refine="none").vertices, atol=1e-5, rtol=0)
     assert res.key_index.tolist() == [0, -1, -1, -1, 1]
     assert set(res.nearest_train_index.tolist()) <= set(train.tolist())
     # the distance is the true minimum over the candidates
@@ -217,7 +227,9 @@ def test_correspondence_of_identical_frames_is_identity(run):
         v = model.network(x[:1])[0]
     p, _ = _inside_point(model, v)
     pts = np.array([p, [0.5, 0.5]])
-    pb, inside = correspond_frames(model, x[0], x[0], pts)
+    from neuralpuppet.deform.fit_settings import FitSettings
+
+    pb, inside = correspond_frames(model, x[0], x[0], pts, fit=FitSettings("none", 0))  # p is on this fit
     assert inside.tolist() == [True, False]
     np.testing.assert_allclose(pb[0], p, atol=1e-4)
     assert np.isnan(pb[1]).all()
@@ -265,8 +277,9 @@ def test_cli_deform(run, tmp_path, capsys):
     from neuralpuppet.apps.images import load_run_image
 
     ri = load_run_image(model, img)
+    z = fit_frames(model, ri.image, ri.mask).z  # deform starts from the latent of the default fit
     with torch.no_grad():
-        v = model.network(ri.image)[0]
+        v = model.network.decode(z)[0]
     p, _ = _inside_point(model, v)
     q = ri.to_original(p[None])[0]
     out = tmp_path / "df"
@@ -291,8 +304,7 @@ def test_cli_correspond_and_render(run, tmp_path, capsys):
     from neuralpuppet.apps.images import load_run_image
 
     ri = load_run_image(model, f / "frame_0000.png")
-    with torch.no_grad():
-        v = model.network(ri.image)[0]
+    v = fit_frames(model, ri.image, ri.mask).vertices[0]  # the default fit, as the command fits
     p, _ = _inside_point(model, v)
     q = ri.to_original(p[None])[0]
     capsys.readouterr()
@@ -315,3 +327,19 @@ def test_cli_correspond_and_render(run, tmp_path, capsys):
     capsys.readouterr()
     assert main(["render", str(run["dir"]), str(f / "frame_0000.png"), "--size", "4096", "--out", str(tmp_path / "hr")]) == 2
     assert len(_err_lines(capsys)) == 1
+
+
+def test_the_latent_nearest_to_a_fit(run):
+    """project_to_latent recovers a pose the decoder can make, from another latent."""
+    from neuralpuppet.deform.fit import project_to_latent
+
+    model = run["model"]
+    with torch.no_grad():
+        z = model.network.encode(run["x"][[1, 7]])
+        target = model.network.decode(z)
+        start = torch.zeros_like(z)
+        before = (model.network.decode(start) - target).norm(dim=-1).mean()
+    found = project_to_latent(model, target, start, steps=200)
+    with torch.no_grad():
+        after = (model.network.decode(found) - target).norm(dim=-1).mean()
+    assert float(after) < 0.2 * float(before) and float(after) * model.canvas_size < 0.5

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from neuralpuppet.deform.joints import joint_gaps, review_joints
+from neuralpuppet.deform.joints import decide, joint_gaps
 from neuralpuppet.deform.losses import REFERENCE_SIDE
 
 
@@ -16,10 +16,63 @@ def test_joint_gaps_and_the_rule_by_hand():
     v[:, 1] = torch.tensor([[1.0, 0.0], [0.0, 2.0], [3.0, 4.0]]) / REFERENCE_SIDE  # vertex 1 moves away from 0
     gaps = joint_gaps(v, torch.tensor([[0, 1], [2, 3]]))
     np.testing.assert_allclose(gaps.numpy(), [[1.0, 2.0, 5.0], [0.0, 0.0, 0.0]], atol=1e-5)
-    r = review_joints(gaps.numpy(), gap_px=3.0, fraction=0.2)  # joint 0 apart in 1 of 3 frames (33 %)
-    assert r.released == (0,)
-    assert review_joints(gaps.numpy(), gap_px=3.0, fraction=0.5).released == ()
-    assert review_joints(gaps.numpy(), gap_px=6.0, fraction=0.0).released == ()
+    apart = np.array([[False, False, True], [True, True, False]])
+    assert decide(apart, 0.5, 1) == (1,) and decide(apart, 0.2, 1) == (0, 1) and decide(apart, 0.7, 1) == ()
+    assert decide(apart, 0.2, min_frames=2) == (1,)  # one frame is not enough to release a joint
+
+
+def _hinged_hand_model():
+    """A 64 px puppet: body, an arm hinged to it, a hand overlapping the arm's tip (so hinged to it)."""
+    import warnings
+
+    from neuralpuppet.data.frames import CanvasTransform
+    from neuralpuppet.deform.losses import LossWeights
+    from neuralpuppet.deform.model import DeformConfig
+    from neuralpuppet.deform.train import build_model
+    from neuralpuppet.puppet.build import BuildSettings, build_puppet_from_masks
+
+    S = 64
+    ref = np.zeros((S, S, 4), np.uint8)
+    parts = []
+    for name, (y0, y1, x0, x1), colour in (("body", (14, 44, 18, 36), (200, 60, 60)),
+                                           ("arm", (20, 26, 34, 48), (60, 160, 60)),
+                                           ("hand", (18, 30, 46, 56), (60, 60, 200))):
+        m = np.zeros((S, S), bool)
+        m[y0:y1, x0:x1] = True
+        ref[m] = (*colour, 255)
+        parts.append((name, m))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        puppet = build_puppet_from_masks(ref, parts, BuildSettings(target_edge_px=4.0))
+    return build_model(puppet, CanvasTransform(1.0, (0.0, 0.0), S), (S, S),
+                       DeformConfig(canvas_size=S, latent_dim=8, encoder_base_channels=8, decoder_hidden=(32,)),
+                       LossWeights(pyramid_levels=0))
+
+
+def test_the_frames_release_a_hand_thrown_off_the_arm():
+    """Frames that show the hand away from the arm release its joint; frames that show it at
+    the hinge (even turned about it) keep it."""
+    from neuralpuppet.deform.joints import review_joints
+    from neuralpuppet.deform.search import kinematic_tree, rotate_about
+
+    model = _hinged_hand_model()
+    P = model.puppet
+    tree = kinematic_tree(P)
+    hand, arm = P.part_names.index("hand"), P.part_names.index("arm")
+    assert tree.parent[hand] == arm and len(P.joints) == 2
+    j = next(i for i, (p, q) in enumerate(P.joints) if hand in (P.vertex_part[p], P.vertex_part[q]))
+    rest = model.rest_pose(3)
+    moves = torch.as_tensor(tree.moves[hand])
+    thrown = rest.clone()
+    thrown[:, moves] += torch.tensor([0.0, 24.0]) / 128  # the hand far below the arm
+    turned = rotate_about(rest, moves, rest[:, tree.pivot[hand]], np.deg2rad(60.0))  # a wrist turn: still hinged
+    with torch.no_grad():
+        x_far = model.renderer(thrown, 64, background=model.background)
+        x_turn = model.renderer(turned, 64, background=model.background)
+    far = review_joints(model, rest, x_far.rgb, x_far.mask)
+    kept = review_joints(model, rest, x_turn.rgb, x_turn.mask)
+    assert far.released == (j,) and far.apart[j].all() and (far.gaps[j] > 10).all()
+    assert kept.released == () and not kept.apart.any()
 
 
 def test_a_released_joint_frees_its_part(tiny_run):
@@ -72,5 +125,8 @@ def test_training_reviews_the_joints_once_and_writes_the_decision(tmp_path, tiny
     doc = json.loads((tmp_path / "run" / "joints.json").read_text())
     assert len(doc["joints"]) == len(puppet.joints)
     released = [i for i, j in enumerate(doc["joints"]) if j["released"]]
-    assert res.model.released == tuple(released) and released  # an untrained network leaves gaps
-    assert sum("released_joints" in h for h in res.history) == 1  # reviewed once, at step 3
+    assert res.model.released == tuple(released)  # the file says what the model does
+    assert all(0.0 <= j["frames_apart"] <= 1.0 for j in doc["joints"])
+    assert [h["step"] for h in res.history if "released_joints" in h] == [4]  # reviewed once, at step 3 (0-based)
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+    assert json.loads(state["extra"])["joints_reviewed"] is True

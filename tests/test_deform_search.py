@@ -57,7 +57,7 @@ def test_frame_losses_are_the_loss_of_each_frame_alone(model, tiny_run):
 
     x, m = to_tensor(load_frames(tiny_run["frames"], canvas_size=model.canvas_size))
     x, m = x[:3], m[:3]
-    v = fit_frames(model, x, m).vertices
+    v = fit_frames(model, x, m, refine="none").vertices
     got = model.frame_losses(v, x, m)
     want = torch.stack([model.loss(v[i:i + 1], x[i:i + 1], m[i:i + 1], progress=1.0).total for i in range(3)])
     torch.testing.assert_close(got, want.detach(), rtol=1e-5, atol=1e-4)
@@ -88,7 +88,7 @@ def test_fit_with_search_never_raises_the_loss(model, tiny_run):
 
     x, m = to_tensor(load_frames(tiny_run["frames"], canvas_size=model.canvas_size))
     x, m = x[:4], m[:4]
-    net = fit_frames(model, x, m).vertices
+    net = fit_frames(model, x, m, refine="none").vertices
     found = fit_frames(model, x, m, refine_steps=0, refine="search").vertices
     assert found.shape == net.shape
     assert bool((model.frame_losses(found, x, m) <= model.frame_losses(net, x, m) + 1e-4).all())
@@ -146,7 +146,18 @@ def test_free_parts_are_roots_and_the_search_moves_them(free_hand_model):
     truth[:, hand] += torch.tensor([-d, d]) / 128  # thrown to the lower left, off the arm (a candidate shift)
     with torch.no_grad():
         out = model.renderer(truth, model.canvas_size, background=model.background)
+    before = model.frame_losses(rest, out.rgb, out.mask)
     v, cost = limb_search(model, rest, out.rgb, out.mask)
     err = (v - truth).norm(dim=-1)[0] * model.canvas_size
     assert float(err[hand].max()) < 0.5, float(err[hand].max())
-    assert float(cost[0]) < 1e-3
+    assert float(cost[0]) < 0.02 * float(before[0])
+    # thrown far beyond the grid of shifts (40 px at 128) and turned: the template match finds it
+    far = rotate_about(rest, hand, rest[:, hand].mean(1), np.deg2rad(90.0))
+    far[:, hand] += torch.tensor([-10.0, 40.0]) / 128
+    with torch.no_grad():
+        out = model.renderer(far, model.canvas_size, background=model.background)
+    before = model.frame_losses(rest, out.rgb, out.mask)
+    v, cost = limb_search(model, rest, out.rgb, out.mask)
+    err = (v[:, hand].mean(1) - far[:, hand].mean(1)).norm() * model.canvas_size  # a flat square: turns look alike
+    assert float(err) < 0.75, float(err)
+    assert float(cost[0]) < 0.05 * float(before[0])

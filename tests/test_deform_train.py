@@ -31,7 +31,7 @@ def small_model():
 
 def vertex_error(model, char, puppet, frames):
     x, m = to_tensor(frames)
-    v = fit_frames(model, x, m).vertices.numpy() * S
+    v = fit_frames(model, x, m, refine="none").vertices.numpy() * S
     truth = gt_vertices(puppet.vertices, puppet.vertex_part, char.affines)
     return float(np.linalg.norm(v - truth, axis=-1).mean())
 
@@ -46,7 +46,7 @@ def test_tiny_training_lowers_loss_and_vertex_error(character, tmp_path):
     x, m = to_tensor(frames)
     with torch.no_grad():
         rest_loss = model.loss(rest, x, m).rec.item()
-        fit = fit_frames(model, x, m)
+        fit = fit_frames(model, x, m, refine="none")  # the network itself
         fit_loss = model.loss(fit.vertices, x, m).rec.item()
     truth = gt_vertices(puppet.vertices, puppet.vertex_part, char.affines)
     rest_err = np.linalg.norm(rest.numpy() * S - truth, axis=-1).mean()
@@ -115,7 +115,8 @@ def test_nan_loss_stops_with_step_and_last_good_checkpoint(character, tmp_path, 
         return terms
 
     monkeypatch.setattr(train_mod, "deformation_loss", poisoned)
-    tc = TrainConfig(steps=10, batch_size=4, preview_every=100, checkpoint_every=2, search_at=())  # training loss calls only
+    tc = TrainConfig(steps=10, batch_size=4, preview_every=100, checkpoint_every=2, search_at=(),
+                     release_at=None)  # training loss calls only
     with pytest.raises(TrainingError, match=r"at step 4 .*last good checkpoint: .*checkpoint.pt"):
         train_deformation(puppet, frames, tmp_path / "run", small_model(), tc, progress=False)
     state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)

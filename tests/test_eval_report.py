@@ -64,7 +64,8 @@ def test_results_json_tables(report, trained):
     n = len(manifest.test) - len(r["split"]["excluded"])
     assert len(r["test_frames"]) == n
     t1 = r["table1"]
-    assert list(t1) == ["reference", "dis", "dae", "rendered"]  # no refinement stage in this run
+    # no refinement stage in this run; the network alone beside the default test-time fit
+    assert list(t1) == ["reference", "dis", "dae", "rendered_net", "rendered"]
     for row in t1.values():
         l2 = np.asarray(row["per_frame_l2"])
         assert len(l2) == n
@@ -75,7 +76,7 @@ def test_results_json_tables(report, trained):
     assert r["ground_truth"].endswith("ground_truth.json") and "synth" in r["ground_truth_note"]
     corr = r["correspondence"]
     assert set(corr["sets"]) == {"template", "keypoints"}
-    assert set(corr["sets"]["template"]["pairs"]) == {"identity", "dis", "dae", "ours"}
+    assert set(corr["sets"]["template"]["pairs"]) == {"identity", "dis", "dae", "ours_net", "ours"}
     assert corr["pairs"] == 4 and len(r["worst_frames"]) == min(5, n)
     assert "weights" in r["baselines"]["pwc_net"]
     tf = r["template_fit"]

@@ -260,7 +260,8 @@ def constrained_deformation(model, z0: torch.Tensor, controls: Controls, targets
     Args:
         model: a :class:`~neuralpuppet.deform.train.DeformationModel`.
         z0: (1, Z) float32 starting latent (``model.network.encode(x)``).
-        controls: from :func:`locate_controls` on ``D(z0)``.
+        controls: from :func:`locate_controls` on ``D(z0)`` or on the fit z0 was projected from
+            (the same mesh: barycentric coordinates hold on either).
         targets: (N, 2) target positions, normalised canvas coordinates (pixels / S).
         alpha_1, alpha_2: weights of L_reg and L_joints (the paper's 25 and 50; units in the
             module doc).

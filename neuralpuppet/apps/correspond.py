@@ -14,14 +14,16 @@ from neuralpuppet.deform.metrics import correspond
 
 
 def correspond_frames(model, image_a: torch.Tensor, image_b: torch.Tensor, points_a_canvas_px,
-                      refine_steps: int = 0) -> tuple[np.ndarray, np.ndarray]:
+                      fit=None, masks: torch.Tensor | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Carry points of frame A to frame B.
 
     Args:
         model: a :class:`~neuralpuppet.deform.train.DeformationModel`.
         image_a, image_b: (3, S, S) or (1, 3, S, S) float in [0, 1] on the run's canvas.
         points_a_canvas_px: (N, 2) points of A in canvas pixels.
-        refine_steps: test-time refinement of the fits (0: v = D(E(x))).
+        fit: the test-time fit (:class:`~neuralpuppet.deform.fit_settings.FitSettings`; default
+            the one every command uses).
+        masks: (2, 1, S, S) the frames' foreground masks, or None.
 
     Returns:
         points_b: (N, 2) float64 canvas pixels in B (NaN where the point is outside the
@@ -31,7 +33,8 @@ def correspond_frames(model, image_a: torch.Tensor, image_b: torch.Tensor, point
 
     S = model.canvas_size
     x = torch.cat([image_a.reshape(1, 3, S, S), image_b.reshape(1, 3, S, S)]).to(model.device)
-    v = fit_frames(model, x, refine_steps=refine_steps).vertices.detach().cpu().numpy().astype(np.float64) * S
+    m = None if masks is None else masks.reshape(2, 1, S, S).to(model.device)
+    v = fit_frames(model, x, m, settings=fit).vertices.detach().cpu().numpy().astype(np.float64) * S
     p = np.asarray(points_a_canvas_px, dtype=np.float64).reshape(-1, 2)
     pb = correspond(v[0], v[1], model.puppet.faces, model.puppet.face_part, p)
     return pb, ~np.isnan(pb[:, 0])

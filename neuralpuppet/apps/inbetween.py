@@ -2,7 +2,10 @@
 
 Each keyframe is encoded, z_i = E(x_i); the latents are interpolated linearly with uniform
 steps; every in-between z is decoded, rendered and (when the run has a refinement stage)
-refined. Beside each generated frame, its nearest training frame by Euclidean distance in
+refined. With a test-time fit beyond the network (the default), z_i is the latent nearest to
+keyframe i's fit v_i, and the small residual r_i = v_i - D(z_i) that the pose space cannot
+hold is blended linearly along each segment (:func:`interpolate_vertices`), so that the
+sequence starts and ends exactly on the keyframes' fits. Beside each generated frame, its nearest training frame by Euclidean distance in
 image space shows whether the model generalises or copies.
 """
 
@@ -35,6 +38,26 @@ def interpolate_latents(z_keys: torch.Tensor, steps: int) -> torch.Tensor:
     a, b = z_keys[:-1], z_keys[1:]  # (K-1, Z)
     seg = a[:, None] + t[None, :, None] * (b - a)[:, None]  # (K-1, n, Z)
     return torch.cat([seg.reshape(-1, z_keys.shape[1]), z_keys[-1:]], 0)
+
+
+def interpolate_vertices(z_keys: torch.Tensor, decode, fits: torch.Tensor | None, steps: int) -> torch.Tensor:
+    """The in-between poses: D of the interpolated latents, plus the keyframes' residuals
+    ``fits - D(z_keys)`` interpolated the same way (none when ``fits`` is None).
+
+    Args:
+        z_keys: (K, Z) keyframe latents; decode: the decoder, (T, Z) -> (T, V, 2).
+        fits: (K, V, 2) the keyframes' fitted vertices, or None.
+
+    Returns:
+        (T, V, 2); row j * (steps + 1) is ``fits[j]`` (or D(z_keys[j])).
+    """
+    z = interpolate_latents(z_keys, steps)
+    with torch.no_grad():
+        verts = decode(z)
+        if fits is not None:
+            res = (fits.to(verts) - decode(z_keys)).flatten(1)  # (K, 2V)
+            verts = verts + interpolate_latents(res, steps).reshape(verts.shape)
+    return verts
 
 
 @dataclass(frozen=True)
@@ -82,7 +105,7 @@ def nearest_frames(images: torch.Tensor, candidates: torch.Tensor, indices=None)
 
 
 def inbetween(pipeline, keyframes: torch.Tensor, steps: int, train_images: torch.Tensor | None = None,
-              train_indices=None, masks: torch.Tensor | None = None, refine_steps: int = 0) -> InbetweenResult:
+              train_indices=None, masks: torch.Tensor | None = None, fit=None) -> InbetweenResult:
     """Generate in-betweens of keyframes with a trained run.
 
     Args:
@@ -91,12 +114,13 @@ def inbetween(pipeline, keyframes: torch.Tensor, steps: int, train_images: torch
         steps: in-betweens per pair of consecutive keyframes.
         train_images: (N, 3, S, S) the run's training frames for the nearest-neighbour column.
         train_indices: (N,) their frame indices (labels of ``nearest_train_index``).
-        masks: (K, 1, S, S) keyframe masks, used only by test-time refinement.
-        refine_steps: test-time refinement of the keyframes' z (0: z = E(x), as the paper).
+        masks: (K, 1, S, S) keyframe masks, used by the test-time fit.
+        fit: the keyframes' test-time fit (:class:`~neuralpuppet.deform.fit_settings.FitSettings`,
+            default the one every command uses); their z is the latent nearest to it
+            (z = E(x) for the network alone, as the paper).
 
     Returns:
-        :class:`InbetweenResult`; its first and last frames are the fits of the first and
-        last keyframes (D(E(x))).
+        :class:`InbetweenResult`; its keyframes are the keyframes' fits exactly.
     """
     from neuralpuppet.deform.fit import fit_frames
 
@@ -104,10 +128,10 @@ def inbetween(pipeline, keyframes: torch.Tensor, steps: int, train_images: torch
     S = model.canvas_size
     if keyframes.ndim != 4 or keyframes.shape[1:] != (3, S, S):
         raise InputError(f"keyframes must be (K, 3, {S}, {S}), got {tuple(keyframes.shape)}")
-    fit = fit_frames(model, keyframes.to(model.device), masks, refine_steps=refine_steps, refine="z")
-    z = interpolate_latents(fit.z, steps)
-    with torch.no_grad():
-        verts = model.network.decode(z)
+    m = None if masks is None else masks.to(model.device)
+    out_fit = fit_frames(model, keyframes.to(model.device), m, settings=fit)
+    z = interpolate_latents(out_fit.z, steps)
+    verts = interpolate_vertices(out_fit.z, model.network.decode, out_fit.vertices, steps)
     out = pipeline.from_vertices(verts)
     key = torch.full((len(z),), -1, dtype=torch.long)
     key[torch.arange(0, len(z), steps + 1)] = torch.arange(len(keyframes))

@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from neuralpuppet.deform.fit_settings import add_fit_options, fit_settings
+
 
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("correspond", help="matching points between two frames, through the fitted template",
@@ -21,6 +23,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--json", action="store_true", help="also print the results as JSON on stdout")
     p.add_argument("--device", default="cpu")
+    add_fit_options(p)
     p.set_defaults(func=run)
     return p
 
@@ -28,6 +31,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
 def run(args) -> int:
     import cv2
     import numpy as np
+    import torch
 
     from neuralpuppet.apps.correspond import correspond_frames
     from neuralpuppet.apps.images import load_run_image, upscale_factor
@@ -42,7 +46,8 @@ def run(args) -> int:
     S = model.canvas_size
     ia, ib = load_run_image(model, args.a), load_run_image(model, args.b)
     pa = ia.to_canvas(pts, "--points point")
-    pb, inside = correspond_frames(model, ia.image, ib.image, pa)
+    pb, inside = correspond_frames(model, ia.image, ib.image, pa, fit=fit_settings(args),
+                                   masks=torch.cat([ia.mask, ib.mask]))
     k = upscale_factor(S)
     up = lambda t: np.ascontiguousarray(np.repeat(np.repeat(to_uint8(t)[0], k, 0), k, 1))  # noqa: E731
     left, right = up(ia.image), up(ib.image)

@@ -7,6 +7,8 @@ import re
 import sys
 from pathlib import Path
 
+from neuralpuppet.deform.fit_settings import add_fit_options, fit_settings
+
 _NUM = r"\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*"
 
 
@@ -53,6 +55,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="ARAP against the puppet's rest pose (as in training, default) or the fitted start pose")
     p.add_argument("--size", type=int, default=None, help="side of result.png / vertex_space.png (default the canvas)")
     p.add_argument("--device", default="cpu")
+    add_fit_options(p)
     p.set_defaults(func=run)
     return p
 
@@ -82,6 +85,7 @@ def run(args) -> int:
     from neuralpuppet.data.contact import contact_sheet
     from neuralpuppet.deform.preview import to_uint8
     from neuralpuppet.errors import InputError
+    from neuralpuppet.deform.fit import fit_frames
     from neuralpuppet.pipeline import Pipeline
     from neuralpuppet.utils.io import write_image, write_json
 
@@ -99,9 +103,10 @@ def run(args) -> int:
     dst_px = np.array([d[1] for d in drags])
     src = img.to_canvas(src_px, "--drag control point")
     dst = img.to_canvas(dst_px, "--drag target")
-    with torch.no_grad():
-        z0 = model.network.encode(img.image)
-        v0 = model.network.decode(z0)
+    # the controls are placed on the fit (as `neuralpuppet fit` draws it); the latent solve starts
+    # from the latent nearest to it, the vertex-space solve from the fit itself
+    fit = fit_frames(model, img.image, img.mask, settings=fit_settings(args))
+    z0, v0 = fit.z, fit.vertices
     controls = locate_controls(model, v0[0], src, [f"({x:g}, {y:g}) of {args.image.name}" for x, y in src_px])
     targets = torch.as_tensor(dst / S, dtype=torch.float32, device=model.device)
     ours = constrained_deformation(model, z0, controls, targets, args.alpha_reg, args.alpha_joints, steps=args.steps,

@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from neuralpuppet.deform.fit_settings import add_fit_options
+
 
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="reconstruction (Table 1) and correspondence (Table 2) against baselines",
@@ -28,9 +30,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--no-dae", action="store_true", help="skip the deforming-autoencoder baseline")
     p.add_argument("--flow", default="dis,tvl1", help="flow baselines, comma-separated: dis, tvl1 (default both)")
     p.add_argument("--pair-limit", type=int, default=100, help="at most this many test-frame pairs for Table 2 (default 100)")
-    p.add_argument("--refine-steps", type=int, default=0, help="test-time refinement steps for ours (default 0)")
-    p.add_argument("--refine", choices=("z", "vertices", "search"), default="z",
-                   help="what ours' test-time refinement optimises (as `neuralpuppet fit`; default z)")
+    add_fit_options(p)
     p.add_argument("--keep-duplicates", action="store_true",
                    help="also score test frames that copy a training frame or another test frame (left out by default)")
     p.add_argument("--template-points", type=int, default=300,

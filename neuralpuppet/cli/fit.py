@@ -8,6 +8,8 @@ import sys
 import warnings
 from pathlib import Path
 
+from neuralpuppet.deform.fit_settings import add_fit_options, fit_settings
+
 
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("fit", help="fit a trained puppet to frames (vertices JSON, renderings, wireframes)",
@@ -17,11 +19,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("run", type=Path, help="run folder from `neuralpuppet train`")
     p.add_argument("images", type=Path, nargs="+", help="frames to fit (PNG, JPEG, WebP)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--refine-steps", type=int, default=0,
-                   help="test-time refinement steps (0: network only; with --refine search, vertex steps per round)")
-    p.add_argument("--refine", choices=("z", "vertices", "search"), default="z",
-                   help="what test-time refinement optimises: z, the vertices, or search (limb rotations about "
-                   "their hinges, then vertex steps: for limbs stuck in a wrong pose)")
+    add_fit_options(p)
     p.add_argument("--device", default="cpu")
     add_wild_options(p, "IMAGES")
     p.set_defaults(func=run)
@@ -61,6 +59,7 @@ def run(args) -> int:
     from neuralpuppet.utils.io import write_image, write_json
     from neuralpuppet.wild.data import is_wild_run
 
+    fit = fit_settings(args)
     pipe = Pipeline(args.run, device=args.device)
     if is_wild_run(args.run):
         return _run_wild(args, pipe)
@@ -84,7 +83,7 @@ def run(args) -> int:
             print(f"warning: {path}: size {probe.source_sizes[0][0]}x{probe.source_sizes[0][1]} differs from the "
                   f"training frames; fitted into the canvas on its own", file=sys.stderr)
         x, m = to_tensor(frames, device=model.device)
-        out = pipe(x, m, refine_steps=args.refine_steps, refine=args.refine)
+        out = pipe(x, m, fit=fit)
         verts = out.vertices
         with torch.no_grad():
             rgba = model.renderer(verts, S, background=None).rgba
@@ -108,7 +107,7 @@ def run(args) -> int:
             "canvas_size": S,
             "transform": transform.to_dict(),
         })
-    write_json(args.out / "fit.json", {"run": str(args.run), "refine_steps": args.refine_steps, "refine": args.refine,
+    write_json(args.out / "fit.json", {"run": str(args.run), "refine_steps": fit.steps, "refine": fit.refine,
                                        "frames": records})
     write_image(args.out / "sheet.png", contact_sheet(tiles, columns=3, labels=labels))
     print(f"fitted {len(records)} frame(s): {args.out / 'fit.json'}, {args.out / 'sheet.png'}", file=sys.stderr)
@@ -134,7 +133,7 @@ def _run_wild(args, pipe) -> int:
     x = crops_as_images(crops, model.device)
     records, tiles, labels = [], [], []
     for i, path in enumerate(args.images):
-        out = pipe(x[i:i + 1], None, refine_steps=args.refine_steps, refine=args.refine)
+        out = pipe(x[i:i + 1], None, fit=fit_settings(args))
         verts = out.vertices
         with torch.no_grad():
             r = model.renderer(verts, S, background=None)
@@ -162,7 +161,8 @@ def _run_wild(args, pipe) -> int:
             "canvas_size": S,
             "transform": transforms[i].to_dict(),
         })
-    write_json(args.out / "fit.json", {"run": str(args.run), "refine_steps": args.refine_steps, "in_the_wild": True,
+    write_json(args.out / "fit.json", {"run": str(args.run), "refine_steps": args.refine_steps, "refine": args.refine,
+                                       "in_the_wild": True,
                                        "frames": records})
     write_image(args.out / "sheet.png", contact_sheet(tiles, columns=len(tiles) // len(args.images), labels=labels))
     print(f"fitted {len(records)} frame(s) in the wild: {args.out / 'fit.json'}, composites and {args.out / 'sheet.png'}",

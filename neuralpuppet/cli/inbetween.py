@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from neuralpuppet.deform.fit_settings import add_fit_options, fit_settings
+
 from neuralpuppet.cli.fit import add_wild_options, refuse_wild_options
 
 FORMATS = ("png", "gif", "mp4", "sheet")
@@ -30,6 +32,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--frames", choices=("auto", "rendered", "generated"), default="auto",
                    help="export the refined frames (auto: when the run has a refinement stage) or the renderings")
     p.add_argument("--no-nearest", action="store_true", help="skip the nearest-training-frame search")
+    add_fit_options(p)
     p.add_argument("--device", default="cpu")
     add_wild_options(p, "KEYFRAMES")
     p.set_defaults(func=run)
@@ -133,6 +136,7 @@ def run(args) -> int:
     else:
         keys = [load_run_image(model, p) for p in args.keyframes]
         x = torch.cat([k.image for k in keys])
+        key_masks = torch.cat([k.mask for k in keys])
     train_x = train_idx = None
     names: tuple[str, ...] = ()
     if not args.no_nearest:
@@ -142,7 +146,7 @@ def run(args) -> int:
         images, _ = to_tensor(frames)
         train_idx = torch.as_tensor(manifest.train, dtype=torch.long)
         train_x = images[train_idx]
-    res = inbetween(pipe, x, args.steps, train_x, train_idx)
+    res = inbetween(pipe, x, args.steps, train_x, train_idx, masks=None if wild else key_masks, fit=fit_settings(args))
     want_gen = {"auto": None, "rendered": False, "generated": True}[args.frames]
     seq = sequence_rgba(model, res, args.size, want_gen)  # (T, H, W, 4)
     T = len(seq)

@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from neuralpuppet.deform.fit_settings import add_fit_options, fit_settings
+
 
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("render", help="render fitted frames at up to 2048 px from the layered texture",
@@ -20,6 +22,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--background", choices=("none", "run"), default="none",
                    help="none: transparent (default); run: the training frames' background colour")
     p.add_argument("--device", default="cpu")
+    add_fit_options(p)
     p.set_defaults(func=run)
     return p
 
@@ -30,6 +33,7 @@ def run(args) -> int:
     from neuralpuppet.apps.highres import MAX_SIZE, MIN_SIZE, render_high_res
     from neuralpuppet.apps.images import load_run_image
     from neuralpuppet.cli.fit import _safe_name
+    from neuralpuppet.deform.fit import fit_frames
     from neuralpuppet.deform.train import load_deformation_model
     from neuralpuppet.errors import InputError
     from neuralpuppet.utils.io import write_image
@@ -43,8 +47,7 @@ def run(args) -> int:
     written = []
     for i, path in enumerate(args.images):
         img = load_run_image(model, path)
-        with torch.no_grad():
-            v = model.network(img.image)
+        v = fit_frames(model, img.image, img.mask, settings=fit_settings(args)).vertices
         out = render_high_res(model, v, args.size, background=bg)[0]
         dst = args.out / f"{_safe_name(path, i)}_{args.size}.png"
         write_image(dst, out)

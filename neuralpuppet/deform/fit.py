@@ -15,52 +15,73 @@ from dataclasses import dataclass
 
 import torch
 
+from neuralpuppet.deform.fit_settings import DEFAULT_FIT, REFINE_CHOICES, FitSettings  # noqa: F401 (re-exported)
 from neuralpuppet.deform.model import frozen
-from neuralpuppet.errors import InputError
-
 
 @dataclass
 class FitResult:
-    """vertices: (B, V, 2) normalised canvas coordinates; z: (B, Z) latent (after refinement when refined on z)."""
+    """vertices: (B, V, 2) normalised canvas coordinates; z: (B, Z) the latent code of the fit:
+    E(x), the refined latent, or for vertex and search fits the latent whose decoding is nearest
+    to the fitted vertices (:func:`project_to_latent`)."""
 
     vertices: torch.Tensor
     z: torch.Tensor
 
 
-def fit_frames(model, images: torch.Tensor, masks: torch.Tensor | None = None, refine_steps: int = 0,
-               refine: str = "z", lr: float | None = None) -> FitResult:
+def fit_frames(model, images: torch.Tensor, masks: torch.Tensor | None = None, refine_steps: int | None = None,
+               refine: str | None = None, lr: float | None = None, settings: FitSettings | None = None) -> FitResult:
     """Fit the puppet to frames.
 
     Args:
         model: a :class:`~neuralpuppet.deform.train.DeformationModel`.
         images: (B, 3, S, S) float in [0, 1] on the model's device.
         masks: (B, 1, S, S) foreground masks or None (the mask term is then skipped).
-        refine_steps: 0 for the network's prediction alone ("z", "vertices"); for "search",
-            the vertex steps after each search round (0: the search alone).
-        refine: "z", "vertices" or "search".
+        refine_steps, refine: as :class:`FitSettings` (``refine_steps`` 0 with "z" or "vertices"
+            is the network's prediction alone); either one left None comes from ``settings``.
         lr: Adam step size; default 1e-2 for z, 2e-3 (about 1/4 pixel at 128 px) for vertices.
+        settings: the fit (default :data:`DEFAULT_FIT`).
     """
-    if refine not in ("z", "vertices", "search"):
-        raise InputError(f"refine must be 'z', 'vertices' or 'search', got {refine!r}")
+    st = settings or DEFAULT_FIT
+    st = FitSettings(st.refine if refine is None else refine, st.steps if refine_steps is None else int(refine_steps))
     net = model.network
     net.eval()
     with torch.no_grad():
         z = net.encode(images)
         verts = net.decode(z)
-    if refine == "search":
+    if st.network_only:
+        return FitResult(verts, z)
+    if st.refine == "search":
         from neuralpuppet.deform.search import search_and_refine
 
-        return FitResult(search_and_refine(model, verts, images, masks, refine_steps=max(0, refine_steps)), z)
-    if refine_steps <= 0:
-        return FitResult(verts, z)
+        verts = search_and_refine(model, verts, images, masks, refine_steps=st.steps)
+        return FitResult(verts, project_to_latent(model, verts, z))
     with frozen(net):
-        if refine == "z":
-            z = refine_adam(model, z, images, masks, refine_steps, lr or 1e-2, net.decode)
+        if st.refine == "z":
+            z = refine_adam(model, z, images, masks, st.steps, lr or 1e-2, net.decode)
             with torch.no_grad():
                 verts = net.decode(z)
-        else:
-            verts = refine_adam(model, verts, images, masks, refine_steps, lr or 2e-3)
-    return FitResult(verts, z)
+            return FitResult(verts, z)
+        verts = refine_adam(model, verts, images, masks, st.steps, lr or 2e-3)
+    return FitResult(verts, project_to_latent(model, verts, z))
+
+
+def project_to_latent(model, vertices: torch.Tensor, z0: torch.Tensor, steps: int = 60, lr: float = 2e-2) -> torch.Tensor:
+    """The latent code whose decoding is nearest to ``vertices`` (B, V, 2): Adam on z from
+    ``z0`` (B, Z), minimising the mean squared vertex distance. Decoder only, no rendering:
+    a few milliseconds a frame. Gives the applications that work in the learned pose space
+    (in-betweening, dragging) the same fit as every other command, as far as that space
+    can hold it."""
+    net = model.network
+    target = vertices.detach()
+    with frozen(net):
+        z = z0.detach().clone().requires_grad_(True)
+        opt = torch.optim.Adam([z], lr=lr)
+        for _ in range(steps):
+            loss = (net.decode(z) - target).pow(2).sum(-1).mean() * 1e4
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    return z.detach()
 
 
 def refine_adam(model, var: torch.Tensor, images: torch.Tensor, masks: torch.Tensor | None, steps: int, lr: float,

@@ -13,8 +13,9 @@ hinge joint that ties it to its parent, and keeps a rotation where it lowers the
    with the most joints (the torso), each other part hangs from the part it was reached from;
    parts that no joint reaches (a floating hand) are roots of their own, free parts;
 2. first the whole character turns about the root's centre (a spin, a body lying on its
-   back), then each free part moves on a grid of shifts (``shifts``, canvas pixels: a hand
-   thrown far from the body in an attack) and turns about its own centre, then the
+   back), then each free part goes where its drawing matches the frame best
+   (:func:`match_part`: a hand thrown far from the body in an attack), moves on a grid of
+   shifts (``shifts``, canvas pixels) and turns about its own centre, then the
    limbs are visited root-outwards; for each move the candidates in ``angles`` (degrees)
    are tried on all frames at once (one batched rendering per candidate) and each frame
    keeps the best; the parts below follow, so a whole arm turns about the shoulder;
@@ -150,6 +151,96 @@ def search_moves(tree: KinematicTree, vertex_part: np.ndarray, angles=DEFAULT_AN
     return moves
 
 
+#: turns of a free part's template in :func:`match_part`, degrees
+MATCH_ANGLES = tuple(range(0, 360, 30))
+
+
+def _rigid_fit(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The rotation (cos, sin) and translation that best map (B, n, 2) ``a`` onto ``b`` (2D Procrustes)."""
+    ca, cb = a.mean(1, keepdim=True), b.mean(1, keepdim=True)
+    x, y = a - ca, b - cb
+    dot = (x * y).sum((1, 2))
+    cross = (x[..., 0] * y[..., 1] - x[..., 1] * y[..., 0]).sum(1)
+    th = torch.atan2(cross, dot)[:, None]  # (B, 1)
+    c, s_ = torch.cos(th), torch.sin(th)
+    t = cb - rotate2d(ca, c, s_)
+    return c, s_, t
+
+
+@torch.no_grad()
+def match_part(model, vertices: torch.Tensor, images: torch.Tensor, part: int, moving: np.ndarray,
+               angles=MATCH_ANGLES) -> list[torch.Tensor]:
+    """Where a free part is drawn: template matching of the part's own rendering in each frame.
+
+    The part alone, in its rest shape turned by each of ``angles``, is rendered once; OpenCV's
+    masked squared-difference matching (``cv2.matchTemplate``) finds, in every frame, the
+    place each turned template fits best, however far that is from the current fit (the
+    limb search's shifts only reach 24 px). Each is a candidate: the part placed there
+    rigidly, with what hangs from it moved along (the rigid motion that takes the part there).
+
+    Args:
+        vertices: (B, V, 2) current fits; images: (B, 3, S, S) the frames.
+        part: the part; moving: (V,) bool its vertices and those of the parts below it.
+
+    Returns:
+        one (B, V, 2) candidate per angle.
+    """
+    import cv2
+
+    P = model.puppet
+    S = model.canvas_size
+    dev = vertices.device
+    vpart = torch.as_tensor(np.asarray(P.vertex_part), device=dev)
+    own = vpart == part
+    rest = model.rest_pose(1)[0].to(vertices)  # (V, 2)
+    centre = rest[own].mean(0)
+    T = len(angles)
+    posed = torch.full((T, rest.shape[0], 2), -4.0, dtype=vertices.dtype, device=dev)  # the rest off the canvas
+    for i, a in enumerate(angles):
+        r = np.deg2rad(a)
+        posed[i, own] = 0.5 + rotate2d(rest[own] - centre, float(np.cos(r)), float(np.sin(r)))  # at the centre
+    out = model.renderer(posed, S, background=None)
+    alpha = out.mask[:, 0].cpu().numpy()  # (T, S, S)
+    bg = np.asarray(model.background, np.float32)
+    rgb = out.rgba[:, :3].permute(0, 2, 3, 1).cpu().numpy() + (1 - alpha[..., None]) * bg  # over the background
+    frames = images.permute(0, 2, 3, 1).cpu().numpy().astype(np.float32)
+    cands = []
+    for i in range(T):
+        ys, xs = np.nonzero(alpha[i] > 0.05)
+        if len(ys) == 0:
+            cands.append(vertices.clone())
+            continue
+        y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+        tpl = np.ascontiguousarray(rgb[i, y0:y1, x0:x1].astype(np.float32))
+        msk = np.ascontiguousarray(np.repeat(alpha[i, y0:y1, x0:x1, None], 3, 2).astype(np.float32))
+        shift = torch.zeros(len(frames), 2, dtype=vertices.dtype, device=dev)
+        for b, f in enumerate(frames):
+            score = np.nan_to_num(cv2.matchTemplate(f, tpl, cv2.TM_SQDIFF, mask=msk), nan=np.inf, posinf=np.inf)
+            _, _, (bx, by), _ = cv2.minMaxLoc(score)
+            fx, fy = _subpixel(score, bx, by)
+            shift[b] = torch.tensor([(fx - x0) / S, (fy - y0) / S], dtype=vertices.dtype)
+        target = posed[i, own][None] + shift[:, None]  # (B, n, 2) the part where it was found
+        c, s_, t = _rigid_fit(vertices[:, own], target)
+        cand = vertices.clone()
+        cand[:, torch.as_tensor(moving, device=dev)] = rotate2d(vertices[:, torch.as_tensor(moving, device=dev)], c, s_) + t
+        cand[:, own] = target
+        cands.append(cand)
+    return cands
+
+
+def _subpixel(score: np.ndarray, x: int, y: int) -> tuple[float, float]:
+    """The minimum of a match score map refined by a parabola through it and its two
+    neighbours along each axis (the usual sub-pixel step; a border minimum stays as it is)."""
+    def vertex(lo, mid, hi):
+        d = lo - 2 * mid + hi
+        return 0.0 if not np.isfinite(d) or d <= 0 else float(np.clip(0.5 * (lo - hi) / d, -0.5, 0.5))
+
+    H, W = score.shape
+    dx = vertex(score[y, x - 1], score[y, x], score[y, x + 1]) if 0 < x < W - 1 else 0.0
+    dy = vertex(score[y - 1, x], score[y, x], score[y + 1, x]) if 0 < y < H - 1 else 0.0
+    return x + dx, y + dy
+
+
 def _groups(moves: list[tuple]) -> list[list[tuple]]:
     """Consecutive moves of the same part and kind: alternatives, tried from one pose."""
     out: list[list[tuple]] = []
@@ -217,6 +308,14 @@ def limb_search(model, vertices: torch.Tensor, images: torch.Tensor, masks: torc
         m = None if masks is None else masks[i:i + batch_size]
         best = model.frame_losses(v, x, m)
         for group in _groups(moves):  # the candidates of one move start from the same pose
+            if group[0][3] == "shift":  # a free part: first where its drawing matches best, anywhere
+                k = group[0][1]
+                for cand in match_part(model, v.clone(), x, k, tree.moves[k]):
+                    cost = model.frame_losses(cand, x, m)
+                    better = cost < best
+                    if bool(better.any()):
+                        v[better] = cand[better]
+                        best = torch.where(better, cost, best)
             start = v.clone()
             for move in group:
                 cand = apply_move(start, move, tree, vpart)

@@ -79,11 +79,12 @@ class TrainConfig:
             pixels of the 128 x 128 reference canvas (a fit 2 px off everywhere adds 40; the
             full-resolution L_rec of a well-fitted training frame is about 50-100).
         release_at: fraction of training at which the frames review the joints
-            (:mod:`neuralpuppet.deform.joints`, beyond the paper): a joint whose two parts the
-            fits show apart by more than ``release_gap_px`` in more than ``release_fraction``
-            of the training frames is released. None: every joint is kept.
-        release_gap_px, release_fraction: that rule's thresholds (pixels of the 128 x 128
-            reference canvas; a fraction of the training frames).
+            (:mod:`neuralpuppet.deform.joints`, beyond the paper), from the limb search's fits
+            when it runs there (the default: with the first search): a joint whose two parts
+            the frames show apart (by more than ``release_gap_px``) in more than
+            ``release_fraction`` of the training frames is released. None: every joint is kept.
+        release_gap_px, release_fraction: that rule's thresholds (pixels of the training
+            canvas; a fraction of the training frames).
         test_frames: the test frames, as comma-separated names or patterns (``run_*,jump_*``:
             hold out whole animations); None: the random 70/30 split over groups of identical
             frames (:func:`~neuralpuppet.data.split.split_frames`).
@@ -228,12 +229,14 @@ class DeformationModel:
                                 self.joints, self.loss_weights, progress, rest_area=self.rest_area)
 
     @torch.no_grad()
-    def frame_losses(self, vertices, frames, masks) -> torch.Tensor:
-        """(B,) the full-resolution loss of Eq. 4 (progress 1) of each frame on its own."""
+    def frame_losses(self, vertices, frames, masks, joints: torch.Tensor | None = None) -> torch.Tensor:
+        """(B,) the full-resolution loss of Eq. 4 (progress 1) of each frame on its own
+        (``joints``: (J, 2) instead of the run's joints)."""
         bg = (0.0, 0.0, 0.0) if self.loss_weights.masked else self.background
         out = self.renderer(vertices, self.canvas_size, background=bg)
-        return deformation_loss(out.rgba[:, :3], out.mask, frames, masks, vertices, self.arap, self.joints,
-                                self.loss_weights, 1.0, rest_area=self.rest_area, per_frame=True).total
+        return deformation_loss(out.rgba[:, :3], out.mask, frames, masks, vertices, self.arap,
+                                self.joints if joints is None else joints, self.loss_weights, 1.0,
+                                rest_area=self.rest_area, per_frame=True).total
 
 
 def build_model(puppet: Puppet, transform: CanvasTransform, source_size, model_config: DeformConfig,
@@ -333,15 +336,15 @@ def _reference_px2(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return ((a - b) * REFERENCE_SIDE).pow(2).sum(-1).mean(-1)
 
 
-def _review_joints(model: DeformationModel, images: torch.Tensor, config: TrainConfig):
-    """The frames' review of the joints (:mod:`neuralpuppet.deform.joints`) from the network's fits."""
-    from neuralpuppet.deform.joints import joint_gaps, review_joints
+def _review_joints(model: DeformationModel, images: torch.Tensor, masks: torch.Tensor, config: TrainConfig,
+                   fits: torch.Tensor | None = None):
+    """The frames' review of the joints (:mod:`neuralpuppet.deform.joints`) from ``fits``: the limb
+    search's from the network's fits (run here if it did not run at this step)."""
+    from neuralpuppet.deform.joints import review_joints
 
-    all_joints = torch.as_tensor(np.asarray(model.puppet.joints, np.int64).reshape(-1, 2), device=model.device)
-    with torch.no_grad():
-        fits = torch.cat([model.network(images[i:i + 32]) for i in range(0, len(images), 32)])
-    gaps = joint_gaps(fits, all_joints).cpu().numpy()
-    return review_joints(gaps, config.release_gap_px, config.release_fraction)
+    if fits is None:  # no search ran at this step: one for the review (the best hinged explanation)
+        fits = _search_pseudo_targets(model, images, masks, config)["targets"]
+    return review_joints(model, fits, images, masks, config.release_gap_px, config.release_fraction)
 
 
 def _search_pseudo_targets(model: DeformationModel, images: torch.Tensor, masks: torch.Tensor,
@@ -553,20 +556,7 @@ def train_deformation(
         for g in optimizer.param_groups:
             g["lr"] = train_config.lr_at(step)
         history_note = {}
-        if step == release_step and not reviewed and len(puppet.joints):
-            net.eval()
-            review = _review_joints(model, images[train_t], train_config)
-            net.train()
-            reviewed = True
-            model.release(review.released)
-            write_json(run_dir / JOINTS_FILE, review.to_json(puppet))
-            names = [f"{puppet.part_names[puppet.vertex_part[p]]}-{puppet.part_names[puppet.vertex_part[q]]}"
-                     for p, q in np.asarray(puppet.joints)[list(review.released)]]
-            msg = (f"joints at step {step}: kept {len(puppet.joints) - len(review.released)} of {len(puppet.joints)}"
-                   + (f", released {', '.join(names)} (the frames show those parts apart)" if names else ""))
-            if progress:
-                bar.write(msg)
-            history_note["released_joints"] = list(model.released)
+        found = None
         if step in search_steps:
             net.eval()
             found = _search_pseudo_targets(model, images[train_t], masks[train_t], train_config)
@@ -581,6 +571,22 @@ def train_deformation(
             history_note.update({"search_step": step, "search_improved": found["improved"],
                                  "search_loss_before": found["before"], "search_loss_after": found["after"],
                                  "search_seconds": found["seconds"]})
+        if release_step is not None and step >= release_step and not reviewed and len(puppet.joints):
+            # from the search's fits where it just ran (the best hinged explanation of each frame)
+            net.eval()
+            review = _review_joints(model, images[train_t], masks[train_t], train_config,
+                                    None if found is None else found["targets"])
+            net.train()
+            reviewed = True
+            model.release(review.released)
+            write_json(run_dir / JOINTS_FILE, review.to_json(puppet))
+            names = [f"{puppet.part_names[puppet.vertex_part[p]]}-{puppet.part_names[puppet.vertex_part[q]]}"
+                     for p, q in np.asarray(puppet.joints)[list(review.released)]]
+            msg = (f"joints at step {step}: kept {len(puppet.joints) - len(review.released)} of {len(puppet.joints)}"
+                   + (f", released {', '.join(names)} (the frames show those parts apart)" if names else ""))
+            if progress:
+                bar.write(msg)
+            history_note["released_joints"] = list(model.released)
         pick = train_t[torch.randint(len(train_t), (min(train_config.batch_size, len(train_t)),), generator=gen)]
         x, m = images[pick], masks[pick]
         has_pseudo = pseudo["targets"] is not None and step < pseudo["to"]

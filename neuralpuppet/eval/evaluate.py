@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from neuralpuppet.deform.fit_settings import DEFAULT_FIT, FitSettings
 from neuralpuppet.errors import InputError
 from neuralpuppet.eval import correspondence as C
 from neuralpuppet.eval import tables as T
@@ -78,8 +79,9 @@ class EvalSettings:
         dae_batch_size: None = the run's batch size.
         pair_limit: at most this many ordered test-frame pairs for Table 2.
         pair_seed: which pairs, when there are more.
-        refine: the test-time fit of ours: "z", "vertices" or "search" (see ``neuralpuppet fit``).
-        refine_steps: its steps (0 with "z" or "vertices": the network's prediction alone).
+        refine, refine_steps: the test-time fit of ours
+            (:class:`~neuralpuppet.deform.fit_settings.FitSettings`; default the one every
+            command uses, :data:`~neuralpuppet.deform.fit_settings.DEFAULT_FIT`).
         keep_duplicates: keep test frames that copy a training frame (or each other).
         template_points: about this many template points on a rig's reference frame.
         sheet_frames: test frames shown on the contact sheets.
@@ -94,8 +96,8 @@ class EvalSettings:
     dae_batch_size: int | None = None
     pair_limit: int = 100
     pair_seed: int = 0
-    refine: str = "z"
-    refine_steps: int = 0
+    refine: str = DEFAULT_FIT.refine
+    refine_steps: int = DEFAULT_FIT.steps
     keep_duplicates: bool = False
     template_points: int = TEMPLATE_POINTS
     sheet_frames: int = 8
@@ -114,18 +116,19 @@ class EvalSettings:
             raise InputError(f"--dae-seconds must be positive, got {self.dae_seconds}")
         if self.pair_limit < 1:
             raise InputError(f"--pair-limit must be at least 1, got {self.pair_limit}")
-        if self.refine not in ("z", "vertices", "search"):
-            raise InputError(f"--refine must be z, vertices or search, got {self.refine!r}")
-        if self.refine_steps < 0:
-            raise InputError(f"--refine-steps must be >= 0, got {self.refine_steps}")
+        FitSettings(self.refine, self.refine_steps)  # validates both
         if self.template_points < 1:
             raise InputError(f"template_points must be at least 1, got {self.template_points}")
         if self.sheet_frames < 1:
             raise InputError(f"sheet_frames must be at least 1, got {self.sheet_frames}")
 
     @property
+    def fit(self) -> FitSettings:
+        return FitSettings(self.refine, self.refine_steps)
+
+    @property
     def network_only(self) -> bool:
-        return self.refine != "search" and self.refine_steps == 0
+        return self.fit.network_only
 
 
 @dataclass
@@ -404,12 +407,12 @@ def evaluate_run(run_dir: str | Path, frames: str | Path | None = None, ground_t
     images, masks = to_tensor(fs)
     x, m = images[torch.as_tensor(test)], masks[torch.as_tensor(test)]
     fits = {}
-    rendered, verts = render_fits(model, x, m, refine_steps=st.refine_steps, refine=st.refine)
+    rendered, verts = render_fits(model, x, m, fit=st.fit)
     fits["ours"] = (rendered, verts)
     timing["ours_s"] = time.perf_counter() - t0
     if not st.network_only:
         t1 = time.perf_counter()
-        fits["ours_net"] = render_fits(model, x, m)
+        fits["ours_net"] = render_fits(model, x, m, fit=FitSettings("none", 0))
         timing["ours_net_s"] = time.perf_counter() - t1
     recon = {"reference": np.broadcast_to(ref_img, truth.shape).copy()}
     fit_masks = {}
@@ -427,7 +430,7 @@ def evaluate_run(run_dir: str | Path, frames: str | Path | None = None, ground_t
                     to_uint8(refine_images(pipe.generator, rend[i:i + 16].to(model.device)))
                     for i in range(0, len(rend), 16)])
     _log(f"ours: fitted {len(test)} test frames in {timing['ours_s']:.1f} s "
-         f"({'network alone' if st.network_only else f'{st.refine} refinement, {st.refine_steps} steps'})", progress)
+         f"({st.fit.describe()})", progress)
     in_frame, in_frame_note = None, None
     if "wild" in cfg:
         in_frame, in_frame_note = _composite_in_frames(run_dir, cfg["wild"], model, verts, test, st.sheet_frames)

@@ -164,7 +164,9 @@ def markdown_tables(results: dict) -> str:
 
 def _notes(results: dict) -> list[str]:
     ours = results["ours"]
-    fit = "the network alone" if ours["network_only"] else f"{ours['refine']} refinement, {ours['refine_steps']} steps"
+    from neuralpuppet.deform.fit_settings import FitSettings
+
+    fit = FitSettings(ours["refine"], ours["refine_steps"]).describe()
     notes = [
         "**L2 and SSE** (Table 1): " + results["l2_definition"],
         "**Reconstructions.** Ours, rendered: the puppet posed by the deformation network "

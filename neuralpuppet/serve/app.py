@@ -632,7 +632,8 @@ def create_app(run_dir, device: str = "cpu", tmp_dir=None, warm_up: bool = True,
     # -- in-betweening ------------------------------------------------------------------------
     @app.post("/api/inbetween")
     def make_inbetween(body: Inbetween):
-        from neuralpuppet.apps.inbetween import InbetweenResult, inbetween, interpolate_latents, nearest_frames
+        from neuralpuppet.apps.inbetween import (InbetweenResult, interpolate_latents, interpolate_vertices,
+                                                 nearest_frames)
         from neuralpuppet.deform.preview import to_uint8
 
         if (len(body.keys) - 1) * (body.steps + 1) + 1 > MAX_INBETWEEN_FRAMES:
@@ -643,20 +644,20 @@ def create_app(run_dir, device: str = "cpu", tmp_dir=None, warm_up: bool = True,
             if srv.frames is not None and len(srv.train):
                 train_idx = torch.as_tensor(srv.train, dtype=torch.long)
                 train_x = srv.images[train_idx]
+            # the sessions' fits (or their posed latents), through the interpolation and nearest-frame search
             if body.pose == "fit":
-                res = inbetween(srv.pipe, torch.cat([k.image for k in keys]), body.steps, train_x, train_idx)
-            else:  # the posed latents, through the same interpolation and nearest-frame search
-                z = interpolate_latents(torch.cat([k.z for k in keys]), body.steps)
-                with torch.no_grad():
-                    verts = model.network.decode(z)
-                o = srv.pipe.from_vertices(verts)
-                key = torch.full((len(z),), -1, dtype=torch.long)
-                key[torch.arange(0, len(z), body.steps + 1)] = torch.arange(len(keys))
-                nn_i = nn_d = None
-                if train_x is not None:
-                    nn_i, nn_d = nearest_frames(o.generated if o.generated is not None else o.rendered,
-                                                train_x, train_idx)
-                res = InbetweenResult(z, verts, o.rendered, o.generated, key, nn_i, nn_d)
+                zk, fits = torch.cat([k.z0 for k in keys]), torch.cat([k.v0 for k in keys])
+            else:
+                zk, fits = torch.cat([k.z for k in keys]), None
+            z = interpolate_latents(zk, body.steps)
+            verts = interpolate_vertices(zk, model.network.decode, fits, body.steps)
+            o = srv.pipe.from_vertices(verts)
+            key = torch.full((len(z),), -1, dtype=torch.long)
+            key[torch.arange(0, len(z), body.steps + 1)] = torch.arange(len(keys))
+            nn_i = nn_d = None
+            if train_x is not None:
+                nn_i, nn_d = nearest_frames(o.generated if o.generated is not None else o.rendered, train_x, train_idx)
+            res = InbetweenResult(z, verts, o.rendered, o.generated, key, nn_i, nn_d)
         qid = uuid.uuid4().hex[:12]
         srv.sequences.put(qid, res)
         rendered = to_uint8(res.rendered)
@@ -718,11 +719,15 @@ def create_app(run_dir, device: str = "cpu", tmp_dir=None, warm_up: bool = True,
     # -- correspondence -----------------------------------------------------------------------
     @app.post("/api/correspond")
     def correspond(body: Correspond):
-        from neuralpuppet.apps.correspond import correspond_frames
+        from neuralpuppet.deform.metrics import correspond as carry
 
-        with srv.lock:
+        with srv.lock:  # through the two fits on the page (the sessions' fits, as shown)
             a, b = srv.sessions.get_or_404(body.a), srv.sessions.get_or_404(body.b)
-            pb, inside = correspond_frames(model, a.image, b.image, np.asarray(body.points, np.float64))
+            S = model.canvas_size
+            va = a.v0[0].detach().cpu().numpy().astype(np.float64) * S
+            vb = b.v0[0].detach().cpu().numpy().astype(np.float64) * S
+            pb = carry(va, vb, model.puppet.faces, model.puppet.face_part, np.asarray(body.points, np.float64))
+            inside = ~np.isnan(pb[:, 0])
         return {"points": [[round(float(x), 2), round(float(y), 2)] if ok else None
                            for (x, y), ok in zip(pb, inside)], "inside": [bool(v) for v in inside]}
 

@@ -1,0 +1,68 @@
+"""The test-time fit's settings, shared by every command (no torch here: the command line
+builds its parsers from this module)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from neuralpuppet.errors import InputError
+
+#: what the test-time fit may refine: nothing, the latent, the vertices, or the limb search + vertices
+REFINE_CHOICES = ("none", "z", "vertices", "search")
+
+
+@dataclass(frozen=True)
+class FitSettings:
+    """The test-time fit (beyond the paper), one setting for every command.
+
+    ``fit``, ``correspond``, ``evaluate``, ``render``, ``inbetween``, ``deform`` and the page
+    all fit a frame this way unless told otherwise (``--refine``, ``--refine-steps``):
+
+    Attributes:
+        refine: "none" (the paper: v = D(E(x))), "z" (Adam steps on the latent), "vertices"
+            (Adam steps on the vertices) or "search" (:mod:`~neuralpuppet.deform.search`: two
+            rounds of the whole-character, free-part and limb search, each followed by
+            ``steps`` vertex steps).
+        steps: the refinement steps (for "search": after each round).
+    """
+
+    refine: str = "search"
+    steps: int = 30
+
+    def __post_init__(self) -> None:
+        if self.refine not in REFINE_CHOICES:
+            raise InputError(f"--refine must be one of {', '.join(REFINE_CHOICES)}, got {self.refine!r}")
+        if not isinstance(self.steps, int) or self.steps < 0:
+            raise InputError(f"--refine-steps must be an integer >= 0, got {self.steps!r}")
+
+    @property
+    def network_only(self) -> bool:
+        return self.refine == "none" or (self.refine in ("z", "vertices") and self.steps == 0)
+
+    def describe(self) -> str:
+        if self.network_only:
+            return "the network alone"
+        if self.refine == "search":
+            return f"the limb search, two rounds of {self.steps} vertex steps"
+        return f"{self.steps} steps on {'the latent' if self.refine == 'z' else 'the vertices'}"
+
+
+#: the default test-time fit, chosen from benchmarks/test_time_fit.py on gbot and brawler
+#: (see the README): the search adds 1-2 points of PCK where a limb or the whole character is
+#: turned far from the network's fit, the vertex steps cut the rendered L2 by a third.
+DEFAULT_FIT = FitSettings()
+
+
+def add_fit_options(parser, default: FitSettings = DEFAULT_FIT) -> None:
+    """``--refine`` and ``--refine-steps`` on a command line (one spelling for every command)."""
+    parser.add_argument("--refine", choices=REFINE_CHOICES, default=default.refine,
+                        help=f"test-time fit: none (the network alone, as the paper), z (steps on the latent), "
+                        f"vertices (steps on the vertices) or search (whole-character, free-part and limb turns, then "
+                        f"vertex steps); default {default.refine}")
+    parser.add_argument("--refine-steps", type=int, default=default.steps,
+                        help=f"steps of the test-time fit (for search: after each of its two rounds); default {default.steps}")
+
+
+def fit_settings(args) -> FitSettings:
+    """The :class:`FitSettings` of parsed ``--refine`` / ``--refine-steps``, validated."""
+    return FitSettings(args.refine, args.refine_steps)
