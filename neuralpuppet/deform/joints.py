@@ -14,14 +14,21 @@ joint and every training frame, the child part (with what hangs from it) is move
 from the network's fit, scoring each candidate by the frame's loss without that joint:
 
 * hinged: turned about the hinge (the limb search's angles), or left as it is;
-* free: shifted on a grid (up to 36 px at 128), then turned about its own centre.
+* free: placed where its drawing matches the frame best (the limb search's template
+  matching, anywhere in the frame), or shifted on a grid (up to 36 px at 128), then turned
+  about its own centre.
 
-The frame shows the parts apart when the best free move lowers that loss by more than
-``gain`` (relative) below the best hinged one and leaves the hinge open by more than
+The frame shows the parts apart when the best free move lowers that loss below the best
+hinged one by more than ``gain`` per pixel of the part (a hand put back where it is drawn
+lowers the loss by about 1 to 2 per pixel of the hand, in the loss's 128 px units: its colour
+where the background was expected, and the background where it was drawn; the part's share
+of a frame's loss is what counts, not the frame's, or a small hand would never be worth its
+hinge) and leaves the hinge open by more than
 ``gap_px`` pixels of the training canvas and more than the child part's own radius (the RMS
 distance of its vertices from their centre: a gap smaller than the part is a fit's jitter,
 not a hand thrown away). A joint whose parts more than
-``fraction`` of the training frames (and at least 3 of them) show apart is **released**: its joints term is dropped and
+``fraction`` of the training frames (and at least 3 of them) show apart is **released**
+(a child part under 20 canvas pixels, too small to be found, keeps its hinge): its joints term is dropped and
 its child part becomes free (the search shifts and turns it, the augmentation moves it). The
 decision, with every joint's figures, is written to ``RUN/joints.json`` and kept in the
 checkpoint, so a resumed run and every command that loads the run use the same joints.
@@ -50,7 +57,7 @@ class JointReview:
         released: indices into the puppet's joints of those released.
         apart: (J, N) bool, frame n shows joint j's parts apart.
         gaps: (J, N) how far the best free move opened the hinge, pixels of the training canvas.
-        gains: (J, N) relative loss drop of the best free move below the best hinged one.
+        gains: (J, N) loss drop of the best free move below the best hinged one, per pixel of the part.
         gap_px, fraction, gain: the rule's thresholds.
     """
 
@@ -69,10 +76,11 @@ class JointReview:
                          "released": j in self.released,
                          "frames_apart": round(float(self.apart[j].mean()), 4) if self.apart.shape[1] else None,
                          "free_gap_median_px": round(float(np.median(self.gaps[j])), 3) if self.gaps.shape[1] else None,
-                         "free_gain_median": round(float(np.median(self.gains[j])), 4) if self.gains.shape[1] else None})
+                         "free_gain_per_px_median": round(float(np.median(self.gains[j])), 4) if self.gains.shape[1] else None,
+                         "free_gain_per_px_p90": round(float(np.percentile(self.gains[j], 90)), 4) if self.gains.shape[1] else None})
         return {"rule": (f"released when, in more than {100 * self.fraction:g} % of the training frames (and at least "
                          f"{MIN_FRAMES_APART}), moving the child part freely lowers the frame's loss by more than "
-                         f"{100 * self.gain:g} % below turning it about the hinge and opens the hinge by more than "
+                         f"{self.gain:g} per pixel of the part below turning it about the hinge and opens the hinge by more than "
                          f"{self.gap_px:g} canvas px and more than the part's radius"),
                 "joints": rows}
 
@@ -91,6 +99,8 @@ def joint_gaps(vertices: torch.Tensor, joints: torch.Tensor) -> torch.Tensor:
 
 #: a joint is released only when at least this many frames show its parts apart
 MIN_FRAMES_APART = 3
+#: a child part smaller than this (canvas pixels) cannot be told apart from noise in a frame
+MIN_PART_AREA_PX = 20.0
 
 
 def decide(apart: np.ndarray, fraction: float, min_frames: int = MIN_FRAMES_APART) -> tuple[int, ...]:
@@ -103,7 +113,7 @@ def decide(apart: np.ndarray, fraction: float, min_frames: int = MIN_FRAMES_APAR
 
 @torch.no_grad()
 def review_joints(model, fits: torch.Tensor, images: torch.Tensor, masks: torch.Tensor | None,
-                  gap_px: float = 3.0, fraction: float = 0.1, gain: float = 0.05, batch_size: int = 32,
+                  gap_px: float = 3.0, fraction: float = 0.1, gain: float = 0.5, batch_size: int = 32,
                   angles=None) -> JointReview:
     """Ask the frames about every joint (see the module doc).
 
@@ -115,7 +125,8 @@ def review_joints(model, fits: torch.Tensor, images: torch.Tensor, masks: torch.
     Returns:
         :class:`JointReview`.
     """
-    from neuralpuppet.deform.search import DEFAULT_ANGLES, kinematic_tree, part_centres, rotate_about
+    from neuralpuppet.deform.search import DEFAULT_ANGLES, kinematic_tree, match_part, part_centres, rotate_about
+    from neuralpuppet.geometry.mesh import signed_areas
 
     P = model.puppet
     all_joints = np.asarray(P.joints, np.int64).reshape(-1, 2)
@@ -140,6 +151,11 @@ def review_joints(model, fits: torch.Tensor, images: torch.Tensor, masks: torch.
         moving = torch.as_tensor(tree.moves[child], device=dev)
         own = model.rest_pose(1)[0][vp == child] * model.canvas_size
         radius = float((own - own.mean(0)).norm(dim=-1).pow(2).mean().sqrt())  # canvas px
+        rest_px = model.rest_pose(1)[0].detach().cpu().numpy().astype(np.float64) * model.canvas_size
+        canvas_area = float(np.abs(signed_areas(rest_px, P.faces[P.face_part == child])).sum())
+        if canvas_area < MIN_PART_AREA_PX:  # too small to be found in a frame: the hinge stays
+            continue
+        area = canvas_area * (REFERENCE_SIDE / model.canvas_size) ** 2  # the image loss's unit (Eq. 1)
         without = torch.as_tensor(np.delete(all_joints, j, axis=0), device=dev)
         for i in range(0, N, batch_size):
             v = fits[i:i + batch_size]
@@ -149,12 +165,15 @@ def review_joints(model, fits: torch.Tensor, images: torch.Tensor, masks: torch.
             for ang in angles:
                 hinged = torch.minimum(hinged, model.frame_losses(rotate_about(v, moving, v[:, pivot], ang), x, m,
                                                                   joints=without))
-            # free: the best shift, then the best turn about the part's centre from there
+            # free: the best place (template match anywhere, or a shift), then the best turn there
             free = model.frame_losses(v, x, m, joints=without)
             best = v
+            shifted = []
             for dx, dy in FREE_SHIFTS:
                 cand = v.clone()
                 cand[:, moving] += torch.tensor([dx, dy], dtype=v.dtype, device=dev) / REFERENCE_SIDE
+                shifted.append(cand)
+            for cand in match_part(model, v, x, child, tree.moves[child]) + shifted:
                 cost = model.frame_losses(cand, x, m, joints=without)
                 better = cost < free
                 free = torch.where(better, cost, free)
@@ -167,7 +186,7 @@ def review_joints(model, fits: torch.Tensor, images: torch.Tensor, masks: torch.
                 free = torch.where(better, cost, free)
                 best = torch.where(better[:, None, None], cand, best)
             gap = (best[:, pivot] - v[:, other]).norm(dim=-1) * model.canvas_size
-            rel = (hinged - free) / hinged.clamp(min=1e-9)
+            rel = (hinged - free) / max(area, 1.0)  # per pixel of the part
             sl = slice(i, i + len(v))
             gains[j, sl] = rel.cpu().numpy()
             gaps[j, sl] = gap.cpu().numpy()
