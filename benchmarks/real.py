@@ -158,7 +158,7 @@ def _recorded_timing(run: Path) -> dict:
 
 
 def _evaluate(cli, name: str, out: Path, args, timing: dict) -> dict:
-    ev = ["evaluate", str(out / "run"), "--out", str(out / "report"), "--pair-limit", str(args.pair_limit),
+    ev = ["evaluate", str(out / "run"), "--out", str(out / "report"), "--force", "--pair-limit", str(args.pair_limit),
           "--device", args.device, "--quiet"]
     if args.dae_seconds:
         ev += ["--dae-seconds", str(args.dae_seconds)]

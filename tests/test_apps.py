@@ -291,11 +291,14 @@ def test_cli_deform(run, tmp_path, capsys):
     doc = json.loads((out / "deform.json").read_text())
     assert doc["vertex_space"]["mean_distance_canvas_px"] < 1.0
     capsys.readouterr()
-    for bad in ("1,2:3", "1,2", "999,999:1,1", "0.2,0.2:1,1"):
-        assert main(["deform", str(run["dir"]), str(img), "--drag", bad, "--out", str(out)]) == 2, bad
-        assert len(_err_lines(capsys)) == 1, bad
-    assert main(["deform", str(tmp_path), str(img), "--drag", "1,1:2,2", "--out", str(out)]) == 2
+    for i, bad in enumerate(("1,2:3", "1,2", "999,999:1,1", "0.2,0.2:1,1")):
+        assert main(["deform", str(run["dir"]), str(img), "--drag", bad, "--out", str(tmp_path / f"bad{i}")]) == 2, bad
+        err = _err_lines(capsys)
+        assert len(err) == 1 and "exists" not in err[0], (bad, err)  # the drag's own error
+    assert main(["deform", str(tmp_path), str(img), "--drag", "1,1:2,2", "--out", str(tmp_path / "bad_run")]) == 2
     assert "not a training run" in _err_lines(capsys)[0]
+    assert main(["deform", str(run["dir"]), str(img), "--drag", "1,1:2,2", "--out", str(out)]) == 2
+    assert "exists (use --force" in _err_lines(capsys)[0]
 
 
 def test_cli_correspond_and_render(run, tmp_path, capsys):

@@ -63,14 +63,14 @@ def test_synth_then_frames(tmp_path, capsys):
     args = parser_for(synth_cli).parse_args(["synth", "--out", str(out), "--frames", "6", "--size", "32",
                                              "--effects", "all", "--background", "photo"])
     assert args.func(args) == 0
-    assert "6 at 32x32" in capsys.readouterr().out
+    assert "6 at 32x32" in capsys.readouterr().err
     (out / "frames" / "notes.txt").write_text("not a frame")
     sheet = tmp_path / "sheet.png"
     args = parser_for(frames_cli).parse_args(["frames", str(out / "frames"), "--out", str(sheet), "--size", "32",
                                               "--run", str(tmp_path / "run")])
     assert args.func(args) == 0
     o = capsys.readouterr()
-    assert "frames: 6" in o.out and "4 train, 2 test" in o.out and "estimated" in o.out
+    assert "frames: 6" in o.err and "4 train, 2 test" in o.err and "estimated" in o.err and o.out == ""
     assert "warning:" in o.err and "notes.txt" in o.err
     assert read_image(sheet, "RGB").ndim == 3
     assert len(read_manifest(tmp_path / "run").names) == 6

@@ -119,6 +119,7 @@ def test_training_reviews_the_joints_once_and_writes_the_decision(tmp_path, tiny
     frames = load_frames(tiny_run["frames"], canvas_size=32)
     # a threshold of 0 px and 0 % releases every joint that shows any gap at all
     tc = TrainConfig(steps=6, batch_size=4, warmup_steps=1, preview_every=100, checkpoint_every=100, seed=0,
+                     search_min_steps=1,
                      search_at=(), pose_augment=0, release_at=0.5, release_gap_px=1e-6, release_fraction=0.0)
     mc = DeformConfig(canvas_size=32, latent_dim=8, encoder_base_channels=8, decoder_hidden=(32,))
     res = train_deformation(puppet, frames, tmp_path / "run", mc, tc, progress=False)

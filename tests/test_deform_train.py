@@ -68,7 +68,7 @@ def test_tiny_training_lowers_loss_and_vertex_error(character, tmp_path):
 
 def test_resume_after_kill_matches_uninterrupted_run(character, tmp_path):
     char, puppet, frames = character
-    tc = TrainConfig(steps=8, batch_size=4, preview_every=100, checkpoint_every=2, seed=5)
+    tc = TrainConfig(steps=8, batch_size=4, preview_every=100, checkpoint_every=2, seed=5, search_min_steps=1)
     full = train_deformation(puppet, frames, tmp_path / "a", small_model(), tc, progress=False)
     train_deformation(puppet, frames, tmp_path / "b", small_model(), tc, progress=False, stop_after=3)
     ckpt = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)

@@ -58,7 +58,7 @@ def test_parsers_without_running():
 def test_build_show_info(run, inputs, tmp_path, capsys):
     out = tmp_path / "pup"
     assert run("puppet", "build", "--parts", str(inputs / "masks"), "--image", str(inputs / "ref.png"), "--out", str(out)) == 0
-    assert "8 parts" in capsys.readouterr().out
+    assert "8 parts" in capsys.readouterr().err
     assert load_puppet(out).part_names[3] == "torso"
     assert run("puppet", "info", str(out), "--json") == 0
     info = json.loads(capsys.readouterr().out)

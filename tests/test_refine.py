@@ -375,7 +375,7 @@ def test_load_generator_errors(tmp_path):
     with pytest.raises(CheckpointError, match="no refinement checkpoint"):
         load_generator(tmp_path)
     (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+    with pytest.raises(CheckpointError, match="cannot read checkpoint"):
         load_generator(tmp_path)
 
 

@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from neuralpuppet.cli.options import add_device_option, add_out_folder, claim_out_folder
+
 from neuralpuppet.deform.fit_settings import add_fit_options, fit_settings
 
 
@@ -20,9 +22,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("a", type=Path, help="frame A")
     p.add_argument("b", type=Path, help="frame B")
     p.add_argument("--points", nargs="+", required=True, metavar="X,Y", help="points of A in A's pixels")
-    p.add_argument("--out", type=Path, required=True, help="output folder")
+    add_out_folder(p, "output folder")
     p.add_argument("--json", action="store_true", help="also print the results as JSON on stdout")
-    p.add_argument("--device", default="cpu")
+    add_device_option(p)
     add_fit_options(p)
     p.set_defaults(func=run)
     return p
@@ -42,11 +44,13 @@ def run(args) -> int:
     from neuralpuppet.utils.io import write_image, write_json
 
     pts = np.array([parse_point(t, "--points") for t in args.points])
+    fit = fit_settings(args)
+    claim_out_folder(args)
     model = load_deformation_model(args.run, args.device)
     S = model.canvas_size
     ia, ib = load_run_image(model, args.a), load_run_image(model, args.b)
     pa = ia.to_canvas(pts, "--points point")
-    pb, inside = correspond_frames(model, ia.image, ib.image, pa, fit=fit_settings(args),
+    pb, inside = correspond_frames(model, ia.image, ib.image, pa, fit=fit,
                                    masks=torch.cat([ia.mask, ib.mask]))
     k = upscale_factor(S)
     up = lambda t: np.ascontiguousarray(np.repeat(np.repeat(to_uint8(t)[0], k, 0), k, 1))  # noqa: E731
@@ -67,7 +71,6 @@ def run(args) -> int:
             cv2.line(pic, (x - 5, y - 5), (x + 5, y + 5), (220, 0, 0), 2, cv2.LINE_AA)
             cv2.line(pic, (x - 5, y + 5), (x + 5, y - 5), (220, 0, 0), 2, cv2.LINE_AA)
         cv2.putText(pic, str(i + 1), (q(a)[0] + 5, q(a)[1] - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.4, c, 1, cv2.LINE_AA)
-    args.out.mkdir(parents=True, exist_ok=True)
     write_image(args.out / "correspond.png", pic)
     pb_img = ib.to_original(np.nan_to_num(pb))
     records = []

@@ -7,6 +7,9 @@ import re
 import sys
 from pathlib import Path
 
+from neuralpuppet.cli.options import (add_device_option, add_json_option, add_out_folder,
+                                      claim_out_folder, emit_json, written_files)
+
 from neuralpuppet.deform.fit_settings import add_fit_options, fit_settings
 
 _NUM = r"\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*"
@@ -43,7 +46,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("image", type=Path, help="the frame to deform")
     p.add_argument("--drag", action="append", required=True, metavar="X,Y:X2,Y2",
                    help="move the point X,Y of the image to X2,Y2 (image pixels); repeat for several points")
-    p.add_argument("--out", type=Path, required=True, help="output folder")
+    add_out_folder(p, "output folder")
     p.add_argument("--steps", type=int, default=20,
                    help="most iterations of the latent solve (default 20; Gauss-Newton needs 2-8, give adam 50+)")
     p.add_argument("--optimizer", choices=("gauss-newton", "adam", "gd", "lbfgs"), default="gauss-newton",
@@ -54,8 +57,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--arap-rest", choices=("rest", "start"), default="rest",
                    help="ARAP against the puppet's rest pose (as in training, default) or the fitted start pose")
     p.add_argument("--size", type=int, default=None, help="side of result.png / vertex_space.png (default the canvas)")
-    p.add_argument("--device", default="cpu")
+    add_device_option(p)
     add_fit_options(p)
+    add_json_option(p)
     p.set_defaults(func=run)
     return p
 
@@ -92,6 +96,9 @@ def run(args) -> int:
     drags = [parse_drag(d) for d in args.drag]
     if args.steps < 0:
         raise InputError(f"--steps must be >= 0, got {args.steps}")
+    if args.size is not None and not 32 <= args.size <= 2048:
+        raise InputError(f"--size must lie in 32..2048, got {args.size}")
+    claim_out_folder(args)
     pipe = Pipeline(args.run, device=args.device)
     model = pipe.model
     S = model.canvas_size
@@ -112,7 +119,6 @@ def run(args) -> int:
     ours = constrained_deformation(model, z0, controls, targets, args.alpha_reg, args.alpha_joints, steps=args.steps,
                                    lr=args.lr, optimizer=args.optimizer, rest=args.arap_rest)
     flat = vertex_space_deformation(model, v0, controls, targets, args.alpha_reg, args.alpha_joints, rest=args.arap_rest)
-    args.out.mkdir(parents=True, exist_ok=True)
     with torch.no_grad():
         for name, v in (("result", ours.vertices), ("vertex_space", flat.vertices)):
             write_image(args.out / f"{name}.png", straight_rgba(model.renderer(v, size, background=None).rgba)[0])
@@ -153,4 +159,5 @@ def run(args) -> int:
           f"{ours.iterations} iterations in {1000 * ours.seconds:.0f} ms; vertex space: "
           f"{float(flat.distance_px.mean()):.2f} px in {1000 * flat.seconds:.0f} ms. Wrote {args.out / 'compare.png'}, "
           f"{args.out / 'result.png'}, {args.out / 'deform.json'}", file=sys.stderr)
+    emit_json(args, {"command": "deform", "out": str(args.out), "files": written_files(args.out)})
     return 0

@@ -12,6 +12,8 @@ import sys
 import time
 from pathlib import Path
 
+from neuralpuppet.cli.options import add_device_option
+
 
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="run the whole pipeline on the shipped demo character",
@@ -21,7 +23,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=2000, help="deformation training steps (default 2000)")
     p.add_argument("--refine-steps", type=int, default=100, help="refinement training steps (default 100; 0 skips the stage)")
     p.add_argument("--size", type=int, default=128, help="training canvas (default 128)")
-    p.add_argument("--device", default="cpu")
+    add_device_option(p)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
     return p

@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from neuralpuppet.cli.options import add_device_option, add_out_folder, claim_out_folder
+
 from neuralpuppet.deform.fit_settings import add_fit_options
 
 
@@ -23,7 +25,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="ground truth: point tracks JSON, COCO keypoints JSON, a rig's ground_truth.json (gbot or "
                    "brawler style) or a synth character folder (default: ground_truth.json in the frames folder or "
                    "its parent)")
-    p.add_argument("--out", type=Path, required=True, help="report folder")
+    add_out_folder(p, "report folder")
     p.add_argument("--json", action="store_true", help="also print results.json to stdout")
     p.add_argument("--dae-steps", type=int, default=None, help="DAE training steps (default: the run's deformation steps)")
     p.add_argument("--dae-seconds", type=float, default=None, help="cap on DAE training time in seconds")
@@ -35,8 +37,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="also score test frames that copy a training frame or another test frame (left out by default)")
     p.add_argument("--template-points", type=int, default=300,
                    help="rigs: about this many template points on the reference frame (default 300)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the DAE and of the pair sample")
-    p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the DAE and of the pair sample (default 0)")
+    add_device_option(p)
     p.add_argument("--quiet", action="store_true", help="no progress messages")
     p.set_defaults(func=run)
     return p
@@ -47,6 +49,15 @@ def run(args) -> int:
     from neuralpuppet.eval.report import EvalSettings, evaluate_run, write_report
 
     _check_device(args.device)
+    from neuralpuppet.deform.fit_settings import fit_settings
+    from neuralpuppet.errors import InputError
+
+    fit_settings(args)  # --refine / --refine-steps
+    for flag, value in (("--dae-steps", args.dae_steps), ("--pair-limit", args.pair_limit),
+                        ("--template-points", args.template_points), ("--dae-seconds", args.dae_seconds)):
+        if value is not None and not value > 0:  # NaN fails too
+            raise InputError(f"{flag} must be positive, got {value}")
+    claim_out_folder(args)
     flows = tuple(m.strip() for m in args.flow.split(",") if m.strip())
     settings = EvalSettings(flow_methods=flows, dae=not args.no_dae, dae_steps=args.dae_steps,
                             dae_seconds=args.dae_seconds, pair_limit=args.pair_limit, pair_seed=args.seed,

@@ -8,6 +8,9 @@ import sys
 import warnings
 from pathlib import Path
 
+from neuralpuppet.cli.options import (add_device_option, add_json_option, add_out_folder,
+                                      claim_out_folder, emit_json, written_files)
+
 from neuralpuppet.deform.fit_settings import add_fit_options, fit_settings
 
 
@@ -18,10 +21,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
                        "when the run has a refinement stage, a wireframe over the input, and a contact sheet.")
     p.add_argument("run", type=Path, help="run folder from `neuralpuppet train`")
     p.add_argument("images", type=Path, nargs="+", help="frames to fit (PNG, JPEG, WebP)")
-    p.add_argument("--out", type=Path, required=True, help="output folder")
+    add_out_folder(p, "output folder")
     add_fit_options(p)
-    p.add_argument("--device", default="cpu")
+    add_device_option(p)
     add_wild_options(p, "IMAGES")
+    add_json_option(p)
     p.set_defaults(func=run)
     return p
 
@@ -60,6 +64,7 @@ def run(args) -> int:
     from neuralpuppet.wild.data import is_wild_run
 
     fit = fit_settings(args)
+    claim_out_folder(args)
     pipe = Pipeline(args.run, device=args.device)
     if is_wild_run(args.run):
         return _run_wild(args, pipe)
@@ -68,7 +73,6 @@ def run(args) -> int:
     S = model.canvas_size
     src_size = tuple(model.puppet.image_size)
     bg255 = tuple(int(round(c * 255)) for c in model.background)
-    args.out.mkdir(parents=True, exist_ok=True)
     records, tiles, labels = [], [], []
     for i, path in enumerate(args.images):
         with warnings.catch_warnings():
@@ -111,6 +115,8 @@ def run(args) -> int:
                                        "frames": records})
     write_image(args.out / "sheet.png", contact_sheet(tiles, columns=3, labels=labels))
     print(f"fitted {len(records)} frame(s): {args.out / 'fit.json'}, {args.out / 'sheet.png'}", file=sys.stderr)
+    emit_json(args, {"command": "fit", "out": str(args.out), "frames": len(records), "fit": fit.describe(),
+                     "files": written_files(args.out)})
     return 0
 
 
@@ -129,7 +135,6 @@ def _run_wild(args, pipe) -> int:
     S = model.canvas_size
     frames, transforms, crops = crops_for_images(args.run, list(args.images), boxes=args.boxes, track=args.track,
                                                  on_lost=args.on_lost)
-    args.out.mkdir(parents=True, exist_ok=True)
     x = crops_as_images(crops, model.device)
     records, tiles, labels = [], [], []
     for i, path in enumerate(args.images):
@@ -167,4 +172,6 @@ def _run_wild(args, pipe) -> int:
     write_image(args.out / "sheet.png", contact_sheet(tiles, columns=len(tiles) // len(args.images), labels=labels))
     print(f"fitted {len(records)} frame(s) in the wild: {args.out / 'fit.json'}, composites and {args.out / 'sheet.png'}",
           file=sys.stderr)
+    emit_json(args, {"command": "fit", "out": str(args.out), "frames": len(records), "in_the_wild": True,
+                     "files": written_files(args.out)})
     return 0

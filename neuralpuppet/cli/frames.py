@@ -5,9 +5,11 @@ from __future__ import annotations
 import argparse
 import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 
+from neuralpuppet.cli.options import add_json_option, emit_json, say, written_files
 from neuralpuppet.errors import InputError
 
 
@@ -53,6 +55,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--run", metavar="RUN_DIR", default=None,
                    help="also write RUN_DIR/manifest.json (frames, transform, split) for later commands")
     p.add_argument("--columns", type=int, default=None, help="contact sheet columns (default about sqrt(N))")
+    add_json_option(p)
     p.set_defaults(func=run)
     return p
 
@@ -86,18 +89,21 @@ def run(args: argparse.Namespace) -> int:
     s = fs.summary()
     sizes = ", ".join(f"{w}x{h}" for w, h in s["source_sizes"])
     t = fs.transform
-    print(f"frames: {s['frames']} from {args.source}")
-    print(f"source sizes: {sizes}" + (" (different sizes: one shared transform, top-left corners aligned)"
+    say(f"frames: {s['frames']} from {args.source}")
+    say(f"source sizes: {sizes}" + (" (different sizes: one shared transform, top-left corners aligned)"
                                       if len(s["source_sizes"]) > 1 else ""))
-    print(f"canvas: {t.canvas_size}x{t.canvas_size}, scale {t.scale:.4g}, offset ({t.offset[0]:.2f}, {t.offset[1]:.2f})")
+    say(f"canvas: {t.canvas_size}x{t.canvas_size}, scale {t.scale:.4g}, offset ({t.offset[0]:.2f}, {t.offset[1]:.2f})")
     if s["masks_estimated"]:
-        print(f"masks: {s['masks_from_alpha']} from alpha, {s['masks_estimated']} estimated from the difference "
+        say(f"masks: {s['masks_from_alpha']} from alpha, {s['masks_estimated']} estimated from the difference "
               f"to the background colour {tuple(fs.background)}")
     else:
-        print(f"masks: {s['masks_from_alpha']} from alpha")
-    print(f"split (seed {args.seed}): {len(train)} train, {len(test)} test; test frames: "
+        say(f"masks: {s['masks_from_alpha']} from alpha")
+    say(f"split (seed {args.seed}): {len(train)} train, {len(test)} test; test frames: "
           + (", ".join(str(i) for i in test) or "none"))
-    print(f"contact sheet: {args.out}")
+    say(f"contact sheet: {args.out}")
     if args.run:
-        print(f"manifest: {args.run}/manifest.json")
+        say(f"manifest: {args.run}/manifest.json")
+    emit_json(args, {"command": "frames", "frames": s["frames"], "names": list(fs.names), "train": [int(i) for i in train],
+                     "test": [int(i) for i in test], "transform": t.to_dict(), "contact_sheet": str(args.out),
+                     "manifest": str(Path(args.run) / "manifest.json") if args.run else None})
     return 0

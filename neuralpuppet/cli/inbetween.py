@@ -6,6 +6,9 @@ import argparse
 import sys
 from pathlib import Path
 
+from neuralpuppet.cli.options import (add_device_option, add_json_option, add_out_folder,
+                                      claim_out_folder, emit_json, written_files)
+
 from neuralpuppet.deform.fit_settings import add_fit_options, fit_settings
 
 from neuralpuppet.cli.fit import add_wild_options, refuse_wild_options
@@ -22,7 +25,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("run", type=Path, help="run folder from `neuralpuppet train`")
     p.add_argument("keyframes", type=Path, nargs="+", help="two or more keyframe images, in order")
     p.add_argument("--steps", type=int, default=8, help="in-between frames per pair of keyframes (default 8)")
-    p.add_argument("--out", type=Path, required=True, help="output folder")
+    add_out_folder(p, "output folder")
     p.add_argument("--format", default="png,gif,mp4,sheet",
                    help="comma-separated subset of png,gif,mp4,sheet (default all; the contact sheet is always written)")
     p.add_argument("--fps", type=float, default=12.0, help="frame rate of the GIF, MP4 and sprite JSON (default 12)")
@@ -30,11 +33,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="pingpong (default): A..B..A, looping; repeat: A..B, looping; none: A..B once")
     p.add_argument("--size", type=int, default=None, help="output side in pixels (default the canvas), rendered from the vertices")
     p.add_argument("--frames", choices=("auto", "rendered", "generated"), default="auto",
-                   help="export the refined frames (auto: when the run has a refinement stage) or the renderings")
+                   help="export the refined frames or the renderings (default auto: the refined ones when the run has a refinement stage)")
     p.add_argument("--no-nearest", action="store_true", help="skip the nearest-training-frame search")
     add_fit_options(p)
-    p.add_argument("--device", default="cpu")
+    add_device_option(p)
     add_wild_options(p, "KEYFRAMES")
+    add_json_option(p)
     p.set_defaults(func=run)
     return p
 
@@ -122,6 +126,8 @@ def run(args) -> int:
             raise InputError("--format mp4 needs ffmpeg: pip install imageio-ffmpeg")
         formats.remove("mp4")
         print("warning: ffmpeg not available (pip install imageio-ffmpeg): no MP4 written", file=sys.stderr)
+    fit = fit_settings(args)
+    claim_out_folder(args)
     pipe = Pipeline(args.run, device=args.device)
     model = pipe.model
     S = model.canvas_size
@@ -146,12 +152,11 @@ def run(args) -> int:
         images, _ = to_tensor(frames)
         train_idx = torch.as_tensor(manifest.train, dtype=torch.long)
         train_x = images[train_idx]
-    res = inbetween(pipe, x, args.steps, train_x, train_idx, masks=None if wild else key_masks, fit=fit_settings(args))
+    res = inbetween(pipe, x, args.steps, train_x, train_idx, masks=None if wild else key_masks, fit=fit)
     want_gen = {"auto": None, "rendered": False, "generated": True}[args.frames]
     seq = sequence_rgba(model, res, args.size, want_gen)  # (T, H, W, 4)
     T = len(seq)
     out = args.out
-    out.mkdir(parents=True, exist_ok=True)
     bg255 = tuple(int(round(c * 255)) for c in model.background)
     written = []
     if "png" in formats:
@@ -212,4 +217,5 @@ def run(args) -> int:
         doc["frames"].append(rec)
     write_json(out / "inbetween.json", doc)
     print(f"{T} frames ({len(keys)} keyframes, {args.steps} in-betweens each): " + ", ".join(written), file=sys.stderr)
+    emit_json(args, {"command": "inbetween", "out": str(out), "frames": T, "files": written_files(out)})
     return 0

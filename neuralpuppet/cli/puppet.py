@@ -9,6 +9,7 @@ import time
 import warnings
 from pathlib import Path
 
+from neuralpuppet.cli.options import say
 from neuralpuppet.errors import InputError
 
 
@@ -105,13 +106,13 @@ def cmd_build(args: argparse.Namespace) -> int:
             _print_warnings(caught)
     with atomic_dir(out, force=args.force) as tmp:
         save_puppet(puppet, tmp)
-    print(
+    say(
         f"wrote {out}: {len(puppet.part_names)} parts, {puppet.num_vertices} vertices, {puppet.num_faces} triangles, "
         f"{len(puppet.joints)} joints ({time.perf_counter() - t0:.2f} s)"
     )
     sugg = puppet.meta.get("suggested_joints", [])
     if sugg:
-        print(f"suggested joints, not made (the parts also overlap there; add one with --joints FILE): "
+        say(f"suggested joints, not made (the parts also overlap there; add one with --joints FILE): "
               + ", ".join(f"{a}-{b}" for a, b in (j['parts'] for j in sugg)))
     return 0
 
@@ -128,7 +129,7 @@ def cmd_show(args: argparse.Namespace) -> int:
     if out.suffix.lower() != ".png":
         raise InputError(f"{out}: the preview is written as PNG; give a .png file name")
     write_image(out, preview(puppet, args.scale))
-    print(f"wrote {out}")
+    say(f"wrote {out}")
     return 0
 
 

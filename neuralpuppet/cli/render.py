@@ -6,6 +6,9 @@ import argparse
 import sys
 from pathlib import Path
 
+from neuralpuppet.cli.options import (add_device_option, add_json_option, add_out_folder,
+                                      claim_out_folder, emit_json, written_files)
+
 from neuralpuppet.deform.fit_settings import add_fit_options, fit_settings
 
 
@@ -18,11 +21,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("run", type=Path, help="run folder from `neuralpuppet train`")
     p.add_argument("images", type=Path, nargs="+", help="frames to fit and render")
     p.add_argument("--size", type=int, default=1024, help="output side in pixels, 32..2048 (default 1024)")
-    p.add_argument("--out", type=Path, required=True, help="output folder")
+    add_out_folder(p, "output folder")
     p.add_argument("--background", choices=("none", "run"), default="none",
                    help="none: transparent (default); run: the training frames' background colour")
-    p.add_argument("--device", default="cpu")
+    add_device_option(p)
     add_fit_options(p)
+    add_json_option(p)
     p.set_defaults(func=run)
     return p
 
@@ -40,18 +44,20 @@ def run(args) -> int:
 
     if not MIN_SIZE <= args.size <= MAX_SIZE:
         raise InputError(f"--size must lie in {MIN_SIZE}..{MAX_SIZE}, got {args.size}")
+    fit = fit_settings(args)
+    claim_out_folder(args)
     model = load_deformation_model(args.run, args.device)
     bg = None if args.background == "none" else model.background
-    args.out.mkdir(parents=True, exist_ok=True)
     Wa, Ha = model.puppet.atlas.shape[1], model.puppet.atlas.shape[0]
     written = []
     for i, path in enumerate(args.images):
         img = load_run_image(model, path)
-        v = fit_frames(model, img.image, img.mask, settings=fit_settings(args)).vertices
+        v = fit_frames(model, img.image, img.mask, settings=fit).vertices
         out = render_high_res(model, v, args.size, background=bg)[0]
         dst = args.out / f"{_safe_name(path, i)}_{args.size}.png"
         write_image(dst, out)
         written.append(dst)
     print(f"rendered {len(written)} frame(s) at {args.size} x {args.size} into {args.out} (texture detail is limited "
           f"by the {Wa} x {Ha} atlas)", file=sys.stderr)
+    emit_json(args, {"command": "render", "out": str(args.out), "size": args.size, "files": written_files(args.out)})
     return 0

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import time
 
+from neuralpuppet.cli.options import say
 from neuralpuppet.data.synth import BACKGROUNDS, EFFECTS
 
 
@@ -22,9 +23,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--size", type=int, default=128, help="side of the square frames in pixels (default 128)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--effects", default="", metavar="LIST",
-                   help=f"comma-separated appearance effects a warp cannot express: {','.join(EFFECTS)} (or all)")
+                   help=f"comma-separated appearance effects a warp cannot express: {','.join(EFFECTS)} (or all; default none)")
     p.add_argument("--background", choices=BACKGROUNDS, default="plain",
-                   help="plain (transparent RGBA frames), clutter (random shapes) or photo (textured gradient)")
+                   help="plain (transparent RGBA frames, the default), clutter (random shapes) or photo (textured gradient)")
     p.add_argument("--no-global-motion", action="store_true",
                    help="keep the torso in place (no global translation, rotation or scale per frame)")
     p.add_argument("--random-phases", action="store_true",
@@ -47,11 +48,11 @@ def run(args: argparse.Namespace) -> int:
     write_character(char, args.out, force=args.force)
     t2 = time.perf_counter()
     motions = {m: char.motions.count(m) for m in ("walk", "wave", "random")}
-    print(f"character: {len(char.part_names)} parts ({', '.join(char.part_names)}), "
+    say(f"character: {len(char.part_names)} parts ({', '.join(char.part_names)}), "
           f"{len(char.keypoint_names)} keypoints")
-    print(f"frames: {cfg.frames} at {cfg.size}x{cfg.size} ({', '.join(f'{v} {k}' for k, v in motions.items())}), "
+    say(f"frames: {cfg.frames} at {cfg.size}x{cfg.size} ({', '.join(f'{v} {k}' for k, v in motions.items())}), "
           f"effects: {', '.join(sorted(cfg.effects)) or 'none'}, background: {cfg.background}")
-    print(f"generated in {t1 - t0:.2f} s ({cfg.frames / max(t1 - t0, 1e-9):.0f} frames/s), written in {t2 - t1:.2f} s")
-    print(f"wrote {args.out} (build a puppet with: neuralpuppet puppet build --image {args.out}/reference.png "
+    say(f"generated in {t1 - t0:.2f} s ({cfg.frames / max(t1 - t0, 1e-9):.0f} frames/s), written in {t2 - t1:.2f} s")
+    say(f"wrote {args.out} (build a puppet with: neuralpuppet puppet build --image {args.out}/reference.png "
           f"--parts {args.out}/parts)")
     return 0

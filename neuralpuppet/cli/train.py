@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from neuralpuppet.cli.options import add_device_option, add_json_option, emit_json, written_files
+
 
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train the deformation (and refinement) networks on a character's frames",
@@ -15,20 +17,21 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--puppet", type=Path, help="puppet folder (from `neuralpuppet puppet build`); not needed with --resume or --stage refine")
     p.add_argument("--frames", type=Path, help="frames: a folder of images, a video / GIF, or a sprite sheet (with --sheet-grid)")
     p.add_argument("--out", type=Path, required=True, help="run folder")
-    p.add_argument("--stage", choices=("deform", "refine", "all"), default="deform")
+    p.add_argument("--stage", choices=("deform", "refine", "all"), default="deform",
+                   help="which network to train: deform (default), refine, or all (both in order)")
     p.add_argument("--size", type=int, default=128, help="square training canvas S (power of two, default 128)")
     p.add_argument("--steps", type=int, default=None, help="optimisation steps of the deformation stage (default 3000)")
     p.add_argument("--refine-steps", type=int, default=None, help="steps of the refinement stage")
-    p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--latent-dim", type=int, default=64)
+    p.add_argument("--batch-size", type=int, default=16, help="frames per optimisation step (default 16)")
+    p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate after warm-up (default 1e-3)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the weights, batches and split (default 0)")
+    p.add_argument("--latent-dim", type=int, default=64, help="size of the latent z (default 64)")
     p.add_argument("--no-part-rigid", action="store_true", help="decoder of free vertex offsets only, as in the paper")
-    p.add_argument("--mask-weight", type=float, default=1.0, help="weight of the coverage-mask term (0: off, as in the paper)")
-    p.add_argument("--preview-every", type=int, default=250)
-    p.add_argument("--checkpoint-every", type=int, default=250)
+    p.add_argument("--mask-weight", type=float, default=1.0, help="weight of the coverage-mask term (default 1; 0: off, as in the paper)")
+    p.add_argument("--preview-every", type=int, default=250, help="steps between preview PNGs (default 250)")
+    p.add_argument("--checkpoint-every", type=int, default=250, help="steps between checkpoints (default 250)")
     p.add_argument("--sheet-grid", default=None, help="cut FRAMES as a sprite sheet: ROWSxCOLS or cell:WxH")
-    p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    add_device_option(p)
     p.add_argument("--resume", action="store_true", help="continue a run from its last checkpoint")
     p.add_argument("--tensorboard", action="store_true", help="also log to RUN/tensorboard")
     p.add_argument("--search-at", default="0.3,0.5,0.7", metavar="F,F,...",
@@ -39,7 +42,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="per step, N training poses with each limb turned at random (up to --pose-degrees), "
                    "rendered, and the encoder taught to recover them (default 8; 0 for the paper's training "
                    "alone; not used --in-the-wild)")
-    p.add_argument("--pose-degrees", type=float, default=40.0, help="largest random limb turn of --pose-augment")
+    p.add_argument("--pose-degrees", type=float, default=40.0, help="largest random limb turn of --pose-augment, degrees (default 40)")
     p.add_argument("--keep-joints", action="store_true",
                    help="keep every joint of the puppet (default: at 30 %% of training the frames review them, and a "
                    "joint whose parts the fits show apart in more than 10 %% of the frames is released; RUN/joints.json)")
@@ -56,10 +59,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="per-frame boxes x,y,w,h in original pixels, one line per frame (text/CSV) or a JSON list")
     w.add_argument("--track", default=None, metavar="X,Y,W,H",
                    help="a box around the character on the first frame, tracked through the frames (OpenCV)")
-    w.add_argument("--tracker", choices=("csrt", "mil", "kcf"), default="csrt")
+    w.add_argument("--tracker", choices=("csrt", "mil", "kcf"), default="csrt",
+                   help="OpenCV tracker of --track (default csrt)")
     w.add_argument("--on-lost", choices=("stop", "last"), default="stop",
                    help="when the track is lost: stop with an error naming the frame (default), or keep the last box")
-    w.add_argument("--crop-margin", type=float, default=0.05, help="free border around the box in the canvas, fraction of S")
+    w.add_argument("--crop-margin", type=float, default=0.05, help="free border around the box in the canvas, fraction of S (default 0.05)")
+    add_json_option(p)
     p.set_defaults(func=run)
     return p
 
@@ -74,6 +79,52 @@ def _check_device(device: str) -> str:
     if not (device == "cpu" or device.startswith("cuda")):
         raise InputError(f"--device must be cpu or cuda, got {device!r}")
     return device
+
+
+def _check_options(args) -> None:
+    """Every numeric option, by its flag, before anything is loaded."""
+    import math
+
+    from neuralpuppet.errors import InputError
+
+    S = args.size
+    if S < 32 or S > 512 or S & (S - 1):
+        raise InputError(f"--size must be a power of two from 32 to 512, got {S}")
+    at_least_one = {"--steps": args.steps, "--refine-steps": args.refine_steps, "--batch-size": args.batch_size,
+                    "--latent-dim": args.latent_dim, "--preview-every": args.preview_every,
+                    "--checkpoint-every": args.checkpoint_every}
+    for flag, value in at_least_one.items():
+        if value is not None and value < 1:
+            raise InputError(f"{flag} must be at least 1, got {value}")
+    for flag, value in {"--pose-augment": args.pose_augment, "--pose-degrees": args.pose_degrees,
+                        "--mask-weight": args.mask_weight}.items():
+        if not (math.isfinite(value) and value >= 0):
+            raise InputError(f"{flag} must be >= 0, got {value}")
+    if not (math.isfinite(args.lr) and args.lr > 0):
+        raise InputError(f"--lr must be a positive number, got {args.lr}")
+    if not 0 <= args.crop_margin < 0.5:
+        raise InputError(f"--crop-margin must lie in [0, 0.5), got {args.crop_margin}")
+    if any(not 0.0 < f < 1.0 for f in _fractions(args.search_at)):
+        raise InputError(f"--search-at: fractions of training strictly between 0 and 1, got {args.search_at!r}")
+
+
+def _same_frames(run_dir: Path, frames) -> None:
+    """--resume with --frames: the frames must be the ones the run's manifest records."""
+    from neuralpuppet.data.split import read_manifest
+    from neuralpuppet.errors import InputError
+
+    man = read_manifest(run_dir)
+    if tuple(man.names) != tuple(frames.names):
+        extra = sorted(set(frames.names) - set(man.names))[:3]
+        missing = sorted(set(man.names) - set(frames.names))[:3]
+        raise InputError(f"--frames: {len(frames)} frames, but the run was trained on {len(man.names)} others "
+                         f"(new: {', '.join(extra) or '-'}; missing: {', '.join(missing) or '-'}); resume with the "
+                         "run's own frames or train a new run")
+    a, b = man.transform, frames.transform
+    if a.canvas_size != b.canvas_size or abs(a.scale - b.scale) > 1e-9 or max(
+            abs(a.offset[0] - b.offset[0]), abs(a.offset[1] - b.offset[1])) > 1e-6:
+        raise InputError("--frames: these frames fit into the canvas differently from the run's frames "
+                         f"(scale {b.scale:.4f} vs {a.scale:.4f}); resume with the run's own frames")
 
 
 def _model_and_train_config(args, size: int):
@@ -106,12 +157,10 @@ def _fractions(text: str) -> tuple[float, ...]:
         raise InputError(f"--search-at: comma-separated fractions of training, got {text!r}") from None
 
 
-def run_deform_stage(args) -> None:
-    import json
-
+def run_deform_stage(args):
     from neuralpuppet.data.frames import load_frames
     from neuralpuppet.deform.losses import LossWeights
-    from neuralpuppet.deform.train import CONFIG, train_deformation
+    from neuralpuppet.deform.train import CONFIG, read_run_config, train_deformation
     from neuralpuppet.errors import InputError
     from neuralpuppet.puppet.model import load_puppet
 
@@ -119,7 +168,7 @@ def run_deform_stage(args) -> None:
     frames_src = args.frames
     if not args.in_the_wild and (args.boxes is not None or args.track is not None):
         raise InputError("--boxes and --track need --in-the-wild")
-    saved = json.loads((run_dir / CONFIG).read_text()) if args.resume and (run_dir / CONFIG).exists() else None
+    saved = read_run_config(run_dir) if args.resume and (run_dir / CONFIG).exists() else None
     if args.in_the_wild or (saved is not None and "wild" in saved):
         return _run_wild_deform_stage(args, saved)
     if saved is not None:
@@ -131,7 +180,11 @@ def run_deform_stage(args) -> None:
             raise InputError("train needs --puppet DIR and --frames FRAMES")
         puppet = load_puppet(args.puppet)
         size = args.size
+    if saved is None:
+        _model_and_train_config(args, size)  # settings checked before the frames are read
     frames = load_frames(frames_src, canvas_size=size, sheet_grid=args.sheet_grid)
+    if saved is not None and args.frames is not None and (run_dir / "checkpoint.pt").exists():
+        _same_frames(run_dir, frames)
     summary = frames.summary()
     t = frames.transform
     sizes = ", ".join(f"{w}x{h}" for w, h in summary["source_sizes"])
@@ -146,6 +199,7 @@ def run_deform_stage(args) -> None:
     print(f"deformation stage: {result.steps} steps in {result.train_seconds:.0f} s, final loss "
           f"{last.get('total', float('nan')):.2f}; previews and checkpoint in {run_dir}", file=sys.stderr)
     _print_joints(result.model)
+    return result
 
 
 def _print_joints(model) -> None:
@@ -160,7 +214,7 @@ def _print_joints(model) -> None:
     print(out, file=sys.stderr)
 
 
-def _run_wild_deform_stage(args, saved) -> None:
+def _run_wild_deform_stage(args, saved):
     """--in-the-wild: crop the frames around their boxes, train on the crops with the masked losses."""
     from neuralpuppet.data.split import read_manifest
     from neuralpuppet.deform.losses import LossWeights
@@ -198,9 +252,10 @@ def _run_wild_deform_stage(args, saved) -> None:
     last = result.history[-1] if result.history else {}
     print(f"deformation stage (in the wild): {result.steps} steps in {result.train_seconds:.0f} s, final loss "
           f"{last.get('total', float('nan')):.2f}; previews and checkpoint in {run_dir}", file=sys.stderr)
+    return result
 
 
-def run_refine_stage(args) -> None:
+def run_refine_stage(args):
     from neuralpuppet.pipeline import train_refine_stage
     from neuralpuppet.refine.config import RefineConfig
 
@@ -211,12 +266,24 @@ def run_refine_stage(args) -> None:
                                 resume=args.resume and args.stage == "refine", progress=not args.quiet)
     print(f"refinement stage: {result.steps} steps; L1 of rendered {result.l1_rendered:.4f} -> generated "
           f"{result.l1_generated:.4f} on the training frames; previews in {args.out / 'refine'}", file=sys.stderr)
+    return result
 
 
 def run(args) -> int:
     _check_device(args.device)
+    _check_options(args)
+    doc = {"command": "train", "run": str(args.out)}
     if args.stage in ("deform", "all"):
-        run_deform_stage(args)
+        res = run_deform_stage(args)
+        P = res.model.puppet
+        doc["deform"] = {"steps": res.steps, "seconds": round(res.train_seconds, 2),
+                         "final_loss": (res.history[-1].get("total") if res.history else None),
+                         "released_joints": ["-".join(P.part_names[P.vertex_part[v]] for v in P.joints[j])
+                                             for j in res.model.released]}
     if args.stage in ("refine", "all"):
-        run_refine_stage(args)
+        res = run_refine_stage(args)
+        doc["refine"] = {"steps": res.steps, "seconds": round(res.seconds, 2), "l1_rendered": res.l1_rendered,
+                         "l1_generated": res.l1_generated}
+    doc["files"] = written_files(args.out)
+    emit_json(args, doc)
     return 0

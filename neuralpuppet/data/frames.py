@@ -30,9 +30,9 @@ from typing import Callable, Iterator, Sequence
 
 import cv2
 import numpy as np
-from PIL import Image, UnidentifiedImageError
 
 from neuralpuppet.errors import InputError
+from neuralpuppet.utils.io import UNREADABLE_IMAGE, ImageTooLarge, open_image
 
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".gif")
 
@@ -304,7 +304,7 @@ def _natural_key(name: str):
 
 def _read_still(path: Path) -> np.ndarray:
     """One image file as (H, W, 4) RGBA if it has transparency, else (H, W, 3) RGB."""
-    with Image.open(path) as im:
+    with open_image(path) as im:
         im.load()
         has_alpha = im.mode in ("RGBA", "LA", "PA", "La", "RGBa") or (im.mode == "P" and "transparency" in im.info) \
             or (im.mode in ("RGB", "L") and "transparency" in im.info)
@@ -323,10 +323,12 @@ def _scan_folder(folder: Path) -> list[Path]:
     good = []
     for p in _folder_files(folder):
         try:
-            with Image.open(p) as im:
+            with open_image(p) as im:
                 im.verify()
             good.append(p)
-        except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+        except ImageTooLarge as exc:
+            warnings.warn(f"skipped {exc}", FrameWarning, stacklevel=3)
+        except (InputError, *UNREADABLE_IMAGE) as exc:
             warnings.warn(f"{p}: skipped, not a readable image ({exc.__class__.__name__})", FrameWarning, stacklevel=3)
     if not good:
         raise InputError(f"{folder}: no readable image among its {len(_folder_files(folder))} file(s)")
@@ -337,7 +339,7 @@ def _iter_folder(files: list[Path]) -> Iterator[RawFrame]:
     for p in files:
         try:
             yield p.name, _read_still(p), (0, 0)
-        except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+        except UNREADABLE_IMAGE as exc:
             raise InputError(f"{p}: not a readable image ({exc.__class__.__name__}: {exc})") from None
 
 
@@ -370,7 +372,7 @@ def _cell_is_empty(cell: np.ndarray) -> bool:
 def _iter_sheet(path: Path, grid: SheetGrid) -> Iterator[RawFrame]:
     try:
         sheet = _read_still(path)
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+    except UNREADABLE_IMAGE as exc:
         raise InputError(f"{path}: not a readable image ({exc.__class__.__name__})") from None
     H, W = sheet.shape[:2]
     rows, cols, cw, ch = grid.cells(W, H, str(path))
@@ -409,9 +411,11 @@ def _make_source(source: Path, grid: SheetGrid | None) -> tuple[Callable[[], Ite
     if suffix in VIDEO_SUFFIXES:
         return (lambda: _iter_video(source)), "video"
     try:
-        with Image.open(source) as im:
+        with open_image(source) as im:
             im.verify()
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError):
+    except ImageTooLarge:
+        raise
+    except (InputError, *UNREADABLE_IMAGE):
         raise InputError(f"{source}: not a readable image or video (known video types: "
                          f"{', '.join(VIDEO_SUFFIXES)})") from None
     return (lambda: _iter_folder([source])), "image"

@@ -18,6 +18,8 @@ from __future__ import annotations
 import json
 import math
 import random
+import shutil
+import sys
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
@@ -35,7 +37,8 @@ from neuralpuppet.deform.model import DeformationNetwork, DeformConfig
 from neuralpuppet.errors import CheckpointError, InputError, TrainingError
 from neuralpuppet.puppet.model import Puppet, load_puppet, save_puppet
 from neuralpuppet.render.renderer import PuppetRenderer
-from neuralpuppet.utils.io import atomic_path, write_json
+from neuralpuppet.utils.io import atomic_path, load_tensors, sweep_temporaries, write_json
+from neuralpuppet.utils.signals import stop_between_steps
 
 CHECKPOINT = "checkpoint.pt"
 CONFIG = "config.json"
@@ -62,6 +65,10 @@ class TrainConfig:
             ``search_min_gain`` (relative), the found vertices become that frame's
             pseudo-target until the next search. Empty: off (the paper's training).
         search_steps: vertex steps after each of the search's two rounds.
+        search_min_steps: the fewest optimisation steps before a limb search or the joint
+            review: earlier, the network has fitted nothing worth searching from, and each
+            search costs as much as a few hundred steps; those planned earlier are skipped
+            (``train`` says so).
         search_min_gain: relative loss drop that makes a search result a pseudo-target.
         pseudo_weight: weight of the pseudo-target term, mean squared vertex distance in
             pixels of the 128 x 128 reference canvas (a frame whose arm is 36 px off adds
@@ -102,6 +109,7 @@ class TrainConfig:
     tensorboard: bool = False
     search_at: tuple[float, ...] = (0.3, 0.5, 0.7)
     search_steps: int = 30
+    search_min_steps: int = 100
     search_min_gain: float = 0.02
     pseudo_weight: float = 10.0
     pose_augment: int = 8
@@ -123,8 +131,8 @@ class TrainConfig:
         object.__setattr__(self, "search_at", tuple(float(f) for f in self.search_at))
         if any(not 0.0 < f < 1.0 for f in self.search_at):
             raise InputError(f"search_at: fractions of training strictly between 0 and 1, got {list(self.search_at)}")
-        if self.search_steps < 0 or self.pseudo_weight < 0 or self.search_min_gain < 0:
-            raise InputError("search_steps, search_min_gain and pseudo_weight must be >= 0")
+        if self.search_steps < 0 or self.pseudo_weight < 0 or self.search_min_gain < 0 or self.search_min_steps < 0:
+            raise InputError("search_steps, search_min_steps, search_min_gain and pseudo_weight must be >= 0")
         if self.release_at is not None and not 0.0 < self.release_at < 1.0:
             raise InputError(f"release_at: a fraction of training strictly between 0 and 1, got {self.release_at}")
         if self.release_gap_px <= 0 or not 0.0 <= self.release_fraction < 1.0:
@@ -134,14 +142,20 @@ class TrainConfig:
                 raise InputError(f"{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
 
     def release_step(self) -> int | None:
-        """The optimisation step (0-based) before which the joints are reviewed, or None."""
+        """The optimisation step (0-based) before which the joints are reviewed, or None
+        (also when that is before ``search_min_steps``)."""
         if self.release_at is None:
             return None
-        return max(1, int(round(self.release_at * self.steps)))
+        step = max(1, int(round(self.release_at * self.steps)))
+        return step if step >= self.search_min_steps else None
+
+    def planned_search_steps(self) -> list[int]:
+        """The steps ``search_at`` asks for, before ``search_min_steps`` is applied."""
+        return sorted({max(1, int(round(f * self.steps))) for f in self.search_at if int(round(f * self.steps)) < self.steps})
 
     def search_steps_at(self) -> list[int]:
         """The optimisation steps (0-based) before which the limb search runs."""
-        return sorted({max(1, int(round(f * self.steps))) for f in self.search_at if int(round(f * self.steps)) < self.steps})
+        return [s for s in self.planned_search_steps() if s >= self.search_min_steps]
 
     def lr_at(self, step: int) -> float:
         """Learning rate for optimisation step ``step`` (0-based): warm-up then cosine."""
@@ -150,6 +164,66 @@ class TrainConfig:
         t = (step - self.warmup_steps) / max(1, self.steps - self.warmup_steps)
         lo = self.lr * self.lr_final_fraction
         return lo + 0.5 * (self.lr - lo) * (1 + math.cos(math.pi * min(1.0, t)))
+
+
+def _check_fields(path: Path, section: str, cls, d: dict) -> None:
+    """Each known field of a saved settings section has its default's type (numbers finite)."""
+    import dataclasses
+
+    defaults = cls()
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise CheckpointError(f"{path}: invalid run config: {section} has unknown field(s) {', '.join(unknown)}")
+    optional = {f.name for f in dataclasses.fields(cls) if "None" in str(f.type)}
+    for name, value in d.items():
+        want = getattr(defaults, name)
+        if value is None and name in optional:
+            continue
+        if isinstance(want, bool):
+            ok = isinstance(value, bool)
+        elif isinstance(want, int):
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif isinstance(want, float):
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        else:
+            continue
+        if not ok:
+            raise CheckpointError(f"{path}: invalid run config: {section}.{name} is {value!r}, expected "
+                                  f"{'a finite number' if isinstance(want, float) and not isinstance(want, bool) else type(want).__name__}")
+
+
+def read_run_config(run_dir: str | Path) -> dict:
+    """``RUN/config.json``, checked: an object whose sections build the run's settings.
+
+    Raises:
+        CheckpointError: missing, not JSON, or a section that is missing, mistyped or invalid,
+            in one line naming the file and the field.
+    """
+    run_dir = Path(run_dir)
+    path = run_dir / CONFIG
+    if not path.exists():
+        raise CheckpointError(f"{run_dir}: not a training run (no {CONFIG})")
+    try:
+        cfg = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"{path}: corrupt run config ({exc})") from None
+    if not isinstance(cfg, dict):
+        raise CheckpointError(f"{path}: invalid run config: the top level is a {type(cfg).__name__}, not an object")
+    for key in ("model", "train", "loss", "transform"):
+        if not isinstance(cfg.get(key), dict):
+            raise CheckpointError(f"{path}: invalid run config: {key!r} is missing or not an object")
+    if not isinstance(cfg.get("puppet_hash"), str):
+        raise CheckpointError(f"{path}: invalid run config: 'puppet_hash' is missing or not a string")
+    _check_fields(path, "train", TrainConfig, cfg["train"])
+    _check_fields(path, "loss", LossWeights, cfg["loss"])
+    try:
+        DeformConfig.from_dict(cfg["model"])
+        CanvasTransform.from_dict(cfg["transform"])
+        LossWeights(**cfg["loss"])
+    except (TypeError, ValueError, KeyError) as exc:
+        raise CheckpointError(f"{path}: invalid run config ({exc.__class__.__name__}: {exc})") from None
+    return cfg
 
 
 def rest_in_canvas(puppet: Puppet, transform: CanvasTransform, source_size: tuple[int, int] | None) -> np.ndarray:
@@ -316,10 +390,7 @@ def load_checkpoint(run_dir: Path, puppet: Puppet, map_location="cpu") -> dict:
     path = Path(run_dir) / CHECKPOINT
     if not path.exists():
         raise CheckpointError(f"{path}: no checkpoint (was the run trained?)")
-    try:
-        state = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:  # torch raises many types for a truncated / foreign file
-        raise CheckpointError(f"{path}: cannot read checkpoint ({exc.__class__.__name__}: {exc})") from None
+    state = load_tensors(path, map_location)
     if not isinstance(state, dict) or state.get("format") != "neuralpuppet.deform.checkpoint":
         raise CheckpointError(f"{path}: not a neuralpuppet deformation checkpoint")
     if state["puppet_hash"] != puppet.content_hash():
@@ -431,16 +502,28 @@ def train_deformation(
     from neuralpuppet.deform.preview import write_loss_plot, write_preview
 
     run_dir = Path(run_dir)
+    if resume and run_dir.is_dir():
+        sweep_temporaries(run_dir, (CHECKPOINT,))  # a write killed half-way leaves its temporary file
     has_ckpt = (run_dir / CHECKPOINT).exists()
     if run_dir.exists() and any(run_dir.iterdir()) and not resume:
-        raise TrainingError(f"{run_dir}: run folder exists; pass --resume to continue it or choose another --out")
-    if resume and not has_ckpt:
-        if run_dir.exists() and any(run_dir.iterdir()):
-            raise TrainingError(f"{run_dir}: --resume given but the folder holds no checkpoint")
-        resume = False
+        hint = "continue it" if has_ckpt else "start it again (it holds no checkpoint yet)"
+        raise TrainingError(f"{run_dir}: run folder exists; pass --resume to {hint} or choose another --out")
+    restart = resume and not has_ckpt and run_dir.exists() and any(run_dir.iterdir())
     S = frames.canvas_size
+    if restart:  # stopped before its first checkpoint: start again, with its settings if they were written
+        print(f"note: {run_dir} holds no checkpoint yet (stopped before its first one): starting it again",
+              file=sys.stderr)
+        if (run_dir / CONFIG).exists() and train_config is None:
+            saved = read_run_config(run_dir)
+            model_config = model_config or DeformConfig.from_dict(saved["model"])
+            train_config = TrainConfig(**saved["train"])
+            loss_weights = loss_weights or LossWeights(**saved["loss"])
+        for child in run_dir.iterdir():
+            shutil.rmtree(child) if child.is_dir() else child.unlink()
+    if resume and not has_ckpt:
+        resume = False
     if resume:
-        saved = json.loads((run_dir / CONFIG).read_text())
+        saved = read_run_config(run_dir)
         model_config = DeformConfig.from_dict(saved["model"])
         # runs written before the limb search or the pose augmentation existed did without them: keep them so
         train_config = TrainConfig(**{"search_at": (), "pose_augment": 0, "release_at": None, **saved["train"],
@@ -537,6 +620,10 @@ def train_deformation(
     net.train()
     step = start
     search_steps = train_config.search_steps_at()
+    skipped = [s for s in train_config.planned_search_steps() if s not in search_steps]
+    if skipped and start == 0:
+        print(f"note: limb search skipped at step(s) {', '.join(map(str, skipped))}: fewer than "
+              f"{train_config.search_min_steps} steps before it (train longer, or --search-at none)", file=sys.stderr)
     row_of = torch.full((len(frames),), -1, dtype=torch.long)
     row_of[train_t] = torch.arange(len(train_t))
     n_pose = min(train_config.pose_augment, train_config.batch_size)
@@ -552,101 +639,106 @@ def train_deformation(
             tensors = {"pseudo_targets": pseudo["targets"].cpu(), "pseudo_active": pseudo["active"].cpu()}
         save_checkpoint(run_dir, model, optimizer, done, history, gen, extra=extra, tensors=tensors)
 
-    for step in bar:
-        for g in optimizer.param_groups:
-            g["lr"] = train_config.lr_at(step)
-        history_note = {}
-        found = None
-        if step in search_steps:
-            net.eval()
-            found = _search_pseudo_targets(model, images[train_t], masks[train_t], train_config)
-            net.train()
-            nxt = [s_ for s_ in search_steps if s_ > step]
-            pseudo = {"targets": found["targets"], "active": found["active"], "from": step,
-                      "to": nxt[0] if nxt else train_config.steps}
-            msg = (f"limb search at step {step}: {found['improved']} of {len(train_t)} training frames improved "
-                   f"(mean loss {found['before']:.1f} -> {found['after']:.1f}) in {found['seconds']:.0f} s")
-            if progress:
-                bar.write(msg)
-            history_note.update({"search_step": step, "search_improved": found["improved"],
-                                 "search_loss_before": found["before"], "search_loss_after": found["after"],
-                                 "search_seconds": found["seconds"]})
-        if release_step is not None and step >= release_step and not reviewed and len(puppet.joints):
-            # from the search's fits where it just ran (the best hinged explanation of each frame)
-            net.eval()
-            review = _review_joints(model, images[train_t], masks[train_t], train_config,
-                                    None if found is None else found["targets"])
-            net.train()
-            reviewed = True
-            model.release(review.released)
-            write_json(run_dir / JOINTS_FILE, review.to_json(puppet))
-            names = [f"{puppet.part_names[puppet.vertex_part[p]]}-{puppet.part_names[puppet.vertex_part[q]]}"
-                     for p, q in np.asarray(puppet.joints)[list(review.released)]]
-            msg = (f"joints at step {step}: kept {len(puppet.joints) - len(review.released)} of {len(puppet.joints)}"
-                   + (f", released {', '.join(names)} (the frames show those parts apart)" if names else ""))
-            if progress:
-                bar.write(msg)
-            history_note["released_joints"] = list(model.released)
-        pick = train_t[torch.randint(len(train_t), (min(train_config.batch_size, len(train_t)),), generator=gen)]
-        x, m = images[pick], masks[pick]
-        has_pseudo = pseudo["targets"] is not None and step < pseudo["to"]
-        if has_pseudo:
-            rows = row_of[pick].to(pseudo["targets"].device)
-            act = pseudo["active"][rows]  # (B,)
-        verts = net(x)
-        if n_pose:
-            # pose augmentation: the first n_pose frames' poses (their pseudo-target where they
-            # have one, else the network's fit as it stands), limbs turned at random, rendered
-            with torch.no_grad():
-                base = verts[:n_pose].detach()
-                if has_pseudo:
-                    base = torch.where(act[:n_pose, None, None], pseudo["targets"][rows[:n_pose]], base)
-                pose_v = random_poses(base, model.kinematic_tree(), train_config.pose_limb_degrees,
-                                      train_config.pose_global_degrees,
-                                      train_config.pose_shift, gen, vertex_part=puppet.vertex_part)
-                pose_x = model.render(pose_v).rgba[:, :3].clamp(0, 1)
-            if step == 0:
-                write_pose_sheet(run_dir / "pose_augment.png", x[:n_pose], pose_x)
-            pose_pred = net(pose_x)
-        terms = model.loss(verts, x, m, progress=step / train_config.steps)
-        if has_pseudo:
-            decay = 1.0 - (step - pseudo["from"]) / max(1, pseudo["to"] - pseudo["from"])
-            d2 = _reference_px2(verts, pseudo["targets"][rows])
-            terms.pseudo = train_config.pseudo_weight * decay * (act.to(verts.dtype) * d2).mean()
-            terms.total = terms.total + terms.pseudo
-        if n_pose:
-            terms.pose = train_config.pose_weight * _reference_px2(pose_pred, pose_v).mean()
-            terms.total = terms.total + terms.pose
-        if not torch.isfinite(terms.total):
-            raise TrainingError(
-                f"loss became {float(terms.total.detach())} at step {step + 1} ({terms.items()}); "
-                f"last good checkpoint: {last_good}. Try a lower --lr."
-            )
-        optimizer.zero_grad(set_to_none=True)
-        terms.total.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), train_config.grad_clip)
-        optimizer.step()
-        rec = {"step": step + 1, "lr": optimizer.param_groups[0]["lr"], **terms.items(), **history_note,
-               "seconds": prior_seconds + time.perf_counter() - t0}
-        history.append(rec)
-        bar.set_postfix(total=f"{rec['total']:.1f}", rec=f"{rec['rec']:.1f}", reg=f"{rec['reg']:.2e}",
-                        joints=f"{rec['joints']:.2e}", **{k: f"{rec[k]:.1f}" for k in ("pseudo", "pose") if k in rec},
-                        refresh=False)
-        if writer is not None:
-            for k in ("total", "rec", "reg", "joints", "mask", "lr", "pseudo", "pose"):
-                if k in rec:
-                    writer.add_scalar(f"deform/{k}", rec[k], step + 1)
-        done = step + 1
-        if done % train_config.checkpoint_every == 0 or done == end:
-            save(done)
-            last_good = str(run_dir / CHECKPOINT)
-        if done % train_config.preview_every == 0 or done == train_config.steps:
-            net.eval()
-            write_preview(model, images, masks, train_idx, test_idx, run_dir / "preview_latest.png", step=done)
-            write_loss_plot(history, run_dir / "losses.png")
-            if on_preview is not None:
-                on_preview(model, done)
-            net.train()
+    with stop_between_steps() as stop:
+        for step in bar:
+            for g in optimizer.param_groups:
+                g["lr"] = train_config.lr_at(step)
+            history_note = {}
+            found = None
+            if step in search_steps:
+                net.eval()
+                found = _search_pseudo_targets(model, images[train_t], masks[train_t], train_config)
+                net.train()
+                nxt = [s_ for s_ in search_steps if s_ > step]
+                pseudo = {"targets": found["targets"], "active": found["active"], "from": step,
+                          "to": nxt[0] if nxt else train_config.steps}
+                msg = (f"limb search at step {step}: {found['improved']} of {len(train_t)} training frames improved "
+                       f"(mean loss {found['before']:.1f} -> {found['after']:.1f}) in {found['seconds']:.0f} s")
+                if progress:
+                    bar.write(msg)
+                history_note.update({"search_step": step, "search_improved": found["improved"],
+                                     "search_loss_before": found["before"], "search_loss_after": found["after"],
+                                     "search_seconds": found["seconds"]})
+            if release_step is not None and step >= release_step and not reviewed and len(puppet.joints):
+                # from the search's fits where it just ran (the best hinged explanation of each frame)
+                net.eval()
+                review = _review_joints(model, images[train_t], masks[train_t], train_config,
+                                        None if found is None else found["targets"])
+                net.train()
+                reviewed = True
+                model.release(review.released)
+                write_json(run_dir / JOINTS_FILE, review.to_json(puppet))
+                names = [f"{puppet.part_names[puppet.vertex_part[p]]}-{puppet.part_names[puppet.vertex_part[q]]}"
+                         for p, q in np.asarray(puppet.joints)[list(review.released)]]
+                msg = (f"joints at step {step}: kept {len(puppet.joints) - len(review.released)} of {len(puppet.joints)}"
+                       + (f", released {', '.join(names)} (the frames show those parts apart)" if names else ""))
+                if progress:
+                    bar.write(msg)
+                history_note["released_joints"] = list(model.released)
+            pick = train_t[torch.randint(len(train_t), (min(train_config.batch_size, len(train_t)),), generator=gen)]
+            x, m = images[pick], masks[pick]
+            has_pseudo = pseudo["targets"] is not None and step < pseudo["to"]
+            if has_pseudo:
+                rows = row_of[pick].to(pseudo["targets"].device)
+                act = pseudo["active"][rows]  # (B,)
+            verts = net(x)
+            if n_pose:
+                # pose augmentation: the first n_pose frames' poses (their pseudo-target where they
+                # have one, else the network's fit as it stands), limbs turned at random, rendered
+                with torch.no_grad():
+                    base = verts[:n_pose].detach()
+                    if has_pseudo:
+                        base = torch.where(act[:n_pose, None, None], pseudo["targets"][rows[:n_pose]], base)
+                    pose_v = random_poses(base, model.kinematic_tree(), train_config.pose_limb_degrees,
+                                          train_config.pose_global_degrees,
+                                          train_config.pose_shift, gen, vertex_part=puppet.vertex_part)
+                    pose_x = model.render(pose_v).rgba[:, :3].clamp(0, 1)
+                if step == 0:
+                    write_pose_sheet(run_dir / "pose_augment.png", x[:n_pose], pose_x)
+                pose_pred = net(pose_x)
+            terms = model.loss(verts, x, m, progress=step / train_config.steps)
+            if has_pseudo:
+                decay = 1.0 - (step - pseudo["from"]) / max(1, pseudo["to"] - pseudo["from"])
+                d2 = _reference_px2(verts, pseudo["targets"][rows])
+                terms.pseudo = train_config.pseudo_weight * decay * (act.to(verts.dtype) * d2).mean()
+                terms.total = terms.total + terms.pseudo
+            if n_pose:
+                terms.pose = train_config.pose_weight * _reference_px2(pose_pred, pose_v).mean()
+                terms.total = terms.total + terms.pose
+            if not torch.isfinite(terms.total):
+                raise TrainingError(
+                    f"loss became {float(terms.total.detach())} at step {step + 1} ({terms.items()}); "
+                    f"last good checkpoint: {last_good}. Try a lower --lr."
+                )
+            optimizer.zero_grad(set_to_none=True)
+            terms.total.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), train_config.grad_clip)
+            optimizer.step()
+            rec = {"step": step + 1, "lr": optimizer.param_groups[0]["lr"], **terms.items(), **history_note,
+                   "seconds": prior_seconds + time.perf_counter() - t0}
+            history.append(rec)
+            bar.set_postfix(total=f"{rec['total']:.1f}", rec=f"{rec['rec']:.1f}", reg=f"{rec['reg']:.2e}",
+                            joints=f"{rec['joints']:.2e}", **{k: f"{rec[k]:.1f}" for k in ("pseudo", "pose") if k in rec},
+                            refresh=False)
+            if writer is not None:
+                for k in ("total", "rec", "reg", "joints", "mask", "lr", "pseudo", "pose"):
+                    if k in rec:
+                        writer.add_scalar(f"deform/{k}", rec[k], step + 1)
+            done = step + 1
+            if done % train_config.checkpoint_every == 0 or done == end or stop:
+                save(done)
+                last_good = str(run_dir / CHECKPOINT)
+            if stop:
+                print(f"stopped at step {done} of {train_config.steps} ({stop.name}); checkpoint written: "
+                      f"train --out {run_dir} --resume continues", file=sys.stderr)
+                raise KeyboardInterrupt
+            if done % train_config.preview_every == 0 or done == train_config.steps:
+                net.eval()
+                write_preview(model, images, masks, train_idx, test_idx, run_dir / "preview_latest.png", step=done)
+                write_loss_plot(history, run_dir / "losses.png")
+                if on_preview is not None:
+                    on_preview(model, done)
+                net.train()
     bar.close()
     if writer is not None:
         writer.close()
@@ -662,10 +754,7 @@ def load_deformation_model(run_dir: str | Path, device: str = "cpu") -> Deformat
         CheckpointError: missing, corrupt or foreign files.
     """
     run_dir = Path(run_dir)
-    cfg_path = run_dir / CONFIG
-    if not cfg_path.exists():
-        raise CheckpointError(f"{run_dir}: not a training run (no {CONFIG})")
-    cfg = json.loads(cfg_path.read_text())
+    cfg = read_run_config(run_dir)
     puppet = load_puppet(run_dir / "puppet")
     if cfg.get("puppet_hash") != puppet.content_hash():
         raise CheckpointError(f"{run_dir}: the run's puppet folder does not match the puppet it was trained with")

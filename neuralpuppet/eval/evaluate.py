@@ -368,6 +368,7 @@ def evaluate_run(run_dir: str | Path, frames: str | Path | None = None, ground_t
     from neuralpuppet.data.frames import to_tensor
     from neuralpuppet.data.split import read_manifest
     from neuralpuppet.deform.preview import to_uint8
+    from neuralpuppet.deform.train import read_run_config
     from neuralpuppet.eval.baselines import flow as flowlib
     from neuralpuppet.pipeline import Pipeline, render_fits
 
@@ -386,7 +387,7 @@ def evaluate_run(run_dir: str | Path, frames: str | Path | None = None, ground_t
         raise InputError(f"frames load on a {S} canvas but the run's model expects {model.canvas_size}")
     if len(manifest.test) == 0:
         raise InputError(f"{run_dir}: the run's test split is empty")
-    cfg = json.loads((run_dir / "config.json").read_text())
+    cfg = read_run_config(run_dir)
     bg = tuple(int(c) for c in fs.background)
     ref_img = reference_on_canvas(model.puppet, model.transform, model.source_size, bg)
     excluded = excluded_test_frames(manifest, fs, ref_img)

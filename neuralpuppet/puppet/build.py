@@ -108,7 +108,8 @@ class BuildSettings:
             (self.canvas_edge_px > 0 and math.isfinite(self.canvas_edge_px), f"--canvas-edge must be > 0 pixels, got {self.canvas_edge_px}"),
             (16 <= self.canvas_size <= 4096, f"--canvas-size must lie in [16, 4096], got {self.canvas_size}"),
             (self.joint_rule in JOINT_RULES, f"--joint-rule must be one of {', '.join(JOINT_RULES)}, got {self.joint_rule!r}"),
-            (self.target_vertices is None or self.target_vertices >= 3, f"--target-vertices must be >= 3, got {self.target_vertices}"),
+            (self.target_vertices is None or 3 <= self.target_vertices <= MAX_VERTICES,
+             f"--target-vertices must lie in 3..{MAX_VERTICES}, got {self.target_vertices}"),
             (20 <= self.min_angle_deg <= 30, f"--min-angle must lie in [20, 30] degrees, got {self.min_angle_deg}"),
             (0 <= self.subdivide <= 4, f"--subdivide must lie in [0, 4], got {self.subdivide}"),
             (self.triangulator in BACKENDS, f"--triangulator must be one of {', '.join(BACKENDS)}, got {self.triangulator!r}"),
@@ -214,6 +215,40 @@ def build_puppet_from_masks(
     return build_puppet(from_arrays(ref, parts, textures), settings, joints)
 
 
+#: the most vertices a puppet may have: 20000 (a 128 px training canvas shows about 2000 at
+#: its default density; meshing far more takes minutes and gigabytes and the network cannot use them)
+MAX_VERTICES = 20000
+
+
+def estimated_vertices(masks: list[np.ndarray], edge_px: float, subdivide: int = 0) -> int:
+    """About how many vertices meshing ``masks`` with edges of ``edge_px`` gives, before meshing.
+
+    A mesh of near-equilateral triangles of side h has 2 / (sqrt(3) h^2) vertices per unit
+    area (each vertex is shared by six triangles of area sqrt(3) h^2 / 4), plus the outline's
+    vertices, one per h of perimeter (the perimeter is bounded by the mask's boundary pixels).
+    The refinement splits every edge longer than the target, so edges come out at about 3/4
+    of it on average: the interior term is scaled by (4/3)^2.
+    """
+    total = 0.0
+    for m in masks:
+        m = np.asarray(m, dtype=bool)
+        area = float(m.sum())
+        boundary = float(np.count_nonzero(m[1:, :] != m[:-1, :]) + np.count_nonzero(m[:, 1:] != m[:, :-1]))
+        total += (16.0 / 9.0) * 2.0 * area / (math.sqrt(3.0) * edge_px ** 2) + boundary / edge_px
+    return int(total * 4 ** subdivide)
+
+
+def _check_vertex_estimate(masks: list[np.ndarray], edge_px: float, subdivide: int) -> None:
+    n = estimated_vertices(masks, edge_px, subdivide)
+    if n > MAX_VERTICES:
+        area = sum(float(np.asarray(m, bool).sum()) for m in masks)
+        # the edge length at which the interior alone would give MAX_VERTICES / 2
+        suggest = math.sqrt((16.0 / 9.0) * 2.0 * area * 4 ** subdivide / (math.sqrt(3.0) * MAX_VERTICES / 2))
+        raise InputError(f"these parts meshed with {edge_px:.3g} px edges would give about {n} vertices, more than the "
+                         f"{MAX_VERTICES} a puppet may have; use --edge-length {math.ceil(suggest)} or more, "
+                         "--target-vertices N, or the default density (no --edge-length)")
+
+
 def build_puppet(
     source: PartSource,
     settings: BuildSettings | None = None,
@@ -277,6 +312,9 @@ def build_puppet(
     # the mesh density follows the training canvas (BuildSettings.canvas_edge_px)
     px_scale = canvas_pixel_size(masks, settings.canvas_size) if settings.target_edge_px is None else 1.0
     h = settings.target_edge_px if settings.target_edge_px is not None else settings.canvas_edge_px * px_scale
+
+    if not settings.target_vertices:
+        _check_vertex_estimate(masks, h, settings.subdivide)
 
     # 2. polygons and joints
     polys = [_part_polygon(m, settings.simplify_px * px_scale) for m in masks]

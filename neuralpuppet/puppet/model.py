@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, FiniteFloat, NonNegativeInt, PositiveInt, ValidationError
 
 from neuralpuppet.errors import PuppetError
 from neuralpuppet.utils.io import read_image, write_image, write_json
@@ -74,13 +75,40 @@ class Puppet:
             (self.joints.ndim == 2 and self.joints.shape[1] == 2, f"joints must be (J, 2), got {self.joints.shape}"),
             (self.atlas.ndim == 3 and self.atlas.shape[2] == 4, f"atlas must be (Ha, Wa, 4), got {self.atlas.shape}"),
         ]
+        W, H = self.image_size
+        checks += [
+            (W > 0 and H > 0, f"image_size must be positive, got {W} x {H}"),
+            (len(self.part_names) > 0, "a puppet needs at least one part"),
+            (len(set(self.part_names)) == len(self.part_names), f"part names must be unique, got {list(self.part_names)}"),
+            (bool(np.isfinite(self.vertices).all()), "vertices must be finite numbers (found NaN or infinity)"),
+            (bool(np.isfinite(self.uvs).all()), "uvs must be finite numbers (found NaN or infinity)"),
+        ]
         for ok, msg in checks:
             if not ok:
                 raise PuppetError(msg)
-        if len(self.faces) and (self.faces.min() < 0 or self.faces.max() >= V):
+        if V:  # a vertex far outside the frame is a corrupt file, not a drawing
+            lo, hi = self.vertices.min(0), self.vertices.max(0)
+            size = np.array([W, H], np.float64)
+            if (lo < -size).any() or (hi > 2 * size).any():
+                raise PuppetError(f"vertices lie outside the reference frame ({W} x {H}): x in [{lo[0]:.4g}, "
+                                  f"{hi[0]:.4g}], y in [{lo[1]:.4g}, {hi[1]:.4g}]")
+        if not len(self.faces):
+            raise PuppetError("the puppet has no triangles (faces is empty)")
+        if self.faces.min() < 0 or self.faces.max() >= V:
             raise PuppetError(f"face indices must lie in [0, {V}), got [{self.faces.min()}, {self.faces.max()}]")
         if V and (self.vertex_part.min() < 0 or self.vertex_part.max() >= len(self.part_names)):
             raise PuppetError("vertex_part holds an index outside part_names")
+        empty = sorted(set(range(len(self.part_names))) - set(self.vertex_part[self.faces[:, 0]].tolist()))
+        if empty:
+            raise PuppetError(f"part(s) without triangles: {', '.join(self.part_names[k] for k in empty)}")
+        if len(self.joints):
+            if self.joints.min() < 0 or self.joints.max() >= V:
+                raise PuppetError(f"joint vertex indices must lie in [0, {V}), got "
+                                  f"[{self.joints.min()}, {self.joints.max()}]")
+            same = np.nonzero(self.vertex_part[self.joints[:, 0]] == self.vertex_part[self.joints[:, 1]])[0]
+            if len(same):
+                raise PuppetError(f"joint {int(same[0])} joins two vertices of the same part "
+                                  f"({self.part_names[self.vertex_part[self.joints[same[0], 0]]]})")
 
     # ---- derived quantities -------------------------------------------------------------
     @property
@@ -138,6 +166,36 @@ def save_puppet(puppet: Puppet, folder: str | Path) -> Path:
     return folder
 
 
+class PuppetFile(BaseModel):
+    """The schema of ``puppet.json`` (checked before any array is built).
+
+    Strict JSON types: a vertex is two finite numbers, a face three vertex indices, sizes
+    are positive; ranges between arrays (indices < V, a face per part) are checked by
+    :class:`Puppet` itself.
+    """
+
+    model_config = ConfigDict(strict=True, extra="ignore")
+
+    format: str
+    version: int
+    image_size: tuple[PositiveInt, PositiveInt]
+    parts: list[str]
+    vertices: list[tuple[FiniteFloat, FiniteFloat]]
+    faces: list[tuple[NonNegativeInt, NonNegativeInt, NonNegativeInt]]
+    uvs: list[tuple[FiniteFloat, FiniteFloat]]
+    vertex_part: list[NonNegativeInt]
+    joints: list[tuple[NonNegativeInt, NonNegativeInt]]
+    meta: dict = {}
+
+
+def _schema_error(path: Path, exc: ValidationError) -> PuppetError:
+    """One line: the first problem of the file (where and what), and how many there were."""
+    first = exc.errors()[0]
+    where = ".".join(str(k) for k in first["loc"]) or "the top level"
+    more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
+    return PuppetError(f"{path}: invalid puppet file: {where}: {first['msg']}{more}")
+
+
 def load_puppet(folder: str | Path) -> Puppet:
     """Load a puppet folder written by :func:`save_puppet`.
 
@@ -151,9 +209,12 @@ def load_puppet(folder: str | Path) -> Puppet:
     if not meta_path.exists():
         raise PuppetError(f"{folder}: not a puppet folder (no puppet.json)")
     try:
-        doc = json.loads(meta_path.read_text())
+        text = meta_path.read_text()
+        doc = json.loads(text)
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise PuppetError(f"{meta_path}: corrupt puppet file ({exc})") from None
+    if not isinstance(doc, dict):
+        raise PuppetError(f"{meta_path}: invalid puppet file: the top level is a {type(doc).__name__}, not an object")
     if doc.get("format") != "neuralpuppet.puppet":
         raise PuppetError(f"{meta_path}: not a neuralpuppet puppet file")
     if doc.get("version") != PUPPET_FORMAT_VERSION:
@@ -162,17 +223,21 @@ def load_puppet(folder: str | Path) -> Puppet:
             f"(this neuralpuppet reads version {PUPPET_FORMAT_VERSION}); rebuild it with `neuralpuppet puppet build`"
         )
     try:
+        f = PuppetFile.model_validate_json(text)
+    except ValidationError as exc:
+        raise _schema_error(meta_path, exc) from None
+    try:
         return Puppet(
-            part_names=tuple(doc["parts"]),
-            vertices=np.asarray(doc["vertices"], dtype=np.float64).reshape(-1, 2),
-            faces=np.asarray(doc["faces"], dtype=np.int64).reshape(-1, 3),
-            uvs=np.asarray(doc["uvs"], dtype=np.float64).reshape(-1, 2),
-            vertex_part=np.asarray(doc["vertex_part"], dtype=np.int64).reshape(-1),
-            joints=np.asarray(doc["joints"], dtype=np.int64).reshape(-1, 2),
+            part_names=tuple(f.parts),
+            vertices=np.asarray(f.vertices, dtype=np.float64).reshape(-1, 2),
+            faces=np.asarray(f.faces, dtype=np.int64).reshape(-1, 3),
+            uvs=np.asarray(f.uvs, dtype=np.float64).reshape(-1, 2),
+            vertex_part=np.asarray(f.vertex_part, dtype=np.int64).reshape(-1),
+            joints=np.asarray(f.joints, dtype=np.int64).reshape(-1, 2),
             atlas=read_image(folder / "atlas.png", "RGBA"),
             reference=read_image(folder / "reference.png", "RGBA"),
-            image_size=(int(doc["image_size"][0]), int(doc["image_size"][1])),
-            meta=doc.get("meta", {}),
+            image_size=(int(f.image_size[0]), int(f.image_size[1])),
+            meta=f.meta,
         )
-    except KeyError as exc:
-        raise PuppetError(f"{meta_path}: missing field {exc}") from None
+    except PuppetError as exc:
+        raise PuppetError(f"{meta_path}: invalid puppet file: {exc}") from None

@@ -34,10 +34,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from PIL import Image, UnidentifiedImageError
+from PIL import Image
 
 from neuralpuppet.errors import InputError
-from neuralpuppet.utils.io import IMAGE_SUFFIXES, atomic_path, read_image
+from neuralpuppet.utils.io import (IMAGE_SUFFIXES, MAX_IMAGE_PIXELS, UNREADABLE_IMAGE, ImageTooLarge, atomic_path,
+                                   open_image, read_image)
 
 LAYERED_SUFFIXES = (".psd", ".psb", ".ora")
 DEFAULT_BACKGROUND_COLOURS = ((0, 0, 0), (255, 255, 255))
@@ -384,6 +385,9 @@ def read_psd(path: Path) -> PartSource:
     except Exception as exc:  # psd-tools raises many types on a corrupt file
         raise InputError(f"{path}: not a readable PSD file ({exc.__class__.__name__}: {exc})") from None
     H, W = psd.height, psd.width
+    if W * H > MAX_IMAGE_PIXELS:
+        raise ImageTooLarge(f"{path}: image is {W} x {H} pixels ({W * H / 1e6:.0f} megapixels), more than the "
+                            f"{MAX_IMAGE_PIXELS / 1e6:.0f} megapixels this tool reads; scale it down first")
     layers, hidden = [], []
     for layer in psd.descendants():  # bottom to top
         if layer.is_group() or not layer.has_pixels():
@@ -432,11 +436,11 @@ def read_ora(path: Path) -> PartSource:
 
         def png(name: str) -> np.ndarray:
             try:
-                with Image.open(io.BytesIO(zf.read(name))) as im:
+                with open_image(io.BytesIO(zf.read(name)), name=f"{path}: layer image {name}") as im:
                     return np.array(im.convert("RGBA"))
             except KeyError:
                 raise InputError(f"{path}: layer image {name} is missing from the archive") from None
-            except (UnidentifiedImageError, OSError) as exc:
+            except UNREADABLE_IMAGE as exc:
                 raise InputError(f"{path}: layer image {name} is not readable ({exc})") from None
 
         top_first, hidden = [], []

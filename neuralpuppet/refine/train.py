@@ -19,9 +19,11 @@ A run folder holds::
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
 import random
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,7 +39,8 @@ from neuralpuppet.errors import CheckpointError, InputError, TrainingError
 from neuralpuppet.refine.config import RESUMABLE_FIELDS, RefineConfig
 from neuralpuppet.refine.losses import critic_loss, generator_loss, l1_term
 from neuralpuppet.refine.networks import PatchCritic, UNetGenerator
-from neuralpuppet.utils.io import atomic_path, write_image, write_json
+from neuralpuppet.utils.io import atomic_path, load_tensors, write_image, write_json
+from neuralpuppet.utils.signals import stop_between_steps
 
 logger = logging.getLogger(__name__)
 
@@ -147,10 +150,7 @@ def _set_rng_state(state: dict, data_rng: torch.Generator) -> None:
 def _load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dict:
     if not path.exists():
         raise CheckpointError(f"{path}: no refinement checkpoint here")
-    try:
-        state = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:  # torch raises many types for truncated or foreign files
-        raise CheckpointError(f"{path}: not a readable checkpoint ({exc.__class__.__name__}: {exc})") from None
+    state = load_tensors(path, map_location)
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not a refinement checkpoint")
     if state.get("version") != CHECKPOINT_VERSION:
@@ -432,7 +432,10 @@ def train_refinement(
     prior_seconds = float(history[-1].get("seconds", 0.0)) if history else 0.0
     t_loop = time.perf_counter()
     bar = tqdm(total=config.steps, initial=start, desc="refine", disable=not progress, dynamic_ncols=True)
-    try:
+    with contextlib.ExitStack() as stack:
+        stop = stack.enter_context(stop_between_steps())
+        stack.callback(bar.close)
+        stack.callback(critic.requires_grad_, True)
         for step in range(start + 1, config.steps + 1):
             # --- critic: Eq. 6, critic_steps times on fresh batches ---
             critic.requires_grad_(True)
@@ -478,11 +481,12 @@ def train_refinement(
                 callback(step, record)
             if step % config.preview_interval == 0 or step == config.steps:
                 report(step)
-            if step % config.checkpoint_interval == 0 or step == config.steps:
+            if step % config.checkpoint_interval == 0 or step == config.steps or stop:
                 save(step)
-    finally:
-        bar.close()
-        critic.requires_grad_(True)
+            if stop:
+                print(f"refine: stopped at step {step} of {config.steps} ({stop.name}); checkpoint written: "
+                      "train --stage refine --resume continues", file=sys.stderr)
+                raise KeyboardInterrupt
 
     generator.eval()
     l1_generated = _evaluate_l1(generator, rendered, targets, masks)

@@ -7,6 +7,7 @@ import json
 import os
 import shutil
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -16,6 +17,46 @@ from PIL import Image, UnidentifiedImageError
 from neuralpuppet.errors import InputError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".gif", ".tif", ".tiff")
+
+#: the largest image read, in pixels (8192 x 8192). A PNG of 14000 x 14000 pixels can be a
+#: 200 KB file that decodes to 600 MB; PIL's own guard only warns below 179 megapixels.
+MAX_IMAGE_PIXELS = 8192 * 8192
+
+#: what reading a damaged or hostile image file raises
+UNREADABLE_IMAGE = (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombError)
+
+
+class ImageTooLarge(InputError):
+    """An image over :data:`MAX_IMAGE_PIXELS` (or PIL's decompression-bomb limit)."""
+
+
+@contextlib.contextmanager
+def open_image(source: str | os.PathLike | Any, name: str | None = None) -> Iterator[Image.Image]:
+    """``PIL.Image.open`` with the size checked from the header, before anything is decoded.
+
+    Args:
+        source: a path or a binary file object.
+        name: what to call it in messages (default: the path).
+
+    Raises:
+        InputError: not an image, or more than :data:`MAX_IMAGE_PIXELS` pixels.
+    """
+    label = name if name is not None else str(source)
+    try:
+        with warnings.catch_warnings():  # our own cap below says it in one line
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            im = Image.open(source)
+    except Image.DecompressionBombError:
+        raise ImageTooLarge(f"{label}: image too large to read (more than "
+                         f"{2 * Image.MAX_IMAGE_PIXELS / 1e6:.0f} megapixels); scale it down first") from None
+    except UNREADABLE_IMAGE as exc:
+        raise InputError(f"{label}: not a readable image ({exc.__class__.__name__}: {exc})") from None
+    with im:
+        w, h = im.size
+        if w * h > MAX_IMAGE_PIXELS:
+            raise ImageTooLarge(f"{label}: image is {w} x {h} pixels ({w * h / 1e6:.0f} megapixels), more than the "
+                             f"{MAX_IMAGE_PIXELS / 1e6:.0f} megapixels this tool reads; scale it down first")
+        yield im
 
 
 def _umask() -> int:
@@ -45,13 +86,44 @@ def read_image(path: str | os.PathLike, mode: str = "RGBA") -> np.ndarray:
     if p.is_dir():
         raise InputError(f"{p}: is a folder, expected an image file")
     try:
-        with Image.open(p) as im:
+        with open_image(p) as im:
             im.load()
             if mode == "raw":
                 return np.array(im)
             return np.array(im.convert(mode))
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+    except UNREADABLE_IMAGE as exc:
         raise InputError(f"{p}: not a readable image ({exc.__class__.__name__}: {exc})") from None
+
+
+def load_tensors(path: str | os.PathLike, map_location: Any = "cpu") -> Any:
+    """``torch.load(path, weights_only=True)``, every failure as one line.
+
+    A file that holds more than tensors and plain data (a pickled object, code) is refused,
+    never unpickled; torch's own message for that advises turning ``weights_only`` off,
+    which this tool never does, so it is not repeated.
+
+    Raises:
+        CheckpointError: missing, truncated, foreign or unsafe file.
+    """
+    import pickle
+
+    import torch
+
+    from neuralpuppet.errors import CheckpointError
+
+    p = Path(path)
+    if not p.exists():
+        raise CheckpointError(f"{p}: no checkpoint here")
+    try:
+        return torch.load(p, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as exc:
+        if "global" in str(exc).lower():  # a well-formed pickle naming classes or functions to import
+            raise CheckpointError(f"{p}: refused: the file holds Python objects, not only tensors and plain data "
+                                  "(not a neuralpuppet checkpoint, or a tampered one)") from None
+        raise CheckpointError(f"{p}: cannot read checkpoint (not a checkpoint file, or damaged)") from None
+    except Exception as exc:  # torch raises many types for truncated or foreign files
+        first = (str(exc).strip().splitlines() or [""])[0][:200]
+        raise CheckpointError(f"{p}: cannot read checkpoint ({exc.__class__.__name__}: {first})") from None
 
 
 @contextlib.contextmanager
@@ -74,6 +146,23 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+def sweep_temporaries(folder: str | os.PathLike, names: tuple[str, ...]) -> list[Path]:
+    """Remove the temporary files :func:`atomic_path` left in ``folder`` for ``names``
+    (a process killed while writing ``checkpoint.pt`` leaves ``.checkpoint.XXXX.pt``).
+
+    Call it only where no other process writes into ``folder`` (a run being resumed).
+    Returns the files removed.
+    """
+    removed = []
+    for name in names:
+        dst = Path(name)
+        for p in Path(folder).glob(f".{dst.stem}.*{dst.suffix}"):
+            if p.is_file():
+                p.unlink()
+                removed.append(p)
+    return removed
 
 
 def write_image(path: str | os.PathLike, array: np.ndarray) -> Path:
