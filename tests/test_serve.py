@@ -42,7 +42,7 @@ def run(tiny_run):
 def client(run):
     tmp = run["root"] / "server-tmp"
     app = create_app(run["dir"], tmp_dir=tmp, max_upload_bytes=UPLOAD_LIMIT)
-    with TestClient(app) as c:
+    with TestClient(app, base_url="http://127.0.0.1") as c:
         c.tmp = tmp
         yield c
 
@@ -311,6 +311,127 @@ def test_serve_warns_loudly_off_loopback_and_fails_in_one_line(tmp_path, capsys)
     assert rc == 2 and "WARNING" in err and "0.0.0.0" in err
     assert err.strip().splitlines()[-1].startswith("error: ")
     assert main(["serve", str(tmp_path), "--port", "70000"]) == 2
+
+
+def test_export_size_is_capped(client):
+    a, b = _session(client, 0)["id"], _session(client, 5)["id"]
+    r = client.post("/api/inbetween", json={"keys": [a, b], "steps": 40})
+    assert r.status_code == 200, r.text
+    r = client.get(f"/api/inbetween/{r.json()['id']}/export", params={"format": "gif", "size": 1024})
+    assert r.status_code == 422 and "megapixels" in r.json()["error"] and "smaller size" in r.json()["error"]
+
+
+def test_a_run_that_does_not_load_leaves_no_temporary_folder(tmp_path, monkeypatch):
+    import tempfile
+
+    from neuralpuppet.errors import NeuralPuppetError
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    with pytest.raises(NeuralPuppetError):
+        create_app(tmp_path / "not-a-run")
+    assert not list(tmp_path.glob("neuralpuppet-serve-*"))
+
+
+# ---- a real server on 127.0.0.1 ----------------------------------------------------------------
+@pytest.fixture(scope="module")
+def live(run):
+    """A real uvicorn server on a loopback socket, as `neuralpuppet serve` starts it."""
+    import socket
+
+    import uvicorn
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM, socket.IPPROTO_TCP)
+    sock.bind(("127.0.0.1", 0))
+    sock.listen(16)
+    port = sock.getsockname()[1]
+    server = uvicorn.Server(uvicorn.Config(create_app(run["dir"], tmp_dir=run["root"] / "live-tmp"),
+                                           log_level="error"))
+    t = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    t.start()
+    while not server.started:
+        time.sleep(0.05)
+    yield port
+    server.should_exit = True
+    t.join(10)
+
+
+def _raw(port: int, request: bytes) -> tuple[int, bytes]:
+    import socket
+
+    with socket.create_connection(("127.0.0.1", port), timeout=30) as c:
+        c.sendall(request)
+        data = b""
+        while True:
+            try:
+                chunk = c.recv(65536)
+            except ConnectionResetError:
+                break
+            if not chunk:
+                break
+            data += chunk
+    head, _, body = data.partition(b"\r\n\r\n")
+    return int(head.split()[1]), body
+
+
+def test_live_server_answers_only_loopback_host_names(live):
+    for host, want in ((f"127.0.0.1:{live}", 200), (f"localhost:{live}", 200), (f"[::1]:{live}", 200),
+                       (f"attacker.example:{live}", 400), ("attacker.example", 400)):
+        code, body = _raw(live, f"GET /api/info HTTP/1.1\r\nHost: {host}\r\nConnection: close\r\n\r\n".encode())
+        assert code == want, (host, code, body[:200])
+        if want == 400:
+            assert b"not served here" in body
+
+
+def test_live_server_refuses_a_chunked_body_over_the_limit(live):
+    from neuralpuppet.serve.app import MAX_JSON_BYTES
+
+    payload = b'{"frame": 0, "pad": "' + b"x" * (2 * MAX_JSON_BYTES) + b'"}'
+    chunks = b"".join(b"%x\r\n%s\r\n" % (len(payload[i:i + 65536]), payload[i:i + 65536])
+                      for i in range(0, len(payload), 65536)) + b"0\r\n\r\n"
+    head = (f"POST /api/sessions HTTP/1.1\r\nHost: 127.0.0.1:{live}\r\nContent-Type: application/json\r\n"
+            "Transfer-Encoding: chunked\r\nConnection: close\r\n\r\n").encode()
+    code, body = _raw(live, head + chunks)
+    assert code == 413 and b"over the limit" in body, body[:200]
+    # a small chunked body is still served
+    small = b'{"frame": 0}'
+    code, body = _raw(live, head + b"%x\r\n%s\r\n0\r\n\r\n" % (len(small), small))
+    assert code == 200, body[:200]
+
+
+def test_serve_binds_to_loopback_by_default(run, tmp_path):
+    """`neuralpuppet serve RUN` listens on 127.0.0.1 only."""
+    import os
+    import re
+    import signal
+    import socket
+    import sys
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1", "TMPDIR": str(tmp_path)}
+    log = tmp_path / "serve.log"
+    with open(log, "w") as err:
+        proc = subprocess.Popen([sys.executable, "-m", "neuralpuppet", "serve", str(run["dir"]), "--port", "0"],
+                                env=env, stderr=err)
+    try:
+        m = None
+        deadline = time.time() + 300
+        while time.time() < deadline and proc.poll() is None and m is None:
+            time.sleep(0.5)
+            m = re.search(r"open http://([^/]+):(\d+)/", log.read_text())
+        assert m and m.group(1) == "127.0.0.1", log.read_text()
+        port = int(m.group(2))
+        socket.create_connection(("127.0.0.1", port), timeout=10).close()
+        addrs = {a[4][0] for a in socket.getaddrinfo(socket.gethostname(), None, socket.AF_INET)}
+        for ip in addrs:
+            if not ip.startswith("127."):
+                with pytest.raises(OSError):
+                    socket.create_connection((ip, port), timeout=5).close()
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
 
 
 # ---- optional browser check --------------------------------------------------------------------

@@ -7,6 +7,8 @@ import ipaddress
 import sys
 from pathlib import Path
 
+from neuralpuppet.cli.options import add_device_option
+
 
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("serve", help="a local web page to pose the puppet by hand, in-between and export",
@@ -18,7 +20,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1",
                    help="address to bind (default 127.0.0.1, this machine only; anything else exposes the run)")
     p.add_argument("--port", type=int, default=8765, help="port (default 8765; 0 picks a free one)")
-    p.add_argument("--device", default="cpu")
+    add_device_option(p)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default torch's choice)")
     p.set_defaults(func=run)
     return p
@@ -64,7 +66,12 @@ def run(args) -> int:
     if not loopback:
         print(_banner(args.host), file=sys.stderr)
     print(f"loading {args.run} ...", file=sys.stderr)
-    app = create_app(args.run, device=args.device)
+    from neuralpuppet.serve.app import LOOPBACK_HOSTS, host_name
+
+    wildcard = args.host.strip("[]") in ("0.0.0.0", "::", "")
+    # bound to loopback: only loopback names (no DNS rebinding); to a named address: that name too
+    hosts = None if wildcard else tuple(dict.fromkeys(LOOPBACK_HOSTS + (host_name(args.host),)))
+    app = create_app(args.run, device=args.device, allowed_hosts=hosts)
     family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
     # proto IPPROTO_TCP, not 0: asyncio sets TCP_NODELAY only on sockets that say they are TCP,
     # and without it every response waits ~40 ms for a delayed ACK (Nagle)

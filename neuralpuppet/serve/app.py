@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import base64
 import io
+import json
 import math
 import shutil
 import tempfile
@@ -61,6 +62,9 @@ DRAG_STEPS = 10
 #: iterations of the vertex-space solve per drag update (it restarts from the fit each time)
 DRAG_VERTEX_STEPS = 20
 MAX_SESSIONS, MAX_SEQUENCES, MAX_PINS, MAX_INBETWEEN_FRAMES = 64, 8, 32, 129
+#: the most pixels (frames x width x height) one export may hold: 129 frames at 512 px fit,
+#: 1024 px allows 38 (an 8-key, 17-step GIF at 1024 px took 68 s and 5.8 GB)
+MAX_EXPORT_PIXELS = 40_000_000
 
 
 # ---------------------------------------------------------------------------------------------
@@ -284,8 +288,69 @@ class Server:
 
 
 # ---------------------------------------------------------------------------------------------
-# upload checks
+# request checks: host names, body sizes
 # ---------------------------------------------------------------------------------------------
+#: the ``Host`` names of a server bound to loopback
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+
+
+def host_name(header: str) -> str:
+    """The host of a ``Host`` header without its port: ``[::1]:8765`` -> ``::1``."""
+    h = header.strip().lower()
+    if h.startswith("["):
+        return h[1:h.find("]")] if "]" in h else h
+    return h.rsplit(":", 1)[0] if h.count(":") == 1 else h
+
+
+class BodyTooLarge(StarletteHTTPException):
+    """A request body went over its limit while it was being read (HTTP 413, wherever the
+    body is read: FastAPI passes HTTP exceptions through its body parsing)."""
+
+    def __init__(self, message: str):
+        super().__init__(413, message)
+
+
+class StreamedBodyLimit:
+    """ASGI middleware: stop reading a request body once it passes its limit (413).
+
+    ``Content-Length`` alone is not enough: a chunked body declares no length, and would
+    otherwise be read into memory whole by the JSON parser.
+    """
+
+    def __init__(self, app, limit_of):
+        self.app, self.limit_of = app, limit_of
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        limit, total = self.limit_of(scope["path"]), 0
+        started = False
+
+        async def counted_receive():
+            nonlocal total
+            message = await receive()
+            if message["type"] == "http.request":
+                total += len(message.get("body", b""))
+                if total > limit:
+                    raise BodyTooLarge(f"request body is over the limit of {limit} bytes "
+                                       f"({limit / (1024 * 1024):g} MiB)")
+            return message
+
+        async def tracked_send(message):
+            nonlocal started
+            started = started or message["type"] == "http.response.start"
+            await send(message)
+
+        try:
+            await self.app(scope, counted_receive, tracked_send)
+        except BodyTooLarge as exc:
+            if started:
+                raise
+            body = json.dumps({"error": exc.detail}).encode()
+            await send({"type": "http.response.start", "status": 413,
+                        "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                                    (b"connection", b"close")]})
+            await send({"type": "http.response.body", "body": body})
 async def read_limited(request: Request, limit: int) -> bytes:
     """The request body, refusing (413) as soon as it passes ``limit`` bytes."""
     declared = request.headers.get("content-length")
@@ -349,7 +414,8 @@ def _safe_label(text: str | None) -> str:
 # the application
 # ---------------------------------------------------------------------------------------------
 def create_app(run_dir, device: str = "cpu", tmp_dir=None, warm_up: bool = True,
-               max_upload_bytes: int = MAX_UPLOAD_BYTES) -> FastAPI:
+               max_upload_bytes: int = MAX_UPLOAD_BYTES,
+               allowed_hosts: tuple[str, ...] | None = LOOPBACK_HOSTS) -> FastAPI:
     """The FastAPI application serving ``run_dir``.
 
     Args:
@@ -358,13 +424,22 @@ def create_app(run_dir, device: str = "cpu", tmp_dir=None, warm_up: bool = True,
             when the application shuts down.
         warm_up: render once at start-up (compiles the renderer's kernels).
         max_upload_bytes: upload size limit.
+        allowed_hosts: the host names a request's ``Host`` header may name (any port);
+            default the loopback names, so that a web page the user visits cannot reach the
+            server through DNS rebinding (its requests carry the attacker's host name).
+            None: any host (``serve --host`` on a public address).
     """
     own_tmp = tmp_dir is None
     tmp = Path(tempfile.mkdtemp(prefix="neuralpuppet-serve-")) if own_tmp else Path(tmp_dir)
     tmp.mkdir(parents=True, exist_ok=True)
-    srv = Server(run_dir, tmp, device)
-    if warm_up:
-        srv.warm_up()
+    try:
+        srv = Server(run_dir, tmp, device)
+        if warm_up:
+            srv.warm_up()
+    except BaseException:  # a run that does not load leaves no empty folder behind
+        if own_tmp:
+            shutil.rmtree(tmp, ignore_errors=True)
+        raise
     S = srv.S
     model = srv.model
 
@@ -399,15 +474,28 @@ def create_app(run_dir, device: str = "cpu", tmp_dir=None, warm_up: bool = True,
             parts.append(f"{loc or 'body'}: {e.get('msg', 'invalid')}")
         return _error(422, "bad request: " + "; ".join(parts))
 
+    def body_limit(path: str) -> int:
+        return max_upload_bytes if path.endswith("/upload") else MAX_JSON_BYTES
+
+    # inside the middleware below (added first, so it wraps the app directly): counts the bytes
+    # of every body as they arrive, a chunked body without Content-Length included; raised
+    # from here, its 413 reaches the exception handlers as itself, not in an exception group
+    app.add_middleware(StreamedBodyLimit, limit_of=body_limit)
+
     @app.middleware("http")
     async def _limit_json(request: Request, call_next):
+        if allowed_hosts is not None and host_name(request.headers.get("host", "")) not in allowed_hosts:
+            return _error(400, f"host {request.headers.get('host', '')!r} is not served here (this server answers "
+                               f"{', '.join(allowed_hosts)} only; start it with --host to serve another name)")
         n = request.headers.get("content-length")
-        limit = max_upload_bytes if request.url.path.endswith("/upload") else MAX_JSON_BYTES
+        limit = body_limit(request.url.path)
         if n is not None and n.isdigit() and int(n) > limit:
             return _error(413, f"request body of {n} bytes is over the limit of {limit} bytes "
                                f"({limit / (1024 * 1024):g} MiB)")
         try:
             return await call_next(request)
+        except BodyTooLarge as exc:
+            return _error(413, exc.detail)
         except Exception as exc:  # noqa: BLE001 (a bug: still one JSON line for the page)
             return _error(500, f"internal error: {exc.__class__.__name__}: {exc}")
 
@@ -691,6 +779,14 @@ def create_app(run_dir, device: str = "cpu", tmp_dir=None, warm_up: bool = True,
             raise HTTPException(422, f"size must lie in 32..1024, got {size}")
         with srv.lock:
             res = srv.sequences.get_or_404(qid)
+            side = size or srv.S
+            n_frames = 1 if format == "png" else len(res.vertices)
+            if format != "png" and loop == "pingpong":
+                n_frames = max(1, 2 * n_frames - 2)
+            if n_frames * side * side > MAX_EXPORT_PIXELS:
+                raise HTTPException(422, f"this export would be {n_frames} frames of {side} x {side} pixels "
+                                         f"({n_frames * side * side / 1e6:.0f} megapixels), over the limit of "
+                                         f"{MAX_EXPORT_PIXELS / 1e6:.0f}: choose a smaller size or fewer frames")
             want = {"auto": None, "rendered": False, "generated": True}[frames]
             seq = sequence_rgba(model, res, size or None, want)  # (T, H, W, 4)
         bg = tuple(int(round(c * 255)) for c in model.background)
