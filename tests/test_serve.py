@@ -420,7 +420,10 @@ def test_serve_binds_to_loopback_by_default(run, tmp_path):
         assert m and m.group(1) == "127.0.0.1", log.read_text()
         port = int(m.group(2))
         socket.create_connection(("127.0.0.1", port), timeout=10).close()
-        addrs = {a[4][0] for a in socket.getaddrinfo(socket.gethostname(), None, socket.AF_INET)}
+        try:  # the machine's own addresses, where its name resolves
+            addrs = {a[4][0] for a in socket.getaddrinfo(socket.gethostname(), None, socket.AF_INET)}
+        except OSError:
+            addrs = set()
         for ip in addrs:
             if not ip.startswith("127."):
                 with pytest.raises(OSError):
