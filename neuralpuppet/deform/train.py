@@ -190,7 +190,7 @@ def _check_fields(path: Path, section: str, cls, d: dict) -> None:
             continue
         if not ok:
             raise CheckpointError(f"{path}: invalid run config: {section}.{name} is {value!r}, expected "
-                                  f"{'a finite number' if isinstance(want, float) and not isinstance(want, bool) else type(want).__name__}")
+                                  f"{'a finite number' if isinstance(want, float) else type(want).__name__}")
 
 
 def read_run_config(run_dir: str | Path) -> dict:

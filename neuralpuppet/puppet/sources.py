@@ -37,8 +37,8 @@ import numpy as np
 from PIL import Image
 
 from neuralpuppet.errors import InputError
-from neuralpuppet.utils.io import (IMAGE_SUFFIXES, MAX_IMAGE_PIXELS, UNREADABLE_IMAGE, ImageTooLarge, atomic_path,
-                                   open_image, read_image)
+from neuralpuppet.utils.io import (IMAGE_SUFFIXES, UNREADABLE_IMAGE, atomic_path, check_image_size, open_image,
+                                   read_image)
 
 LAYERED_SUFFIXES = (".psd", ".psb", ".ora")
 DEFAULT_BACKGROUND_COLOURS = ((0, 0, 0), (255, 255, 255))
@@ -385,9 +385,7 @@ def read_psd(path: Path) -> PartSource:
     except Exception as exc:  # psd-tools raises many types on a corrupt file
         raise InputError(f"{path}: not a readable PSD file ({exc.__class__.__name__}: {exc})") from None
     H, W = psd.height, psd.width
-    if W * H > MAX_IMAGE_PIXELS:
-        raise ImageTooLarge(f"{path}: image is {W} x {H} pixels ({W * H / 1e6:.0f} megapixels), more than the "
-                            f"{MAX_IMAGE_PIXELS / 1e6:.0f} megapixels this tool reads; scale it down first")
+    check_image_size(str(path), W, H)
     layers, hidden = [], []
     for layer in psd.descendants():  # bottom to top
         if layer.is_group() or not layer.has_pixels():

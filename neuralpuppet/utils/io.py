@@ -30,6 +30,13 @@ class ImageTooLarge(InputError):
     """An image over :data:`MAX_IMAGE_PIXELS` (or PIL's decompression-bomb limit)."""
 
 
+def check_image_size(label: str, width: int, height: int) -> None:
+    """Raise :class:`ImageTooLarge` for an image over :data:`MAX_IMAGE_PIXELS` (read from its header)."""
+    if width * height > MAX_IMAGE_PIXELS:
+        raise ImageTooLarge(f"{label}: image is {width} x {height} pixels ({width * height / 1e6:.0f} megapixels), "
+                            f"more than the {MAX_IMAGE_PIXELS / 1e6:.0f} megapixels this tool reads; scale it down first")
+
+
 @contextlib.contextmanager
 def open_image(source: str | os.PathLike | Any, name: str | None = None) -> Iterator[Image.Image]:
     """``PIL.Image.open`` with the size checked from the header, before anything is decoded.
@@ -52,10 +59,7 @@ def open_image(source: str | os.PathLike | Any, name: str | None = None) -> Iter
     except UNREADABLE_IMAGE as exc:
         raise InputError(f"{label}: not a readable image ({exc.__class__.__name__}: {exc})") from None
     with im:
-        w, h = im.size
-        if w * h > MAX_IMAGE_PIXELS:
-            raise ImageTooLarge(f"{label}: image is {w} x {h} pixels ({w * h / 1e6:.0f} megapixels), more than the "
-                             f"{MAX_IMAGE_PIXELS / 1e6:.0f} megapixels this tool reads; scale it down first")
+        check_image_size(label, *im.size)
         yield im
 
 
