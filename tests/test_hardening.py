@@ -67,12 +67,16 @@ def test_bomb_inside_a_frames_folder_is_skipped_with_a_warning(tmp_path, bomb):
 
 
 @pytest.mark.parametrize("command", ["frames", "fit"])
-def test_bomb_on_the_command_line(tmp_path, bomb, command, capsys):
+def test_bomb_on_the_command_line(tmp_path, bomb, command, capsys, request):
+    # fit runs against a real trained run, so that the error comes from the image, not the run
+    run = request.getfixturevalue("tiny_run")["dir"] if command == "fit" else None
     argv = {"frames": ["frames", str(bomb), "--out", str(tmp_path / "sheet.png")],
-            "fit": ["fit", str(tmp_path / "norun"), str(bomb), "--out", str(tmp_path / "fit")]}[command]
+            "fit": ["fit", str(run), str(bomb), "--out", str(tmp_path / "fit")]}[command]
+    capsys.readouterr()  # what building the fixture printed
     rc = main(argv)
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and err[0].startswith("error:"), err
+    assert "14000" in err[0] or "too large" in err[0], err
 
 
 def test_bomb_as_puppet_reference(tmp_path, bomb, capsys):
