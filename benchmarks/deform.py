@@ -89,10 +89,14 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore")
 
-    from neuralpuppet.apps.constrain import constrained_deformation, control_positions, vertex_space_deformation
+    from neuralpuppet.apps.constrain import (
+        constrained_deformation,
+        control_positions,
+        vertex_space_deformation,
+    )
     from neuralpuppet.data.frames import to_tensor
     from neuralpuppet.data.split import read_manifest
-    from neuralpuppet.deform.train import load_deformation_model
+    from neuralpuppet.deform.stage import load_deformation_model
 
     tmp = None
     run = args.run

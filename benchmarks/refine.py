@@ -10,7 +10,7 @@ training frames, then on the *test* frames compare
 - ``l2_generated``: the same for the refined frame G(x_rend);
 - ``ratio`` = l2_generated / l2_rendered (the paper's Table 1: 695 / 776 = 0.90; target 0.85);
   these three use the fits of ``--fit`` (default ``search``: the network followed by the limb
-  search, ``neuralpuppet fit --refine search``); the same with the prefix ``network_`` use the
+  search, ``neuralpuppet fit --fit-mode search``); the same with the prefix ``network_`` use the
   network's prediction alone (``neuralpuppet fit``'s default). G is the same in both, trained
   on the renderings of the network's fits of the training frames;
 - ``train_seconds``: wall-clock training of the refinement stage; ``deform_seconds`` that of
@@ -49,7 +49,7 @@ from neuralpuppet.data.split import read_manifest
 from neuralpuppet.data.synth import SynthConfig, parse_effects, synthesize, write_character
 from neuralpuppet.deform.losses import LossWeights
 from neuralpuppet.deform.model import DeformConfig
-from neuralpuppet.deform.preview import to_uint8
+from neuralpuppet.utils.images import to_uint8
 from neuralpuppet.deform.train import TrainConfig, train_deformation
 from neuralpuppet.eval.tables import l2_metrics
 from neuralpuppet.pipeline import render_fits, train_refine_stage

@@ -14,9 +14,9 @@ import torch
 from neuralpuppet.data.frames import to_tensor
 from neuralpuppet.data.split import read_manifest
 from neuralpuppet.deform.fit import FitSettings, fit_frames
-from neuralpuppet.deform.train import DeformationModel, load_deformation_model
+from neuralpuppet.deform.stage import DeformationModel, load_deformation_model
+from neuralpuppet.utils.run_folder import CHECKPOINT, REFINE_DIR
 
-REFINE_DIR = "refine"
 
 
 def render_fits(model: DeformationModel, images: torch.Tensor, masks: torch.Tensor | None = None,
@@ -85,7 +85,7 @@ class Pipeline:
         self.run_dir = Path(run_dir)
         self.model = load_deformation_model(self.run_dir, device)
         self.generator = None
-        if (self.run_dir / REFINE_DIR / "checkpoint.pt").exists():
+        if (self.run_dir / REFINE_DIR / CHECKPOINT).exists():
             from neuralpuppet.refine.train import load_generator
 
             self.generator = load_generator(self.run_dir / REFINE_DIR, device)

@@ -51,7 +51,7 @@ def tiny_run(tmp_path_factory):
 @pytest.fixture(scope="module")
 def tiny_model(tiny_run):
     """The deformation model of ``tiny_run``, loaded once per module."""
-    from neuralpuppet.deform.train import load_deformation_model
+    from neuralpuppet.deform.stage import load_deformation_model
 
     return load_deformation_model(tiny_run["dir"])
 
@@ -65,7 +65,7 @@ def free_hand_model():
     from neuralpuppet.data.frames import CanvasTransform
     from neuralpuppet.deform.losses import LossWeights
     from neuralpuppet.deform.model import DeformConfig
-    from neuralpuppet.deform.train import build_model
+    from neuralpuppet.deform.stage import build_model
     from neuralpuppet.puppet.build import BuildSettings, build_puppet_from_masks
 
     S = 64

@@ -20,8 +20,24 @@ def test_parsers_without_running():
     p = build_parser()
     a = p.parse_args(["train", "--puppet", "p", "--frames", "f", "--out", "r", "--stage", "all", "--steps", "5"])
     assert (a.stage, a.steps, a.size, a.device) == ("all", 5, 128, "cpu")
-    a = p.parse_args(["fit", "run", "a.png", "b.png", "--out", "o", "--refine-steps", "3"])
-    assert [str(x) for x in a.images] == ["a.png", "b.png"] and a.refine_steps == 3
+    a = p.parse_args(["fit", "run", "a.png", "b.png", "--out", "o", "--fit-steps", "3"])
+    assert [str(x) for x in a.images] == ["a.png", "b.png"] and (a.fit_mode, a.fit_steps) == ("search", 3)
+
+
+@pytest.mark.parametrize("command", ["fit", "evaluate", "correspond", "inbetween", "render", "deform"])
+def test_old_fit_spellings_still_work_with_a_note(command, capsys):
+    """--refine / --refine-steps of one release before: the same settings, and a note naming the new flag."""
+    positional = {"fit": ["run", "a.png"], "evaluate": ["run"], "correspond": ["run", "a.png", "b.png", "--points", "1,2"],
+                  "inbetween": ["run", "a.png", "b.png"], "render": ["run", "a.png"], "deform": ["run", "a.png", "--drag", "1,2:3,4"]}[command]
+    p = build_parser()
+    old = p.parse_args([command, *positional, "--out", "o", "--refine", "z", "--refine-steps", "7"])
+    err = capsys.readouterr().err
+    assert "--refine is now --fit-mode" in err and "--refine-steps is now --fit-steps" in err
+    new = p.parse_args([command, *positional, "--out", "o", "--fit-mode", "z", "--fit-steps", "7"])
+    assert capsys.readouterr().err == ""
+    assert (old.fit_mode, old.fit_steps) == (new.fit_mode, new.fit_steps) == ("z", 7)
+    default = p.parse_args([command, *positional, "--out", "o"])
+    assert (default.fit_mode, default.fit_steps) == ("search", 30)
 
 
 def test_demo_runs_the_whole_pipeline(demo_out):

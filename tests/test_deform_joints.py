@@ -4,7 +4,6 @@ model and tree without the released joint, and the decision surviving a reload."
 import json
 
 import numpy as np
-import pytest
 import torch
 
 from neuralpuppet.deform.joints import decide, joint_gaps
@@ -28,7 +27,7 @@ def _hinged_hand_model():
     from neuralpuppet.data.frames import CanvasTransform
     from neuralpuppet.deform.losses import LossWeights
     from neuralpuppet.deform.model import DeformConfig
-    from neuralpuppet.deform.train import build_model
+    from neuralpuppet.deform.stage import build_model
     from neuralpuppet.puppet.build import BuildSettings, build_puppet_from_masks
 
     S = 64
@@ -76,7 +75,7 @@ def test_the_frames_release_a_hand_thrown_off_the_arm():
 
 
 def test_a_released_joint_frees_its_part(tiny_run):
-    from neuralpuppet.deform.train import load_deformation_model
+    from neuralpuppet.deform.stage import load_deformation_model
 
     model = load_deformation_model(tiny_run["dir"])
     P = model.puppet
@@ -94,7 +93,7 @@ def test_released_joints_are_kept_by_the_run(tmp_path, tiny_run):
     """A run whose checkpoint records released joints loads with them released."""
     import shutil
 
-    from neuralpuppet.deform.train import load_deformation_model
+    from neuralpuppet.deform.stage import load_deformation_model
 
     run = tmp_path / "run"
     shutil.copytree(tiny_run["dir"], run)

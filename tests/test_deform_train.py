@@ -5,15 +5,16 @@ import numpy as np
 import pytest
 import torch
 
+from neuralpuppet.data.frames import to_tensor
 from neuralpuppet.data.synth import SynthConfig, synth_frameset, synthesize
 from neuralpuppet.deform.fit import fit_frames
 from neuralpuppet.deform.losses import LossWeights
 from neuralpuppet.deform.model import DeformConfig
-from neuralpuppet.deform.train import TrainConfig, load_deformation_model, train_deformation
+from neuralpuppet.deform.stage import load_deformation_model
+from neuralpuppet.deform.train import TrainConfig, train_deformation
 from neuralpuppet.errors import CheckpointError, InputError, TrainingError
 from neuralpuppet.eval.template import gt_vertices
 from neuralpuppet.puppet.build import BuildSettings
-from neuralpuppet.data.frames import to_tensor
 
 S = 32
 
@@ -102,9 +103,9 @@ def test_bad_runs_give_clear_errors(character, tmp_path):
 
 def test_nan_loss_stops_with_step_and_last_good_checkpoint(character, tmp_path, monkeypatch):
     char, puppet, frames = character
-    import neuralpuppet.deform.train as train_mod
+    import neuralpuppet.deform.stage as stage_mod  # DeformationModel.loss calls it there
 
-    real = train_mod.deformation_loss
+    real = stage_mod.deformation_loss
     calls = {"n": 0}
 
     def poisoned(*args, **kwargs):  # the 4th batch's loss turns NaN, as a diverging run would
@@ -114,7 +115,7 @@ def test_nan_loss_stops_with_step_and_last_good_checkpoint(character, tmp_path, 
             terms.total = terms.total * float("nan")
         return terms
 
-    monkeypatch.setattr(train_mod, "deformation_loss", poisoned)
+    monkeypatch.setattr(stage_mod, "deformation_loss", poisoned)
     tc = TrainConfig(steps=10, batch_size=4, preview_every=100, checkpoint_every=2, search_at=(),
                      release_at=None)  # training loss calls only
     with pytest.raises(TrainingError, match=r"at step 4 .*last good checkpoint: .*checkpoint.pt"):

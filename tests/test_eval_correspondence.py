@@ -86,11 +86,11 @@ def test_truth_track_sets_through_the_rig_are_exact(tiny_run):
     the reference and between two different frames."""
     from neuralpuppet.data.split import read_manifest
     from neuralpuppet.data.truth import load_truth
-    from neuralpuppet.deform.train import load_deformation_model
+    from neuralpuppet.deform.metrics import correspond
+    from neuralpuppet.deform.stage import load_deformation_model
     from neuralpuppet.eval.evaluate import locate_template, truth_track_sets
     from neuralpuppet.eval.template import gt_vertices
     from neuralpuppet.geometry.locate import carry_points
-    from neuralpuppet.deform.metrics import correspond
 
     model = load_deformation_model(tiny_run["dir"])
     manifest = read_manifest(tiny_run["dir"])

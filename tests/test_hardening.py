@@ -191,7 +191,7 @@ def test_invalid_run_config_is_one_line(tiny_run, tmp_path, case, capsys):
     edit, match = BAD_CONFIGS[case]
     (run / "config.json").write_text(edit((run / "config.json").read_text()))
     frame = sorted(tiny_run["frames"].glob("*.png"))[0]
-    for argv in (["fit", str(run), str(frame), "--out", str(tmp_path / "fit"), "--refine", "none"],
+    for argv in (["fit", str(run), str(frame), "--out", str(tmp_path / "fit"), "--fit-mode", "none"],
                  ["train", "--out", str(run), "--resume", "--steps", "41", "--quiet"]):
         rc = main(argv)
         err = capsys.readouterr().err.strip().splitlines()
@@ -214,7 +214,7 @@ def test_unpickling_checkpoint_is_refused_in_one_line(tmp_path):
 def test_fit_refuses_an_existing_output_folder(tiny_run, tmp_path, capsys):
     out = tmp_path / "fit"
     frame = sorted(tiny_run["frames"].glob("*.png"))[0]
-    argv = ["fit", str(tiny_run["dir"]), str(frame), "--out", str(out), "--refine", "none"]
+    argv = ["fit", str(tiny_run["dir"]), str(frame), "--out", str(out), "--fit-mode", "none"]
     assert main(argv) == 0
     (out / "old.txt").write_text("an earlier output")
     capsys.readouterr()
@@ -252,7 +252,7 @@ def test_resume_refuses_other_frames(tiny_run, tmp_path, capsys):
 
 
 def test_short_training_skips_the_limb_search():
-    from neuralpuppet.deform.train import TrainConfig
+    from neuralpuppet.deform.config import TrainConfig
 
     tc = TrainConfig(steps=5)
     assert tc.planned_search_steps() and tc.search_steps_at() == [] and tc.release_step() is None
@@ -260,7 +260,11 @@ def test_short_training_skips_the_limb_search():
 
 
 def test_vertex_estimate_matches_the_mesher_and_caps_the_build(tmp_path, capsys):
-    from neuralpuppet.puppet.build import BuildSettings, build_puppet_from_masks, estimated_vertices
+    from neuralpuppet.puppet.build import (
+        BuildSettings,
+        build_puppet_from_masks,
+        estimated_vertices,
+    )
 
     yy, xx = np.mgrid[0:200, 0:200]
     disc = (xx - 100) ** 2 + (yy - 100) ** 2 < 80 ** 2

@@ -45,16 +45,25 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 import torch
 
-from neuralpuppet.deform.arap import ArapTerms, arap_energy, joints_energy, optimal_rotations, rotate2d
+from neuralpuppet.deform.arap import (
+    ArapTerms,
+    arap_energy,
+    joints_energy,
+    optimal_rotations,
+    rotate2d,
+)
 from neuralpuppet.deform.losses import REFERENCE_SIDE, nmr_coordinates
 from neuralpuppet.deform.metrics import locate_points
 from neuralpuppet.deform.model import frozen
 from neuralpuppet.errors import InputError
+
+if TYPE_CHECKING:
+    from neuralpuppet.deform.stage import DeformationModel
 
 #: the paper's weights of Eq. 8
 ALPHA_REG = 25.0
@@ -98,11 +107,11 @@ class ConstrainedResult:
     energy: dict
 
 
-def locate_controls(model, vertices: torch.Tensor, points_canvas_px, labels=None) -> Controls:
+def locate_controls(model: DeformationModel, vertices: torch.Tensor, points_canvas_px, labels=None) -> Controls:
     """Locate control points on the fitted puppet (top-most part, barycentric coordinates).
 
     Args:
-        model: a :class:`~neuralpuppet.deform.train.DeformationModel`.
+        model: a :class:`~neuralpuppet.deform.stage.DeformationModel`.
         vertices: (V, 2) or (1, V, 2) fitted vertices, normalised canvas coordinates.
         points_canvas_px: (N, 2) points in canvas pixels (x right, y down).
         labels: optional (N,) names of the points for error messages (e.g. as the user gave them).
@@ -130,7 +139,7 @@ def control_positions(faces: torch.Tensor, controls: Controls, vertices: torch.T
     return (controls.bary[None, :, :, None] * tri).sum(2)
 
 
-def arap_terms(model, rest: str = "start", v0: torch.Tensor | None = None) -> ArapTerms:
+def arap_terms(model: DeformationModel, rest: str = "start", v0: torch.Tensor | None = None) -> ArapTerms:
     """The ARAP terms L_reg is measured with.
 
     Args:
@@ -151,7 +160,7 @@ def arap_terms(model, rest: str = "start", v0: torch.Tensor | None = None) -> Ar
     return ArapTerms(start, a.src, a.dst, a.weight, a.num_vertices)
 
 
-def deform_energy(model, vertices: torch.Tensor, controls: Controls, targets: torch.Tensor,
+def deform_energy(model: DeformationModel, vertices: torch.Tensor, controls: Controls, targets: torch.Tensor,
                   alpha_1: float = ALPHA_REG, alpha_2: float = ALPHA_JOINTS,
                   arap: ArapTerms | None = None) -> dict[str, torch.Tensor]:
     """The terms of Eq. 8 for (B, V, 2) normalised vertices and (N, 2) normalised targets.
@@ -180,13 +189,13 @@ def _check_targets(controls: Controls, targets) -> torch.Tensor:
     return t
 
 
-def _distances_px(model, controls: Controls, vertices: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+def _distances_px(model: DeformationModel, controls: Controls, vertices: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     """(N,) distance of each control point of (1, V, 2) vertices to its target, canvas pixels."""
     p = control_positions(model.renderer.faces, controls, vertices.detach())[0]
     return (p - targets).norm(dim=-1) * model.canvas_size
 
 
-def _solve(var: torch.Tensor, to_vertices, model, controls, targets, arap, alpha_1, alpha_2, steps, lr,
+def _solve(var: torch.Tensor, to_vertices, model: DeformationModel, controls, targets, arap, alpha_1, alpha_2, steps, lr,
            optimizer: str, tolerance_px: float, min_improvement: float, patience: int = 5):
     """Shared optimisation loop over ``var`` ((1, Z) or (1, V, 2)); returns (var, iterations).
 
@@ -242,7 +251,7 @@ def _solve(var: torch.Tensor, to_vertices, model, controls, targets, arap, alpha
     return var, it
 
 
-def _result(model, vertices, z, controls, targets, arap, alpha_1, alpha_2, iterations, t0) -> ConstrainedResult:
+def _result(model: DeformationModel, vertices, z, controls, targets, arap, alpha_1, alpha_2, iterations, t0) -> ConstrainedResult:
     with torch.no_grad():
         pos = control_positions(model.renderer.faces, controls, vertices)[0]
         terms = deform_energy(model, vertices, controls, targets, alpha_1, alpha_2, arap)
@@ -251,14 +260,14 @@ def _result(model, vertices, z, controls, targets, arap, alpha_1, alpha_2, itera
                              iterations, time.perf_counter() - t0, {k: float(v[0]) for k, v in terms.items()})
 
 
-def constrained_deformation(model, z0: torch.Tensor, controls: Controls, targets, alpha_1: float = ALPHA_REG,
+def constrained_deformation(model: DeformationModel, z0: torch.Tensor, controls: Controls, targets, alpha_1: float = ALPHA_REG,
                             alpha_2: float = ALPHA_JOINTS, steps: int = 20, lr: float | None = None,
                             optimizer: str = "gauss-newton", tolerance_px: float = 0.25,
                             min_improvement: float = 1e-3, rest: str = "rest") -> ConstrainedResult:
     """Minimise L_deform (Eq. 8) over the latent z, starting from z_0 = E(x) (Eq. 9).
 
     Args:
-        model: a :class:`~neuralpuppet.deform.train.DeformationModel`.
+        model: a :class:`~neuralpuppet.deform.stage.DeformationModel`.
         z0: (1, Z) float32 starting latent (``model.network.encode(x)``).
         controls: from :func:`locate_controls` on ``D(z0)`` or on the fit z0 was projected from
             (the same mesh: barycentric coordinates hold on either).
@@ -324,7 +333,7 @@ class _Eq8:
     x, E(x) is exactly ``deform_energy(...)["total"]`` (tested). float64 on the CPU.
     """
 
-    def __init__(self, model, controls: Controls, targets: torch.Tensor, arap: ArapTerms,
+    def __init__(self, model: DeformationModel, controls: Controls, targets: torch.Tensor, arap: ArapTerms,
                  alpha_1: float, alpha_2: float):
         a = arap.to("cpu", torch.float64)
         V = a.num_vertices
@@ -367,7 +376,7 @@ class _Eq8:
         return float((x * (self.A @ x)).sum() - 2.0 * (b * x).sum()) + const, b
 
 
-def _gauss_newton(model, z0: torch.Tensor, eq: _Eq8, controls: Controls, targets: torch.Tensor, steps: int,
+def _gauss_newton(model: DeformationModel, z0: torch.Tensor, eq: _Eq8, controls: Controls, targets: torch.Tensor, steps: int,
                   tolerance_px: float, min_improvement: float, damping: float = 1e-4) -> tuple[torch.Tensor, int]:
     """Levenberg-Marquardt on z for Eq. 8; see the module doc. Returns z (1, Z) and iterations."""
     dec = model.network.decoder
@@ -413,7 +422,7 @@ def _gauss_newton(model, z0: torch.Tensor, eq: _Eq8, controls: Controls, targets
     return z[None].float().to(dev), it
 
 
-def vertex_space_deformation(model, v0: torch.Tensor, controls: Controls, targets, alpha_1: float = ALPHA_REG,
+def vertex_space_deformation(model: DeformationModel, v0: torch.Tensor, controls: Controls, targets, alpha_1: float = ALPHA_REG,
                              alpha_2: float = ALPHA_JOINTS, steps: int = 100, rest: str = "rest",
                              tolerance: float = 1e-4, damping: float = 1e-6) -> ConstrainedResult:
     """The paper's comparison (Figure 6, right): the same energy (Eq. 8) minimised over the vertices.

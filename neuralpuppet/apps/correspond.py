@@ -7,18 +7,23 @@ triangle, barycentric coordinates) and carried with the same coordinates to B's 
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import torch
 
 from neuralpuppet.deform.metrics import correspond
 
+if TYPE_CHECKING:
+    from neuralpuppet.deform.stage import DeformationModel
 
-def correspond_frames(model, image_a: torch.Tensor, image_b: torch.Tensor, points_a_canvas_px,
+
+def correspond_frames(model: DeformationModel, image_a: torch.Tensor, image_b: torch.Tensor, points_a_canvas_px,
                       fit=None, masks: torch.Tensor | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Carry points of frame A to frame B.
 
     Args:
-        model: a :class:`~neuralpuppet.deform.train.DeformationModel`.
+        model: a :class:`~neuralpuppet.deform.stage.DeformationModel`.
         image_a, image_b: (3, S, S) or (1, 3, S, S) float in [0, 1] on the run's canvas.
         points_a_canvas_px: (N, 2) points of A in canvas pixels.
         fit: the test-time fit (:class:`~neuralpuppet.deform.fit_settings.FitSettings`; default

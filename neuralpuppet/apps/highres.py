@@ -8,21 +8,26 @@ silhouettes and layer edges, smooth but not more detailed texture).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import torch
 
 from neuralpuppet.apps.export import straight_rgba
-from neuralpuppet.deform.preview import to_uint8
+from neuralpuppet.utils.images import to_uint8
 from neuralpuppet.errors import InputError
+
+if TYPE_CHECKING:
+    from neuralpuppet.deform.stage import DeformationModel
 
 MIN_SIZE, MAX_SIZE = 32, 2048
 
 
-def render_high_res(model, vertices: torch.Tensor, size: int, background=None) -> np.ndarray:
+def render_high_res(model: DeformationModel, vertices: torch.Tensor, size: int, background=None) -> np.ndarray:
     """Render fitted vertices at ``size`` x ``size``.
 
     Args:
-        model: a :class:`~neuralpuppet.deform.train.DeformationModel`.
+        model: a :class:`~neuralpuppet.deform.stage.DeformationModel`.
         vertices: (B, V, 2) normalised canvas coordinates.
         size: output side in pixels, 32..2048.
         background: None for transparent (straight-alpha RGBA), or (r, g, b) in [0, 1].

@@ -11,12 +11,16 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from neuralpuppet.data.frames import CanvasTransform
 from neuralpuppet.errors import InputError
+
+if TYPE_CHECKING:
+    from neuralpuppet.deform.stage import DeformationModel
 
 
 @dataclass(frozen=True)
@@ -56,7 +60,7 @@ class RunImage:
         return self.transform.to_original(np.asarray(points_canvas_px, dtype=np.float64).reshape(-1, 2))
 
 
-def load_run_image(model, path) -> RunImage:
+def load_run_image(model: DeformationModel, path) -> RunImage:
     """Load one image file onto ``model``'s canvas (see the module doc)."""
     from neuralpuppet.data.frames import FrameWarning, load_frames, to_tensor
 

@@ -12,10 +12,14 @@ image space shows whether the model generalises or copies.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 
 from neuralpuppet.errors import InputError
+
+if TYPE_CHECKING:
+    from neuralpuppet.deform.stage import DeformationModel
 
 
 def interpolate_latents(z_keys: torch.Tensor, steps: int) -> torch.Tensor:
@@ -142,7 +146,7 @@ def inbetween(pipeline, keyframes: torch.Tensor, steps: int, train_images: torch
     return InbetweenResult(z.detach(), verts, out.rendered, out.generated, key, nn_i, nn_d)
 
 
-def sequence_rgba(model, result: InbetweenResult, size: int | None = None, generated: bool | None = None):
+def sequence_rgba(model: DeformationModel, result: InbetweenResult, size: int | None = None, generated: bool | None = None):
     """The frames of a result as (T, size, size, 4) uint8 straight-alpha RGBA, for export.
 
     Rendered frames are rendered again at ``size`` from the vertices, transparent. Generated

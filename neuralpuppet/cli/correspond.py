@@ -8,7 +8,6 @@ import sys
 from pathlib import Path
 
 from neuralpuppet.cli.options import add_device_option, add_out_folder, claim_out_folder
-
 from neuralpuppet.deform.fit_settings import add_fit_options, fit_settings
 
 
@@ -38,8 +37,8 @@ def run(args) -> int:
     from neuralpuppet.apps.correspond import correspond_frames
     from neuralpuppet.apps.images import load_run_image, upscale_factor
     from neuralpuppet.cli.deform import parse_point
-    from neuralpuppet.deform.preview import to_uint8
-    from neuralpuppet.deform.train import load_deformation_model
+    from neuralpuppet.utils.images import to_uint8
+    from neuralpuppet.deform.stage import load_deformation_model
     from neuralpuppet.puppet.show import part_colours
     from neuralpuppet.utils.io import write_image, write_json
 

@@ -87,7 +87,7 @@ def run(args) -> int:
     from neuralpuppet.apps.export import straight_rgba
     from neuralpuppet.apps.images import load_run_image, upscale_factor
     from neuralpuppet.data.contact import contact_sheet
-    from neuralpuppet.deform.preview import to_uint8
+    from neuralpuppet.utils.images import to_uint8
     from neuralpuppet.errors import InputError
     from neuralpuppet.deform.fit import fit_frames
     from neuralpuppet.pipeline import Pipeline

@@ -52,7 +52,7 @@ def run(args) -> int:
     from neuralpuppet.deform.fit_settings import fit_settings
     from neuralpuppet.errors import InputError
 
-    fit_settings(args)  # --refine / --refine-steps
+    fit_settings(args)  # --fit-mode / --fit-steps
     for flag, value in (("--dae-steps", args.dae_steps), ("--pair-limit", args.pair_limit),
                         ("--template-points", args.template_points), ("--dae-seconds", args.dae_seconds)):
         if value is not None and not value > 0:  # NaN fails too
@@ -61,7 +61,7 @@ def run(args) -> int:
     flows = tuple(m.strip() for m in args.flow.split(",") if m.strip())
     settings = EvalSettings(flow_methods=flows, dae=not args.no_dae, dae_steps=args.dae_steps,
                             dae_seconds=args.dae_seconds, pair_limit=args.pair_limit, pair_seed=args.seed,
-                            refine=args.refine, refine_steps=args.refine_steps, keep_duplicates=args.keep_duplicates,
+                            refine=args.fit_mode, refine_steps=args.fit_steps, keep_duplicates=args.keep_duplicates,
                             template_points=args.template_points, seed=args.seed, device=args.device)
     ev = evaluate_run(args.run, frames=args.frames, ground_truth=args.ground_truth, settings=settings,
                       progress=not args.quiet)

@@ -58,7 +58,8 @@ def run(args) -> int:
 
     from neuralpuppet.data.contact import contact_sheet
     from neuralpuppet.data.frames import FrameWarning, load_frames, to_tensor
-    from neuralpuppet.deform.preview import fit_panels, to_uint8
+    from neuralpuppet.deform.preview import fit_panels
+    from neuralpuppet.utils.images import to_uint8
     from neuralpuppet.pipeline import Pipeline
     from neuralpuppet.utils.io import write_image, write_json
     from neuralpuppet.wild.data import is_wild_run
@@ -126,7 +127,7 @@ def _run_wild(args, pipe) -> int:
     import torch
 
     from neuralpuppet.data.contact import contact_sheet
-    from neuralpuppet.deform.preview import to_uint8
+    from neuralpuppet.utils.images import to_uint8
     from neuralpuppet.utils.io import write_image, write_json
     from neuralpuppet.wild.crops import composite_into
     from neuralpuppet.wild.data import crops_as_images, crops_for_images
@@ -166,7 +167,7 @@ def _run_wild(args, pipe) -> int:
             "canvas_size": S,
             "transform": transforms[i].to_dict(),
         })
-    write_json(args.out / "fit.json", {"run": str(args.run), "refine_steps": args.refine_steps, "refine": args.refine,
+    write_json(args.out / "fit.json", {"run": str(args.run), "refine_steps": args.fit_steps, "refine": args.fit_mode,
                                        "in_the_wild": True,
                                        "frames": records})
     write_image(args.out / "sheet.png", contact_sheet(tiles, columns=len(tiles) // len(args.images), labels=labels))

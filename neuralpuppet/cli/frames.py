@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from neuralpuppet.cli.options import add_json_option, emit_json, say, written_files
+from neuralpuppet.cli.options import add_json_option, emit_json, say
 from neuralpuppet.errors import InputError
 
 

@@ -5,13 +5,21 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-
-from neuralpuppet.cli.options import (add_device_option, add_json_option, add_out_folder,
-                                      claim_out_folder, emit_json, written_files)
-
-from neuralpuppet.deform.fit_settings import add_fit_options, fit_settings
+from typing import TYPE_CHECKING
 
 from neuralpuppet.cli.fit import add_wild_options, refuse_wild_options
+from neuralpuppet.cli.options import (
+    add_device_option,
+    add_json_option,
+    add_out_folder,
+    claim_out_folder,
+    emit_json,
+    written_files,
+)
+from neuralpuppet.deform.fit_settings import add_fit_options, fit_settings
+
+if TYPE_CHECKING:
+    from neuralpuppet.deform.stage import DeformationModel
 
 FORMATS = ("png", "gif", "mp4", "sheet")
 
@@ -43,7 +51,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     return p
 
 
-def _composite_wild(model, res, seq, originals, transforms, steps, out, formats, fps, loop) -> list[str]:
+def _composite_wild(model: DeformationModel, res, seq, originals, transforms, steps, out, formats, fps, loop) -> list[str]:
     """In-betweens of a run in the wild, put back into the footage.
 
     ``seq``: (T, S, S, 4) uint8 straight-alpha frames at the canvas size (:func:`sequence_rgba`).
@@ -57,7 +65,11 @@ def _composite_wild(model, res, seq, originals, transforms, steps, out, formats,
     import torch
 
     from neuralpuppet.apps import export
-    from neuralpuppet.wild.crops import composite_into, interpolate_transforms, remove_character
+    from neuralpuppet.wild.crops import (
+        composite_into,
+        interpolate_transforms,
+        remove_character,
+    )
 
     seq = seq.astype(np.float32) / 255.0
     seq[..., :3] *= seq[..., 3:]  # premultiplied, as composite_into takes it
@@ -106,7 +118,7 @@ def run(args) -> int:
     from neuralpuppet.data.contact import contact_sheet
     from neuralpuppet.data.frames import to_tensor
     from neuralpuppet.data.split import read_manifest
-    from neuralpuppet.deform.preview import to_uint8
+    from neuralpuppet.utils.images import to_uint8
     from neuralpuppet.errors import InputError
     from neuralpuppet.pipeline import Pipeline
     from neuralpuppet.utils.io import write_image, write_json

@@ -112,7 +112,7 @@ def cmd_build(args: argparse.Namespace) -> int:
     )
     sugg = puppet.meta.get("suggested_joints", [])
     if sugg:
-        say(f"suggested joints, not made (the parts also overlap there; add one with --joints FILE): "
+        say("suggested joints, not made (the parts also overlap there; add one with --joints FILE): "
               + ", ".join(f"{a}-{b}" for a, b in (j['parts'] for j in sugg)))
     return 0
 

@@ -6,9 +6,14 @@ import argparse
 import sys
 from pathlib import Path
 
-from neuralpuppet.cli.options import (add_device_option, add_json_option, add_out_folder,
-                                      claim_out_folder, emit_json, written_files)
-
+from neuralpuppet.cli.options import (
+    add_device_option,
+    add_json_option,
+    add_out_folder,
+    claim_out_folder,
+    emit_json,
+    written_files,
+)
 from neuralpuppet.deform.fit_settings import add_fit_options, fit_settings
 
 
@@ -32,13 +37,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    import torch
 
     from neuralpuppet.apps.highres import MAX_SIZE, MIN_SIZE, render_high_res
     from neuralpuppet.apps.images import load_run_image
     from neuralpuppet.cli.fit import _safe_name
     from neuralpuppet.deform.fit import fit_frames
-    from neuralpuppet.deform.train import load_deformation_model
+    from neuralpuppet.deform.stage import load_deformation_model
     from neuralpuppet.errors import InputError
     from neuralpuppet.utils.io import write_image
 

@@ -5,8 +5,24 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from neuralpuppet.cli.options import add_device_option, add_json_option, emit_json, written_files
+from neuralpuppet.cli.options import (
+    add_device_option,
+    add_json_option,
+    emit_json,
+    written_files,
+)
+
+if TYPE_CHECKING:
+    from neuralpuppet.deform.stage import DeformationModel
+
+
+def _refine_default(name: str):
+    """A field's default in the refinement settings (the help text states it)."""
+    from neuralpuppet.refine.config import RefineConfig
+
+    return getattr(RefineConfig(), name)
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -21,7 +37,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="which network to train: deform (default), refine, or all (both in order)")
     p.add_argument("--size", type=int, default=128, help="square training canvas S (power of two, default 128)")
     p.add_argument("--steps", type=int, default=None, help="optimisation steps of the deformation stage (default 3000)")
-    p.add_argument("--refine-steps", type=int, default=None, help="steps of the refinement stage")
+    p.add_argument("--refine-steps", type=int, default=None,
+                   help=f"generator steps of the refinement stage (default {_refine_default('steps')})")
+    p.add_argument("--critic-steps", type=int, default=None,
+                   help=f"critic updates per generator step of the refinement stage, WGAN-GP's n_critic "
+                        f"(default {_refine_default('critic_steps')})")
     p.add_argument("--batch-size", type=int, default=16, help="frames per optimisation step (default 16)")
     p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate after warm-up (default 1e-3)")
     p.add_argument("--seed", type=int, default=0, help="seed of the weights, batches and split (default 0)")
@@ -90,7 +110,8 @@ def _check_options(args) -> None:
     S = args.size
     if S < 32 or S > 512 or S & (S - 1):
         raise InputError(f"--size must be a power of two from 32 to 512, got {S}")
-    at_least_one = {"--steps": args.steps, "--refine-steps": args.refine_steps, "--batch-size": args.batch_size,
+    at_least_one = {"--steps": args.steps, "--refine-steps": args.refine_steps, "--critic-steps": args.critic_steps,
+                    "--batch-size": args.batch_size,
                     "--latent-dim": args.latent_dim, "--preview-every": args.preview_every,
                     "--checkpoint-every": args.checkpoint_every}
     for flag, value in at_least_one.items():
@@ -132,8 +153,8 @@ def _model_and_train_config(args, size: int):
 
     On --resume without --steps the TrainConfig is None: the run's saved settings apply.
     """
+    from neuralpuppet.deform.config import TrainConfig
     from neuralpuppet.deform.model import DeformConfig
-    from neuralpuppet.deform.train import TrainConfig
 
     mc = DeformConfig(canvas_size=size, latent_dim=args.latent_dim, part_rigid=not args.no_part_rigid)
     if args.resume and args.steps is None:
@@ -160,7 +181,9 @@ def _fractions(text: str) -> tuple[float, ...]:
 def run_deform_stage(args):
     from neuralpuppet.data.frames import load_frames
     from neuralpuppet.deform.losses import LossWeights
-    from neuralpuppet.deform.train import CONFIG, read_run_config, train_deformation
+    from neuralpuppet.deform.stage import CONFIG, read_run_config
+    from neuralpuppet.utils import run_folder
+    from neuralpuppet.deform.train import train_deformation
     from neuralpuppet.errors import InputError
     from neuralpuppet.puppet.model import load_puppet
 
@@ -183,7 +206,7 @@ def run_deform_stage(args):
     if saved is None:
         _model_and_train_config(args, size)  # settings checked before the frames are read
     frames = load_frames(frames_src, canvas_size=size, sheet_grid=args.sheet_grid)
-    if saved is not None and args.frames is not None and (run_dir / "checkpoint.pt").exists():
+    if saved is not None and args.frames is not None and (run_dir / run_folder.CHECKPOINT).exists():
         _same_frames(run_dir, frames)
     summary = frames.summary()
     t = frames.transform
@@ -202,7 +225,7 @@ def run_deform_stage(args):
     return result
 
 
-def _print_joints(model) -> None:
+def _print_joints(model: DeformationModel) -> None:
     P = model.puppet
     if not len(P.joints):
         return
@@ -262,6 +285,8 @@ def run_refine_stage(args):
     overrides = {"seed": args.seed}
     if args.refine_steps is not None:
         overrides["steps"] = args.refine_steps
+    if args.critic_steps is not None:
+        overrides["critic_steps"] = args.critic_steps
     result = train_refine_stage(args.out, RefineConfig().replace(**overrides), device=args.device,
                                 resume=args.resume and args.stage == "refine", progress=not args.quiet)
     print(f"refinement stage: {result.steps} steps; L1 of rendered {result.l1_rendered:.4f} -> generated "

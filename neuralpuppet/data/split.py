@@ -27,9 +27,10 @@ import numpy as np
 
 from neuralpuppet.data.frames import CanvasTransform, FrameSet
 from neuralpuppet.errors import InputError
+from neuralpuppet.utils.run_folder import MANIFEST
 from neuralpuppet.utils.io import read_json, write_json
 
-MANIFEST_NAME = "manifest.json"
+MANIFEST_NAME = MANIFEST  # RUN/manifest.json (utils.run_folder names the run's files)
 #: RMS difference (0..255, at the training canvas) up to which two frames are the same drawing
 DUPLICATE_RMS = 1.0
 MANIFEST_FORMAT = "neuralpuppet.frames_manifest"

@@ -12,11 +12,18 @@ the minima that gradients cannot leave (an arm fitted down by the side that is d
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 
+from neuralpuppet.deform.descent import VERTEX_LR, refine_adam
 from neuralpuppet.deform.fit_settings import DEFAULT_FIT, REFINE_CHOICES, FitSettings  # noqa: F401 (re-exported)
 from neuralpuppet.deform.model import frozen
+from neuralpuppet.deform.search import search_and_refine
+
+if TYPE_CHECKING:
+    from neuralpuppet.deform.stage import DeformationModel
+
 
 @dataclass
 class FitResult:
@@ -28,12 +35,12 @@ class FitResult:
     z: torch.Tensor
 
 
-def fit_frames(model, images: torch.Tensor, masks: torch.Tensor | None = None, refine_steps: int | None = None,
+def fit_frames(model: DeformationModel, images: torch.Tensor, masks: torch.Tensor | None = None, refine_steps: int | None = None,
                refine: str | None = None, lr: float | None = None, settings: FitSettings | None = None) -> FitResult:
     """Fit the puppet to frames.
 
     Args:
-        model: a :class:`~neuralpuppet.deform.train.DeformationModel`.
+        model: a :class:`~neuralpuppet.deform.stage.DeformationModel`.
         images: (B, 3, S, S) float in [0, 1] on the model's device.
         masks: (B, 1, S, S) foreground masks or None (the mask term is then skipped).
         refine_steps, refine: as :class:`FitSettings` (``refine_steps`` 0 with "z" or "vertices"
@@ -51,8 +58,6 @@ def fit_frames(model, images: torch.Tensor, masks: torch.Tensor | None = None, r
     if st.network_only:
         return FitResult(verts, z)
     if st.refine == "search":
-        from neuralpuppet.deform.search import search_and_refine
-
         verts = search_and_refine(model, verts, images, masks, refine_steps=st.steps)
         return FitResult(verts, project_to_latent(model, verts, z))
     with frozen(net):
@@ -61,11 +66,11 @@ def fit_frames(model, images: torch.Tensor, masks: torch.Tensor | None = None, r
             with torch.no_grad():
                 verts = net.decode(z)
             return FitResult(verts, z)
-        verts = refine_adam(model, verts, images, masks, st.steps, lr or 2e-3)
+        verts = refine_adam(model, verts, images, masks, st.steps, lr or VERTEX_LR)
     return FitResult(verts, project_to_latent(model, verts, z))
 
 
-def project_to_latent(model, vertices: torch.Tensor, z0: torch.Tensor, steps: int = 60, lr: float = 2e-2) -> torch.Tensor:
+def project_to_latent(model: DeformationModel, vertices: torch.Tensor, z0: torch.Tensor, steps: int = 60, lr: float = 2e-2) -> torch.Tensor:
     """The latent code whose decoding is nearest to ``vertices`` (B, V, 2): Adam on z from
     ``z0`` (B, Z), minimising the mean squared vertex distance. Decoder only, no rendering:
     a few milliseconds a frame. Gives the applications that work in the learned pose space
@@ -82,24 +87,3 @@ def project_to_latent(model, vertices: torch.Tensor, z0: torch.Tensor, steps: in
             loss.backward()
             opt.step()
     return z.detach()
-
-
-def refine_adam(model, var: torch.Tensor, images: torch.Tensor, masks: torch.Tensor | None, steps: int, lr: float,
-                to_vertices=None) -> torch.Tensor:
-    """``steps`` Adam steps of the training loss (Eq. 4, full resolution) on ``var``.
-
-    ``var`` is (B, V, 2) vertices, or a (B, Z) latent with ``to_vertices`` the decoder. The
-    network's parameters should be frozen (:func:`~neuralpuppet.deform.model.frozen`).
-
-    Returns:
-        the optimised ``var``, detached.
-    """
-    var = var.detach().clone().requires_grad_(True)
-    opt = torch.optim.Adam([var], lr=lr)
-    for _ in range(steps):
-        v = var if to_vertices is None else to_vertices(var)
-        loss = model.loss(v, images, masks).total * images.shape[0]  # per-frame losses are independent
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    return var.detach()

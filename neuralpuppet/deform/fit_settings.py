@@ -16,7 +16,7 @@ class FitSettings:
     """The test-time fit (beyond the paper), one setting for every command.
 
     ``fit``, ``correspond``, ``evaluate``, ``render``, ``inbetween``, ``deform`` and the page
-    all fit a frame this way unless told otherwise (``--refine``, ``--refine-steps``):
+    all fit a frame this way unless told otherwise (``--fit-mode``, ``--fit-steps``):
 
     Attributes:
         refine: "none" (the paper: v = D(E(x))), "z" (Adam steps on the latent), "vertices"
@@ -31,9 +31,9 @@ class FitSettings:
 
     def __post_init__(self) -> None:
         if self.refine not in REFINE_CHOICES:
-            raise InputError(f"--refine must be one of {', '.join(REFINE_CHOICES)}, got {self.refine!r}")
+            raise InputError(f"--fit-mode must be one of {', '.join(REFINE_CHOICES)}, got {self.refine!r}")
         if not isinstance(self.steps, int) or self.steps < 0:
-            raise InputError(f"--refine-steps must be an integer >= 0, got {self.steps!r}")
+            raise InputError(f"--fit-steps must be an integer >= 0, got {self.steps!r}")
 
     @property
     def network_only(self) -> bool:
@@ -53,16 +53,42 @@ class FitSettings:
 DEFAULT_FIT = FitSettings()
 
 
+#: the spellings of one release before (``--refine`` meant the cGAN's steps in ``train``); still read
+OLD_SPELLINGS = {"--refine": "--fit-mode", "--refine-steps": "--fit-steps"}
+
+
+def _deprecated(new: str):
+    """An argparse action for an old spelling: stores like ``new`` and says so on stderr."""
+    import argparse
+    import sys
+
+    class Deprecated(argparse._StoreAction):
+        def __call__(self, parser, namespace, values, option_string=None):
+            print(f"note: {option_string} is now {new} ({option_string} will be removed in the next release)",
+                  file=sys.stderr)
+            super().__call__(parser, namespace, values, option_string)
+
+    return Deprecated
+
+
 def add_fit_options(parser, default: FitSettings = DEFAULT_FIT) -> None:
-    """``--refine`` and ``--refine-steps`` on a command line (one spelling for every command)."""
-    parser.add_argument("--refine", choices=REFINE_CHOICES, default=default.refine,
+    """``--fit-mode`` and ``--fit-steps`` on a command line (one spelling for every command that
+    fits frames; ``train --refine-steps`` is the refinement network's training, another thing).
+    The old spellings ``--refine`` / ``--refine-steps`` still work, with a note."""
+    import argparse
+
+    parser.add_argument("--fit-mode", choices=REFINE_CHOICES, default=default.refine, dest="fit_mode",
                         help=f"test-time fit: none (the network alone, as the paper), z (steps on the latent), "
                         f"vertices (steps on the vertices) or search (whole-character, free-part and limb turns, then "
                         f"vertex steps); default {default.refine}")
-    parser.add_argument("--refine-steps", type=int, default=default.steps,
+    parser.add_argument("--fit-steps", type=int, default=default.steps, dest="fit_steps",
                         help=f"steps of the test-time fit (for search: after each of its two rounds); default {default.steps}")
+    parser.add_argument("--refine", choices=REFINE_CHOICES, dest="fit_mode", help=argparse.SUPPRESS,
+                        action=_deprecated("--fit-mode"))
+    parser.add_argument("--refine-steps", type=int, dest="fit_steps", help=argparse.SUPPRESS,
+                        action=_deprecated("--fit-steps"))
 
 
 def fit_settings(args) -> FitSettings:
-    """The :class:`FitSettings` of parsed ``--refine`` / ``--refine-steps``, validated."""
-    return FitSettings(args.refine, args.refine_steps)
+    """The :class:`FitSettings` of parsed ``--fit-mode`` / ``--fit-steps``, validated."""
+    return FitSettings(args.fit_mode, args.fit_steps)

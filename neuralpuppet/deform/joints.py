@@ -37,11 +37,15 @@ checkpoint, so a resumed run and every command that loads the run use the same j
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from neuralpuppet.deform.losses import REFERENCE_SIDE
+
+if TYPE_CHECKING:
+    from neuralpuppet.deform.stage import DeformationModel
 
 JOINTS_FILE = "joints.json"
 #: shifts of the free candidates, pixels of a 128 px canvas: 8 directions at 4 distances
@@ -112,20 +116,26 @@ def decide(apart: np.ndarray, fraction: float, min_frames: int = MIN_FRAMES_APAR
 
 
 @torch.no_grad()
-def review_joints(model, fits: torch.Tensor, images: torch.Tensor, masks: torch.Tensor | None,
+def review_joints(model: DeformationModel, fits: torch.Tensor, images: torch.Tensor, masks: torch.Tensor | None,
                   gap_px: float = 3.0, fraction: float = 0.1, gain: float = 0.5, batch_size: int = 32,
                   angles=None) -> JointReview:
     """Ask the frames about every joint (see the module doc).
 
     Args:
-        model: a :class:`~neuralpuppet.deform.train.DeformationModel`.
+        model: a :class:`~neuralpuppet.deform.stage.DeformationModel`.
         fits: (N, V, 2) normalised fits of the training frames (the network's).
         images, masks: (N, 3, S, S), (N, 1, S, S) the frames.
 
     Returns:
         :class:`JointReview`.
     """
-    from neuralpuppet.deform.search import DEFAULT_ANGLES, kinematic_tree, match_part, part_centres, rotate_about
+    from neuralpuppet.deform.search import (
+        DEFAULT_ANGLES,
+        kinematic_tree,
+        match_part,
+        part_centres,
+        rotate_about,
+    )
     from neuralpuppet.geometry.mesh import signed_areas
 
     P = model.puppet

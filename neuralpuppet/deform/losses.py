@@ -288,3 +288,42 @@ def deformation_loss(
     if area is not None:
         total = total + weights.area * area
     return LossTerms(total=total, rec=rec, reg=reg, joints=jl, mask=mk, area=area)
+
+
+# ----------------------------------------------------------------------------- training-only terms
+# Beyond the paper: added to Eq. 4 while training (never at test time), in squared pixels of the
+# 128 x 128 reference canvas (see deform.config.TrainConfig for their weights and schedules).
+
+
+def reference_px2(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(B,) mean squared distance between the vertices of (B, V, 2) ``a`` and ``b``, in squared
+    pixels of the 128 x 128 reference canvas (the unit of the pseudo-target and pose terms)."""
+    return ((a - b) * REFERENCE_SIDE).pow(2).sum(-1).mean(-1)
+
+
+def pseudo_target_term(vertices: torch.Tensor, targets: torch.Tensor, active: torch.Tensor, weight: float,
+                       decay: float) -> torch.Tensor:
+    """The limb search's pseudo-target term (beyond the paper): ``weight * decay`` times the batch
+    mean of :func:`reference_px2` between the predicted ``vertices`` (B, V, 2) and the search's
+    ``targets`` (B, V, 2), counted only for the frames where the search found a better fit
+    (``active``, (B,) bool). ``decay`` falls linearly from 1 to 0 until the next search."""
+    return weight * decay * (active.to(vertices.dtype) * reference_px2(vertices, targets)).mean()
+
+
+def pose_augmentation_term(predicted: torch.Tensor, poses: torch.Tensor, weight: float) -> torch.Tensor:
+    """The pose-augmentation term (beyond the paper): ``weight`` times the batch mean of
+    :func:`reference_px2` between the network's fit of each rendered random pose and that pose,
+    both (B, V, 2)."""
+    return weight * reference_px2(predicted, poses).mean()
+
+
+def with_training_terms(terms: LossTerms, pseudo: torch.Tensor | None = None,
+                        pose: torch.Tensor | None = None) -> LossTerms:
+    """Eq. 4's ``terms`` with the training-only terms added to the total (in this order)."""
+    if pseudo is not None:
+        terms.pseudo = pseudo
+        terms.total = terms.total + pseudo
+    if pose is not None:
+        terms.pose = pose
+        terms.total = terms.total + pose
+    return terms

@@ -3,25 +3,25 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from neuralpuppet.data.contact import contact_sheet
 from neuralpuppet.puppet.show import draw_wireframe
+from neuralpuppet.utils.images import to_uint8
 from neuralpuppet.utils.io import atomic_path, write_image
 
-
-def to_uint8(images: torch.Tensor) -> np.ndarray:
-    """(B, C, H, W) float in [0, 1] -> (B, H, W, C) uint8."""
-    return (images.detach().clamp(0, 1).permute(0, 2, 3, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+if TYPE_CHECKING:
+    from neuralpuppet.deform.stage import DeformationModel
 
 
 def _upscale(img: np.ndarray, scale: int) -> np.ndarray:
     return img if scale == 1 else np.repeat(np.repeat(img, scale, 0), scale, 1)
 
 
-def fit_panels(model, images: torch.Tensor, vertices: torch.Tensor, min_size: int = 256) -> list[list[np.ndarray]]:
+def fit_panels(model: DeformationModel, images: torch.Tensor, vertices: torch.Tensor, min_size: int = 256) -> list[list[np.ndarray]]:
     """For each frame: [input, rendering, wireframe of the fitted puppet over the input].
 
     Panels are upscaled (nearest) by a whole factor to at least ``min_size`` pixels so the
@@ -42,7 +42,7 @@ def fit_panels(model, images: torch.Tensor, vertices: torch.Tensor, min_size: in
     return rows
 
 
-def write_preview(model, images, masks, train_idx, test_idx, path: Path, step: int, per_split: int = 3) -> Path:
+def write_preview(model: DeformationModel, images, masks, train_idx, test_idx, path: Path, step: int, per_split: int = 3) -> Path:
     """Preview of a few training and test frames: input | rendering | wireframe, one row each."""
     picks = [("train", int(i)) for i in np.asarray(train_idx)[:per_split]] + [("test", int(i)) for i in np.asarray(test_idx)[:per_split]]
     idx = torch.as_tensor([i for _, i in picks], dtype=torch.long)

@@ -21,7 +21,7 @@ hinge joint that ties it to its parent, and keeps a rotation where it lowers the
    keeps the best; the parts below follow, so a whole arm turns about the shoulder;
 3. the rotations are rigid per part and leave every hinge closed, so L_reg (Eq. 2) and
    L_joints (Eq. 3) do not change and the comparison is of the full loss of Eq. 4 per frame
-   (:meth:`~neuralpuppet.deform.train.DeformationModel.frame_losses`).
+   (:meth:`~neuralpuppet.deform.stage.DeformationModel.frame_losses`).
 
 :func:`search_and_refine` alternates the search with a few gradient steps on the vertices,
 which settle the rotated parts (the elbow of an arm turned about the shoulder). It is used by
@@ -33,15 +33,18 @@ into such a minimum.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from neuralpuppet.deform.arap import rotate2d
+from neuralpuppet.deform.descent import VERTEX_LR, refine_adam
 from neuralpuppet.deform.model import frozen
 
-#: Adam step size of the vertex steps after each round (fit_frames' default for vertices: ~1/4 px at 128)
-VERTEX_LR = 2e-3
+if TYPE_CHECKING:
+    from neuralpuppet.deform.stage import DeformationModel
+
 #: candidate rotations in degrees (every 30 degrees but 0)
 DEFAULT_ANGLES = (-150.0, -120.0, -90.0, -60.0, -30.0, 30.0, 60.0, 90.0, 120.0, 150.0, 180.0)
 #: candidate shifts of a free part, in pixels of a 128 px canvas: 8 directions at 3 distances
@@ -168,7 +171,7 @@ def _rigid_fit(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Te
 
 
 @torch.no_grad()
-def match_part(model, vertices: torch.Tensor, images: torch.Tensor, part: int, moving: np.ndarray,
+def match_part(model: DeformationModel, vertices: torch.Tensor, images: torch.Tensor, part: int, moving: np.ndarray,
                angles=MATCH_ANGLES) -> list[torch.Tensor]:
     """Where a free part is drawn: template matching of the part's own rendering in each frame.
 
@@ -281,14 +284,14 @@ def rotate_about(vertices: torch.Tensor, moving: torch.Tensor, pivot: torch.Tens
     return out
 
 
-def limb_search(model, vertices: torch.Tensor, images: torch.Tensor, masks: torch.Tensor | None = None,
+def limb_search(model: DeformationModel, vertices: torch.Tensor, images: torch.Tensor, masks: torch.Tensor | None = None,
                 angles=DEFAULT_ANGLES, tree: KinematicTree | None = None, batch_size: int = 32,
                 shifts=DEFAULT_SHIFTS) -> tuple[torch.Tensor, torch.Tensor]:
     """One pass of the search: the whole character's turns, the free parts' turns and shifts,
     and every limb's turns (see the module doc).
 
     Args:
-        model: a :class:`~neuralpuppet.deform.train.DeformationModel`.
+        model: a :class:`~neuralpuppet.deform.stage.DeformationModel`.
         vertices: (B, V, 2) normalised fits to start from.
         images: (B, 3, S, S) frames in [0, 1]; masks (B, 1, S, S) or None, as for the loss.
         angles: candidate rotations in degrees.
@@ -329,7 +332,7 @@ def limb_search(model, vertices: torch.Tensor, images: torch.Tensor, masks: torc
     return torch.cat(out_v), torch.cat(out_c)
 
 
-def rigidify(model, vertices: torch.Tensor) -> torch.Tensor:
+def rigidify(model: DeformationModel, vertices: torch.Tensor) -> torch.Tensor:
     """Each part of (B, V, 2) fits replaced by its rest shape under the best rigid motion.
 
     Per part, the rotation and translation that best map the rest vertices onto the fitted
@@ -354,7 +357,7 @@ def rigidify(model, vertices: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def search_and_refine(model, vertices: torch.Tensor, images: torch.Tensor, masks: torch.Tensor | None = None,
+def search_and_refine(model: DeformationModel, vertices: torch.Tensor, images: torch.Tensor, masks: torch.Tensor | None = None,
                       rounds: int = 2, refine_steps: int = 30, angles=DEFAULT_ANGLES,
                       rigid_start: bool = False) -> torch.Tensor:
     """``rounds`` times: :func:`limb_search`, then ``refine_steps`` vertex steps.
@@ -372,8 +375,6 @@ def search_and_refine(model, vertices: torch.Tensor, images: torch.Tensor, masks
     Returns:
         (B, V, 2) vertices.
     """
-    from neuralpuppet.deform.fit import refine_adam
-
     with frozen(model.network):
         tree = model.kinematic_tree()
         v = vertices.detach()

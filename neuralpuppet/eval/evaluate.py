@@ -31,6 +31,7 @@ import time
 import warnings
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -38,6 +39,10 @@ from neuralpuppet.deform.fit_settings import DEFAULT_FIT, FitSettings
 from neuralpuppet.errors import InputError
 from neuralpuppet.eval import correspondence as C
 from neuralpuppet.eval import tables as T
+from neuralpuppet.utils import run_folder
+
+if TYPE_CHECKING:
+    from neuralpuppet.deform.stage import DeformationModel
 
 RESULTS_FORMAT = "neuralpuppet.evaluation"
 RESULTS_VERSION = 2
@@ -198,7 +203,11 @@ def find_truth(manifest, frames: str | Path | None = None, ground_truth: str | P
     otherwise ground_truth.json is looked for in the frames folder and in its parent. A file
     of none of the known formats is a warning (Table 1 alone), never an error.
     """
-    from neuralpuppet.data.truth import GROUND_TRUTH_NAME, UnknownTruthFormat, load_truth
+    from neuralpuppet.data.truth import (
+        GROUND_TRUTH_NAME,
+        UnknownTruthFormat,
+        load_truth,
+    )
 
     if ground_truth is not None:
         candidates = [Path(ground_truth)]
@@ -367,8 +376,8 @@ def evaluate_run(run_dir: str | Path, frames: str | Path | None = None, ground_t
 
     from neuralpuppet.data.frames import to_tensor
     from neuralpuppet.data.split import read_manifest
-    from neuralpuppet.deform.preview import to_uint8
-    from neuralpuppet.deform.train import read_run_config
+    from neuralpuppet.utils.images import to_uint8
+    from neuralpuppet.deform.stage import read_run_config
     from neuralpuppet.eval.baselines import flow as flowlib
     from neuralpuppet.pipeline import Pipeline, render_fits
 
@@ -542,13 +551,13 @@ def _run_history(run_dir: Path) -> list[dict]:
     import torch
 
     try:
-        state = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=True)
+        state = torch.load(run_dir / run_folder.CHECKPOINT, map_location="cpu", weights_only=True)
         return json.loads(state.get("history", "[]"))
     except Exception:  # the model loaded, so this is only the timing record
         return []
 
 
-def _correspondences(truth_src, manifest, fs, model, test, names, truth, ref_img, vpx, dae_model, st, timing,
+def _correspondences(truth_src, manifest, fs, model: DeformationModel, test, names, truth, ref_img, vpx, dae_model, st, timing,
                      progress) -> dict:
     from neuralpuppet.deform.metrics import correspond
     from neuralpuppet.eval.baselines import flow as flowlib
@@ -685,7 +694,7 @@ def _sheet_indices(n: int, k: int) -> np.ndarray:
     return np.unique(np.linspace(0, n - 1, min(n, k)).round().astype(int))
 
 
-def _composite_in_frames(run_dir: Path, wild: dict, model, verts, test, k: int):
+def _composite_in_frames(run_dir: Path, wild: dict, model: DeformationModel, verts, test, k: int):
     """Runs in the wild: ([(name, original, composite)], note) for k test frames.
 
     The original footage is read from where training read it (``config.json``'s

@@ -131,8 +131,12 @@ class Puppet:
     def content_hash(self) -> str:
         """SHA-256 of everything that defines the puppet (mesh, parts, joints, atlas).
 
-        Checkpoints store it so a run cannot be loaded with another puppet.
+        Checkpoints store it so a run cannot be loaded with another puppet. Computed once per
+        puppet (a puppet is immutable: frozen, its arrays never written after building).
         """
+        cached = self.__dict__.get("_content_hash")
+        if cached is not None:
+            return cached
         h = hashlib.sha256()
         h.update(json.dumps(list(self.part_names)).encode())
         h.update(json.dumps(list(self.image_size)).encode())
@@ -140,7 +144,8 @@ class Puppet:
             arr = np.ascontiguousarray(a)
             h.update(str(arr.shape).encode())
             h.update(arr.astype(arr.dtype.newbyteorder("<")).tobytes())
-        return h.hexdigest()
+        object.__setattr__(self, "_content_hash", h.hexdigest())  # frozen dataclass: set once, here
+        return self.__dict__["_content_hash"]
 
 
 def save_puppet(puppet: Puppet, folder: str | Path) -> Path:

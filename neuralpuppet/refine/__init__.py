@@ -8,9 +8,19 @@ the fitted puppet into the final frame.
 """
 
 from neuralpuppet.refine.config import RefineConfig
-from neuralpuppet.refine.losses import critic_loss, generator_loss, gradient_penalty, l1_term
+from neuralpuppet.refine.losses import (
+    critic_loss,
+    generator_loss,
+    gradient_penalty,
+    l1_term,
+)
 from neuralpuppet.refine.networks import PatchCritic, UNetGenerator
-from neuralpuppet.refine.train import RefineResult, load_generator, refine_images, train_refinement
+from neuralpuppet.refine.train import (
+    RefineResult,
+    load_generator,
+    refine_images,
+    train_refinement,
+)
 
 __all__ = [
     "RefineConfig",

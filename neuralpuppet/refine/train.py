@@ -39,16 +39,18 @@ from neuralpuppet.errors import CheckpointError, InputError, TrainingError
 from neuralpuppet.refine.config import RESUMABLE_FIELDS, RefineConfig
 from neuralpuppet.refine.losses import critic_loss, generator_loss, l1_term
 from neuralpuppet.refine.networks import PatchCritic, UNetGenerator
-from neuralpuppet.utils.io import atomic_path, load_tensors, write_image, write_json
+from neuralpuppet.utils import run_folder
+from neuralpuppet.utils.images import to_uint8
+from neuralpuppet.utils.io import atomic_path, write_image, write_json
 from neuralpuppet.utils.signals import stop_between_steps
 
 logger = logging.getLogger(__name__)
 
-CHECKPOINT_FORMAT = "neuralpuppet-refine"
 CHECKPOINT_VERSION = 1
-CHECKPOINT_NAME = "checkpoint.pt"
-CONFIG_NAME = "config.json"
-LOSSES_NAME = "losses.json"
+OLD_FORMATS = ("neuralpuppet-refine",)  # the format tag of the release before, still read
+CHECKPOINT_NAME = run_folder.CHECKPOINT
+CONFIG_NAME = run_folder.CONFIG
+LOSSES_NAME = run_folder.LOSSES
 PLOT_NAME = "losses.png"
 PREVIEW_NAME = "preview.png"
 PREVIEW_DIR = "previews"
@@ -118,44 +120,11 @@ def _fingerprint(*tensors: Tensor | None) -> str:
     return h.hexdigest()
 
 
-# ----------------------------------------------------------------------------- RNG states
-
-
-def _rng_state(data_rng: torch.Generator) -> dict:
-    keys, pos, has_gauss, cached = np.random.get_state()[1:]
-    py = random.getstate()
-    return {
-        "torch": torch.get_rng_state(),
-        "data": data_rng.get_state(),
-        "numpy": {
-            "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)),
-            "pos": int(pos), "has_gauss": int(has_gauss), "cached_gaussian": float(cached),
-        },
-        "python": [py[0], list(py[1]), py[2]],
-    }
-
-
-def _set_rng_state(state: dict, data_rng: torch.Generator) -> None:
-    torch.set_rng_state(state["torch"])
-    data_rng.set_state(state["data"])
-    n = state["numpy"]
-    np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"]))
-    py = state["python"]
-    random.setstate((py[0], tuple(py[1]), py[2]))
-
-
 # ----------------------------------------------------------------------------- checkpoints
 
 
 def _load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dict:
-    if not path.exists():
-        raise CheckpointError(f"{path}: no refinement checkpoint here")
-    state = load_tensors(path, map_location)
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{path}: not a refinement checkpoint")
-    if state.get("version") != CHECKPOINT_VERSION:
-        raise CheckpointError(f"{path}: checkpoint version {state.get('version')}, expected {CHECKPOINT_VERSION}")
-    return state
+    return run_folder.load_checkpoint(path, "refine", CHECKPOINT_VERSION, map_location, aliases=OLD_FORMATS)
 
 
 def _all_finite(*modules: torch.nn.Module) -> bool:
@@ -205,11 +174,6 @@ def _l1_baseline(rendered: Tensor, targets: Tensor, masks: Tensor | None) -> flo
 # ----------------------------------------------------------------------------- reports
 
 
-def _to_uint8(img: Tensor) -> np.ndarray:
-    """(3, H, W) float in [0, 1] -> (H, W, 3) uint8."""
-    return (img.detach().clamp(0, 1).permute(1, 2, 0).cpu().numpy() * 255.0 + 0.5).astype(np.uint8)
-
-
 @torch.no_grad()
 def _write_preview(path: Path, generator: UNetGenerator, rendered: Tensor, targets: Tensor, rows: Tensor) -> None:
     """Rows of input | rendered | generated, with 2-pixel grey gutters."""
@@ -225,7 +189,7 @@ def _write_preview(path: Path, generator: UNetGenerator, rendered: Tensor, targe
         y = gutter + r * (H + gutter)
         for c, img in enumerate((targets[rows[r]], rendered[rows[r]], fake[r])):
             x = gutter + c * (W + gutter)
-            sheet[y:y + H, x:x + W] = _to_uint8(img)
+            sheet[y:y + H, x:x + W] = to_uint8(img)
     write_image(path, sheet)
 
 
@@ -362,7 +326,7 @@ def train_refinement(
         critic.load_state_dict(state["critic"])
         opt_g.load_state_dict(state["opt_generator"])
         opt_d.load_state_dict(state["opt_critic"])
-        _set_rng_state(state["rng"], data_rng)
+        run_folder.set_rng_state(state["rng"], data_rng)
         history = list(state["history"])
         start = int(state["step"])
         last_good = ckpt_path
@@ -403,20 +367,17 @@ def train_refinement(
                 f"last good checkpoint: {last_good if last_good is not None else 'none written yet'}"
             )
         state = {
-            "format": CHECKPOINT_FORMAT,
-            "version": CHECKPOINT_VERSION,
             "config": config.to_dict(),
             "step": step,
             "generator": generator.state_dict(),
             "critic": critic.state_dict(),
             "opt_generator": opt_g.state_dict(),
             "opt_critic": opt_d.state_dict(),
-            "rng": _rng_state(data_rng),
+            "rng": run_folder.rng_state(data_rng),
             "history": history,
             "data": {"n": N, "size": [H, W], "fingerprint": fingerprint},
         }
-        with atomic_path(ckpt_path) as tmp:
-            torch.save(state, tmp)
+        run_folder.save_checkpoint(ckpt_path, "refine", CHECKPOINT_VERSION, state)
         write_json(run_dir / CONFIG_NAME, config.to_dict())
         last_good = ckpt_path
 

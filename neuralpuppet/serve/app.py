@@ -243,13 +243,13 @@ class Server:
 
     def rendered(self, vertices: torch.Tensor) -> np.ndarray:
         """(1, V, 2) -> (S, S, 3) uint8 over the run's background."""
-        from neuralpuppet.deform.preview import to_uint8
+        from neuralpuppet.utils.images import to_uint8
 
         with torch.no_grad():
             return to_uint8(self.model.render(vertices).rgb)[0]
 
     def generated(self, vertices: torch.Tensor) -> np.ndarray | None:
-        from neuralpuppet.deform.preview import to_uint8
+        from neuralpuppet.utils.images import to_uint8
 
         if self.pipe.generator is None:
             return None
@@ -265,7 +265,7 @@ class Server:
         return s
 
     def session_doc(self, s: Session, images: bool = True) -> dict:
-        from neuralpuppet.deform.preview import to_uint8
+        from neuralpuppet.utils.images import to_uint8
 
         doc = {"id": s.id, "name": s.name, "frame": s.frame, "fit_vertices": _px(s.v0, self.S),
                "vertices": _px(s.vertices, self.S), "pins": self.pins_doc(s),
@@ -722,7 +722,7 @@ def create_app(run_dir, device: str = "cpu", tmp_dir=None, warm_up: bool = True,
     def make_inbetween(body: Inbetween):
         from neuralpuppet.apps.inbetween import (InbetweenResult, interpolate_latents, interpolate_vertices,
                                                  nearest_frames)
-        from neuralpuppet.deform.preview import to_uint8
+        from neuralpuppet.utils.images import to_uint8
 
         if (len(body.keys) - 1) * (body.steps + 1) + 1 > MAX_INBETWEEN_FRAMES:
             raise HTTPException(422, f"at most {MAX_INBETWEEN_FRAMES} frames: fewer keyframes or steps")

@@ -24,6 +24,7 @@ import numpy as np
 
 from neuralpuppet.data.frames import FrameSet, FrameWarning, load_frames
 from neuralpuppet.errors import InputError
+from neuralpuppet.utils import run_folder
 from neuralpuppet.utils.io import atomic_dir, write_image, write_json
 from neuralpuppet.wild.crops import WildCrops, check_boxes, crop_frame, crop_transforms, read_boxes, track_boxes
 
@@ -150,7 +151,7 @@ def load_run_crops(run_dir: str | Path) -> WildCrops | None:
 
 
 def is_wild_run(run_dir: str | Path) -> bool:
-    cfg = Path(run_dir) / "config.json"
+    cfg = Path(run_dir) / run_folder.CONFIG
     try:
         return "wild" in json.loads(cfg.read_text())
     except (OSError, json.JSONDecodeError):
