@@ -74,6 +74,33 @@ def test_the_frames_release_a_hand_thrown_off_the_arm():
     assert kept.released == () and not kept.apart.any()
 
 
+def test_a_fit_that_holds_the_hinge_open_is_compared_with_the_hinge_closed():
+    """The joints term is soft: a fit may already put the hand where it is drawn, the hinge held
+    open. The hinged alternative is then the hand put back on the hinge (and turned about it), so
+    the frames still show the parts apart; a fit whose hinge is open by a pixel is not."""
+    from neuralpuppet.deform.joints import review_joints
+    from neuralpuppet.deform.search import kinematic_tree
+
+    model = _hinged_hand_model()
+    P = model.puppet
+    tree = kinematic_tree(P)
+    hand = P.part_names.index("hand")
+    j = next(i for i, (p, q) in enumerate(P.joints) if hand in (P.vertex_part[p], P.vertex_part[q]))
+    rest = model.rest_pose(3)
+    moves = torch.as_tensor(tree.moves[hand])
+    thrown = rest.clone()
+    thrown[:, moves] += torch.tensor([0.0, 24.0]) / 128
+    with torch.no_grad():
+        x_far = model.renderer(thrown, 64, background=model.background)
+        x_rest = model.renderer(rest, 64, background=model.background)
+    held_open = review_joints(model, thrown, x_far.rgb, x_far.mask)  # the fit is the drawing itself
+    assert held_open.released == (j,) and (held_open.gaps[j] > 10).all() and (held_open.gains[j] > 0.5).all()
+    jitter = rest.clone()
+    jitter[:, moves] += torch.tensor([1.0, 0.0]) / 128  # a fit's one-pixel slack at the hinge
+    kept = review_joints(model, jitter, x_rest.rgb, x_rest.mask)
+    assert kept.released == () and not kept.apart.any()
+
+
 def test_a_released_joint_frees_its_part(tiny_run):
     from neuralpuppet.deform.stage import load_deformation_model
 

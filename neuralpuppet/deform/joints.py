@@ -4,19 +4,20 @@ A joint is made where two parts overlap in the reference frame, but an overlap i
 of a hinge: a cut-out character's hand may lie over its body in the reference and fly free of
 it in an attack. A hinge there glues the hand to the body: the joints term (Eq. 3) pulls the
 two joint vertices together, the limb search only turns the hand about the hinge, and the
-pose augmentation never shows the hand anywhere else. The network's fits cannot say so
-either: trained with the hinge, they keep the hand at the body (its gap stays under a pixel)
-even where the drawing shows it far away, because a hand rendered away from where it is drawn
-gets no gradient towards it.
+pose augmentation never shows the hand anywhere else. The network's fits do not say so
+plainly either: the joints term is a soft pull, so a fit may keep the hand at the body where
+the drawing shows it far away (a hand rendered away from where it is drawn gets no gradient
+towards it), or hold the hinge open a few pixels, torn between the two.
 
 So the frames are asked directly. Once, at ``TrainConfig.release_at`` of training, for every
 joint and every training frame, the child part (with what hangs from it) is moved two ways
 from the network's fit, scoring each candidate by the frame's loss without that joint:
 
-* hinged: turned about the hinge (the limb search's angles), or left as it is;
-* free: placed where its drawing matches the frame best (the limb search's template
-  matching, anywhere in the frame), or shifted on a grid (up to 36 px at 128), then turned
-  about its own centre.
+* hinged: put back on the hinge (moved so that its joint vertex meets the parent's), then
+  turned about it (the limb search's angles) or not;
+* free: left where the fit holds it, placed where its drawing matches the frame best (the
+  limb search's template matching, anywhere in the frame), or shifted on a grid (up to 36 px
+  at 128), then turned about its own centre.
 
 The frame shows the parts apart when the best free move lowers that loss below the best
 hinged one by more than ``gain`` per pixel of the part (a hand put back where it is drawn
@@ -171,10 +172,14 @@ def review_joints(model: DeformationModel, fits: torch.Tensor, images: torch.Ten
             v = fits[i:i + batch_size]
             x = images[i:i + batch_size]
             m = None if masks is None else masks[i:i + batch_size]
-            hinged = model.frame_losses(v, x, m, joints=without)
+            # hinged: the child put back on the hinge (the joints term is a soft pull, so a fit may
+            # hold the hinge open where the part is drawn away), then turned about it, or not
+            closed = v.clone()
+            closed[:, moving] += (v[:, other] - v[:, pivot])[:, None]
+            hinged = model.frame_losses(closed, x, m, joints=without)
             for ang in angles:
-                hinged = torch.minimum(hinged, model.frame_losses(rotate_about(v, moving, v[:, pivot], ang), x, m,
-                                                                  joints=without))
+                hinged = torch.minimum(hinged, model.frame_losses(rotate_about(closed, moving, closed[:, pivot], ang),
+                                                                  x, m, joints=without))
             # free: the best place (template match anywhere, or a shift), then the best turn there
             free = model.frame_losses(v, x, m, joints=without)
             best = v

@@ -37,15 +37,19 @@ class RefineConfig:
     # fell 20 % instead of 52 % in 60 steps). Scale it by sqrt(pixel ratio) for other sizes.
     gamma_1: float = 500.0
     gamma_2: float = 10.0  # gradient penalty weight (Gulrajani et al.; per frame, so size-free)
-    # critic updates per generator update (Gulrajani et al.'s n_critic): the critic's gradient
-    # only approximates the Wasserstein gradient when the critic is close to optimal.
-    critic_steps: int = 5
+    # critic updates per generator update (Gulrajani et al.'s n_critic, 5 there: the critic's
+    # gradient approximates the Wasserstein gradient only near the optimal critic). 1 here: on
+    # gbot (600 steps, the same deformation run) 5 gave generated L2 1864 and 1 gave 1884 (0.421
+    # and 0.425 of TV-L1's), at 0.46 s a step on 2 cores instead of 1.53: the L1 term (gamma_1)
+    # anchors the frame, and each critic update with its gradient penalty costs more than the
+    # generator's.
+    critic_steps: int = 1
     # --- optimisation: Adam with WGAN-GP's betas ---
     generator_lr: float = 1e-4
     critic_lr: float = 1e-4
     betas: tuple[float, float] = (0.5, 0.9)
     batch_size: int = 4
-    steps: int = 600  # generator updates (128x128: about 1-1.5 s each on 2 CPU cores)
+    steps: int = 600  # generator updates (128x128: about 0.45 s each on 2 CPU cores)
     max_shift: int = 0  # augmentation: random translation in pixels (0 = off), never flips
     seed: int = 0
     # --- reporting ---
