@@ -2,8 +2,8 @@
 
 From the rest pose, gradient descent on the vertex positions of the synthetic cartoon
 puppet alone (coarse-to-fine image loss, ARAP and joint terms; see
-``neuralpuppet.render.inverse``) tries to recover each ground-truth frame of
-``neuralpuppet.render._testing.FRAMES``, rendered at 128 x 128. Prints one line per frame
+``neuralpuppet.apps.inverse``) tries to recover each ground-truth frame of
+``neuralpuppet.data.cartoon.FRAMES``, rendered at 128 x 128. Prints one line per frame
 (mean / max vertex error in pixels, converged = mean < 1 px) or, with --json, one object.
 
     .venv/bin/python benchmarks/inverse_render.py [--cell 6] [--steps 400] [--frames a,b] [--json]
@@ -17,8 +17,8 @@ import time
 
 import numpy as np
 
-from neuralpuppet.render._testing import FRAMES, limb_displacement, make_cartoon_puppet, pose_vertices
-from neuralpuppet.render.inverse import fit_vertices
+from neuralpuppet.data.cartoon import FRAMES, limb_displacement, make_cartoon_puppet, pose_vertices
+from neuralpuppet.apps.inverse import fit_vertices
 
 
 def main(argv=None) -> int:

@@ -1,6 +1,6 @@
 """Renderer speed (issue 3): forward + backward, batch 16, at 128 and 256; one 1024 forward.
 
-The puppet is the synthetic six-part cartoon of ``neuralpuppet.render._testing`` subdivided
+The puppet is the synthetic six-part cartoon of ``neuralpuppet.data.cartoon`` subdivided
 to about 800 triangles (the gbot data set is not on this machine), posed in the frames of
 ``FRAMES``. In the same run a plain pure-torch SoftRas-style soft rasteriser (every pixel
 against every triangle, ``neuralpuppet.render.reference.soft_render_reference``) is timed
@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from neuralpuppet.render import PuppetRenderer
-from neuralpuppet.render._testing import FRAMES, make_cartoon_puppet, pose_vertices
+from neuralpuppet.data.cartoon import FRAMES, make_cartoon_puppet, pose_vertices
 from neuralpuppet.render.reference import soft_render_reference
 
 

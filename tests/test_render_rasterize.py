@@ -8,7 +8,7 @@ import torch
 
 from neuralpuppet.errors import InputError
 from neuralpuppet.render import rasterize
-from neuralpuppet.render._testing import _single_thread, FRAMES, make_cartoon_puppet, pose_vertices, tiny_scene
+from neuralpuppet.data.cartoon import _single_thread, FRAMES, make_cartoon_puppet, pose_vertices, tiny_scene
 from neuralpuppet.render.rasterize import barycentrics
 from neuralpuppet.render.reference import rasterize_reference
 

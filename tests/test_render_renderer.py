@@ -8,7 +8,7 @@ import torch
 
 from neuralpuppet.errors import InputError
 from neuralpuppet.render import PuppetRenderer, composite, rasterize, render
-from neuralpuppet.render._testing import _single_thread, FRAMES, make_cartoon_puppet, pose_vertices, tiny_scene
+from neuralpuppet.data.cartoon import _single_thread, FRAMES, make_cartoon_puppet, pose_vertices, tiny_scene
 from neuralpuppet.render.reference import antialias_reference, shade_reference
 
 # one thread: the machine is shared, and a 2-thread region waits for a descheduled thread
@@ -225,7 +225,7 @@ def test_bad_input(puppet):
 
 # ---- inverse rendering (small) ------------------------------------------------------------
 def test_inverse_rendering_recovers_small_pose():
-    from neuralpuppet.render.inverse import fit_vertices
+    from neuralpuppet.apps.inverse import fit_vertices
 
     p = make_cartoon_puppet(cell=8.0)
     gt = pose_vertices(p, {"arm_r": -25.0, "leg_l": 12.0}, (1.0, 0.0))

@@ -8,7 +8,7 @@ import torch
 
 from neuralpuppet.errors import InputError
 from neuralpuppet.render import antialias, interpolate, rasterize, texture
-from neuralpuppet.render._testing import _single_thread, tiny_scene
+from neuralpuppet.data.cartoon import _single_thread, tiny_scene
 from neuralpuppet.render.reference import _bilinear, antialias_reference
 
 BACKENDS = ["numba", "torch"]

@@ -206,7 +206,7 @@ def make_cartoon_puppet(cell: float = 4.0, image_size: int = 128) -> Puppet:
         part_names=PART_NAMES, vertices=V, faces=Fc, uvs=UV, vertex_part=VP,
         joints=np.asarray(joints, dtype=np.int64), atlas=atlas,
         reference=np.zeros((image_size, image_size, 4), np.uint8), image_size=(image_size, image_size),
-        meta={"builder": "neuralpuppet.render._testing.make_cartoon_puppet", "cell": cell},
+        meta={"builder": "neuralpuppet.data.cartoon.make_cartoon_puppet", "cell": cell},
     )
     return _with_reference(puppet)
 
