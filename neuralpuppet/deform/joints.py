@@ -44,11 +44,12 @@ import numpy as np
 import torch
 
 from neuralpuppet.deform.losses import REFERENCE_SIDE
+from neuralpuppet.utils import run_folder
 
 if TYPE_CHECKING:
     from neuralpuppet.deform.stage import DeformationModel
 
-JOINTS_FILE = "joints.json"
+JOINTS_FILE = run_folder.JOINTS  # RUN/joints.json
 #: shifts of the free candidates, pixels of a 128 px canvas: 8 directions at 4 distances
 FREE_SHIFTS = tuple((r * np.cos(a), r * np.sin(a)) for r in (6.0, 12.0, 24.0, 36.0)
                     for a in np.deg2rad(np.arange(0, 360, 45)))

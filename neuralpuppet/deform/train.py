@@ -28,6 +28,7 @@ import torch
 
 from neuralpuppet.data.frames import FrameSet, to_tensor
 from neuralpuppet.data.split import split_frames, write_manifest
+from neuralpuppet.deform.augment import random_poses, write_pose_sheet
 from neuralpuppet.deform.config import TrainConfig
 from neuralpuppet.deform.joints import JOINTS_FILE
 from neuralpuppet.deform.losses import (LossTerms, LossWeights, pose_augmentation_term, pseudo_target_term,
@@ -149,6 +150,15 @@ class _Run:
     start: int = 0
     reviewed: bool = False
     pseudo: dict = field(default_factory=lambda: {"targets": None, "active": None, "from": 0, "to": 0})
+    train_t: torch.Tensor | None = None  # (N_train,) the training frames' indices, from set_split
+    row_of: torch.Tensor | None = None  # (N,) each frame's row among the training frames, -1 for test frames
+
+    def set_split(self, train_idx: list[int], test_idx: list[int]) -> None:
+        """The split, and the index tensors derived from it once (the steps and searches use them)."""
+        self.train_idx, self.test_idx = train_idx, test_idx
+        self.train_t = torch.as_tensor(train_idx, dtype=torch.long)
+        self.row_of = torch.full((len(self.images),), -1, dtype=torch.long)
+        self.row_of[self.train_t] = torch.arange(len(train_idx))
 
     def save(self, run_dir: Path, done: int) -> None:
         extra = {"pseudo_span": [self.pseudo["from"], self.pseudo["to"]], "joints_reviewed": self.reviewed,
@@ -207,7 +217,7 @@ def _restore(run: _Run, run_dir: Path, device) -> None:
     from neuralpuppet.data.split import read_manifest
 
     recorded = read_manifest(run_dir)
-    run.train_idx, run.test_idx = recorded.train, recorded.test
+    run.set_split(recorded.train, recorded.test)
     state = load_checkpoint(run_dir, run.model.puppet, map_location=device)
     run.model.network.load_state_dict(state["network"])
     run.optimizer.load_state_dict(state["optimizer"])
@@ -253,8 +263,7 @@ def _search_step(run: _Run, step: int, search_steps: list[int], config: TrainCon
     """The limb search before ``step`` where one is due: new pseudo-targets for the training frames."""
     if step not in search_steps:
         return {}, None
-    net = run.model.network
-    train_t = torch.as_tensor(run.train_idx, dtype=torch.long)
+    net, train_t = run.model.network, run.train_t
     net.eval()
     found = _search_pseudo_targets(run.model, run.images[train_t], run.masks[train_t], config)
     net.train()
@@ -274,7 +283,7 @@ def _review_step(run: _Run, step: int, release_step: int | None, found: dict | N
     puppet, model = run.model.puppet, run.model
     if release_step is None or step < release_step or run.reviewed or not len(puppet.joints):
         return {}
-    train_t = torch.as_tensor(run.train_idx, dtype=torch.long)
+    train_t = run.train_t
     model.network.eval()
     review = _review_joints(model, run.images[train_t], run.masks[train_t], config,
                             None if found is None else found["targets"])
@@ -289,21 +298,17 @@ def _review_step(run: _Run, step: int, release_step: int | None, found: dict | N
     return {"released_joints": list(model.released)}
 
 
-def _optimisation_step(run: _Run, step: int, config: TrainConfig, row_of: torch.Tensor, run_dir: Path,
-                       last_good: str) -> LossTerms:
+def _optimisation_step(run: _Run, step: int, config: TrainConfig, run_dir: Path, last_good: str) -> LossTerms:
     """One Adam step on a batch of training frames: Eq. 4, plus the pseudo-target and
     pose-augmentation terms while they apply (:mod:`neuralpuppet.deform.losses`)."""
-    from neuralpuppet.deform.augment import random_poses, write_pose_sheet
-
-    model, net, gen = run.model, run.model.network, run.gen
-    train_t = torch.as_tensor(run.train_idx, dtype=torch.long)
+    model, net, gen, train_t = run.model, run.model.network, run.gen, run.train_t
     n_pose = min(config.pose_augment, config.batch_size)
     pseudo = run.pseudo
     pick = train_t[torch.randint(len(train_t), (min(config.batch_size, len(train_t)),), generator=gen)]
     x, m = run.images[pick], run.masks[pick]
     has_pseudo = pseudo["targets"] is not None and step < pseudo["to"]
     if has_pseudo:
-        rows = row_of[pick].to(pseudo["targets"].device)
+        rows = run.row_of[pick].to(pseudo["targets"].device)
         act = pseudo["active"][rows]  # (B,)
     verts = net(x)
     if n_pose:
@@ -405,7 +410,7 @@ def train_deformation(
         _restore(run, run_dir, device)
     else:
         split = _honest_split(puppet, frames, train_config, source_size, progress)
-        run.train_idx, run.test_idx = split.train, split.test
+        run.set_split(split.train, split.test)
         _create_run_folder(run_dir, puppet, frames, split, (model_config, train_config, loss_weights), frames_source,
                            frames_load, source_size, device, wild)
         if on_created is not None:
@@ -437,8 +442,6 @@ def train_deformation(
     if skipped and start == 0:
         print(f"note: limb search skipped at step(s) {', '.join(map(str, skipped))}: fewer than "
               f"{train_config.search_min_steps} steps before it (train longer, or --search-at none)", file=sys.stderr)
-    row_of = torch.full((len(frames),), -1, dtype=torch.long)
-    row_of[torch.as_tensor(run.train_idx, dtype=torch.long)] = torch.arange(len(run.train_idx))
     release_step = train_config.release_step()
 
     with stop_between_steps() as stop:
@@ -447,7 +450,7 @@ def train_deformation(
                 g["lr"] = train_config.lr_at(step)
             history_note, found = _search_step(run, step, search_steps, train_config, say)
             history_note.update(_review_step(run, step, release_step, found, train_config, run_dir, say))
-            terms = _optimisation_step(run, step, train_config, row_of, run_dir, last_good)
+            terms = _optimisation_step(run, step, train_config, run_dir, last_good)
             rec = {"step": step + 1, "lr": optimizer.param_groups[0]["lr"], **terms.items(), **history_note,
                    "seconds": prior_seconds + time.perf_counter() - t0}
             history.append(rec)
