@@ -123,3 +123,25 @@ def test_nan_loss_stops_with_step_and_last_good_checkpoint(character, tmp_path, 
     state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
     assert state["step"] == 2  # the last good one stays; nothing was written for the NaN step
     assert all(torch.isfinite(t).all() for t in state["network"].values() if t.is_floating_point())
+
+
+def test_live_previews_by_time_do_not_change_the_run(character, tmp_path):
+    """preview_seconds (serve's training page) writes previews and RUN/progress.json as it goes;
+    previews read the network in eval mode and draw no random numbers, so the run is the same."""
+    import json
+
+    from neuralpuppet.utils.run_folder import PROGRESS
+
+    char, puppet, frames = character
+    base = dict(steps=6, batch_size=4, preview_every=100, checkpoint_every=100, seed=2, search_at=())
+    plain = train_deformation(puppet, frames, tmp_path / "a", small_model(), TrainConfig(**base), progress=False)
+    live = train_deformation(puppet, frames, tmp_path / "b", small_model(),
+                             TrainConfig(**base, preview_seconds=1e-6), progress=False)
+    assert [h["total"] for h in plain.history] == [h["total"] for h in live.history]
+    doc = json.loads((tmp_path / "b" / PROGRESS).read_text())
+    assert doc["state"] == "done" and doc["step"] == doc["steps"] == 6 and doc["stage"] == "deform"
+    assert [r[0] for r in doc["losses"]] == [1, 2, 3, 4, 5, 6]
+    assert doc["losses"][-1][1] == pytest.approx(live.history[-1]["total"], rel=1e-5)
+    assert (tmp_path / "b" / "preview_latest.png").is_file()
+    with pytest.raises(InputError, match="preview-seconds"):
+        TrainConfig(preview_seconds=0)

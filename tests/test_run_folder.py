@@ -56,3 +56,18 @@ def test_checkpoint_checks_are_one_line(tmp_path):
     with pytest.raises(CheckpointError):
         run_folder.load_checkpoint(tmp_path / "old.pt", "refine", 1)
     assert not list(tmp_path.glob(".*"))  # atomic writes leave no temporaries
+
+
+def test_progress_keeps_at_most_its_points_with_the_latest(tmp_path):
+    import json
+
+    from neuralpuppet.utils.run_folder import PROGRESS, PROGRESS_POINTS, write_progress
+
+    history = [{"step": i + 1, "total": float(i), "rec": float(2 * i)} for i in range(1000)]
+    write_progress(tmp_path, "deform", "running", 1000, 4000, 250.0, history)
+    doc = json.loads((tmp_path / PROGRESS).read_text())
+    assert len(doc["losses"]) == PROGRESS_POINTS
+    assert doc["losses"][0] == [1, 0.0, 0.0] and doc["losses"][-1] == [1000, 999.0, 1998.0]
+    assert doc["eta_seconds"] == 750.0  # 0.25 s a step, 3000 to go
+    write_progress(tmp_path, "deform", "running", 0, 10, 0.0, [])
+    assert json.loads((tmp_path / PROGRESS).read_text())["eta_seconds"] is None

@@ -49,6 +49,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--no-part-rigid", action="store_true", help="decoder of free vertex offsets only, as in the paper")
     p.add_argument("--mask-weight", type=float, default=1.0, help="weight of the coverage-mask term (default 1; 0: off, as in the paper)")
     p.add_argument("--preview-every", type=int, default=250, help="steps between preview PNGs (default 250)")
+    p.add_argument("--preview-seconds", type=float, default=None, metavar="SEC",
+                   help="also write RUN/preview_latest.png and RUN/progress.json at least every SEC seconds "
+                   "(a live view; default: every --preview-every steps only)")
     p.add_argument("--checkpoint-every", type=int, default=250, help="steps between checkpoints (default 250)")
     p.add_argument("--sheet-grid", default=None, help="cut FRAMES as a sprite sheet: ROWSxCOLS or cell:WxH")
     add_device_option(p)
@@ -121,6 +124,8 @@ def _check_options(args) -> None:
                         "--mask-weight": args.mask_weight}.items():
         if not (math.isfinite(value) and value >= 0):
             raise InputError(f"{flag} must be >= 0, got {value}")
+    if args.preview_seconds is not None and not (math.isfinite(args.preview_seconds) and args.preview_seconds > 0):
+        raise InputError(f"--preview-seconds must be a positive number, got {args.preview_seconds}")
     if not (math.isfinite(args.lr) and args.lr > 0):
         raise InputError(f"--lr must be a positive number, got {args.lr}")
     if not 0 <= args.crop_margin < 0.5:
@@ -160,7 +165,8 @@ def _model_and_train_config(args, size: int):
     if args.resume and args.steps is None:
         return mc, None
     tc = TrainConfig(steps=args.steps if args.steps is not None else 3000, batch_size=args.batch_size, lr=args.lr,
-                     seed=args.seed, preview_every=args.preview_every, checkpoint_every=args.checkpoint_every,
+                     seed=args.seed, preview_every=args.preview_every,
+                     preview_seconds=args.preview_seconds, checkpoint_every=args.checkpoint_every,
                      tensorboard=args.tensorboard, search_at=_fractions(args.search_at),
                      pose_augment=args.pose_augment, pose_limb_degrees=args.pose_degrees,
                      test_frames=args.test_frames, release_at=None if args.keep_joints else 0.3)

@@ -25,6 +25,10 @@ class TrainConfig:
         grad_clip: global gradient-norm clip (robustness against a rare bad batch).
         seed: seeds weights, batch order and the split: same seed, same run.
         preview_every: write a preview PNG and the loss plot every so many steps.
+        preview_seconds: also write the preview (not the plot) once this many seconds have
+            passed since the last one, for a live view (``serve``'s training page); None: by
+            steps only. Previews read the network in eval mode and draw no random numbers, so
+            they do not change the run.
         checkpoint_every: write a checkpoint every so many steps (and at the end).
         tensorboard: also log scalars to RUN/tensorboard (needs the tensorboard package).
         search_at: fractions of training at which the limb search
@@ -73,6 +77,7 @@ class TrainConfig:
     grad_clip: float = 100.0
     seed: int = 0
     preview_every: int = 250
+    preview_seconds: float | None = None
     checkpoint_every: int = 250
     tensorboard: bool = False
     search_at: tuple[float, ...] = (0.3, 0.5, 0.7)
@@ -94,6 +99,8 @@ class TrainConfig:
         for name in ("steps", "batch_size", "preview_every", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise InputError(f"{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
+        if self.preview_seconds is not None and not self.preview_seconds > 0:
+            raise InputError(f"preview-seconds must be positive, got {self.preview_seconds}")
         if not self.lr > 0:
             raise InputError(f"lr must be positive, got {self.lr}")
         object.__setattr__(self, "search_at", tuple(float(f) for f in self.search_at))

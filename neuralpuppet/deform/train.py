@@ -46,6 +46,7 @@ from neuralpuppet.deform.stage import (
 from neuralpuppet.errors import InputError, TrainingError
 from neuralpuppet.puppet.model import Puppet, save_puppet
 from neuralpuppet.utils import run_folder
+from neuralpuppet.utils.run_folder import write_progress
 from neuralpuppet.utils.io import sweep_temporaries, write_json
 from neuralpuppet.utils.signals import stop_between_steps
 
@@ -443,6 +444,8 @@ def train_deformation(
         print(f"note: limb search skipped at step(s) {', '.join(map(str, skipped))}: fewer than "
               f"{train_config.search_min_steps} steps before it (train longer, or --search-at none)", file=sys.stderr)
     release_step = train_config.release_step()
+    write_progress(run_dir, "deform", "running", start, train_config.steps, prior_seconds, history)
+    last_preview = time.perf_counter()
 
     with stop_between_steps() as stop:
         for step in bar:
@@ -466,15 +469,23 @@ def train_deformation(
                 run.save(run_dir, done)
                 last_good = str(run_dir / CHECKPOINT)
             if stop:
+                write_progress(run_dir, "deform", "stopped", done, train_config.steps, rec["seconds"], history)
                 print(f"stopped at step {done} of {train_config.steps} ({stop.name}); checkpoint written: "
                       f"train --out {run_dir} --resume continues", file=sys.stderr)
                 raise KeyboardInterrupt
-            if done % train_config.preview_every == 0 or done == train_config.steps:
+            by_steps = done % train_config.preview_every == 0 or done == train_config.steps
+            by_time = (train_config.preview_seconds is not None
+                       and time.perf_counter() - last_preview >= train_config.preview_seconds)
+            if by_steps or by_time:
                 net.eval()
                 write_preview(model, images, masks, run.train_idx, run.test_idx, run_dir / "preview_latest.png",
                               step=done)
-                write_loss_plot(history, run_dir / "losses.png")
-                if on_preview is not None:
+                if by_steps:
+                    write_loss_plot(history, run_dir / "losses.png")
+                write_progress(run_dir, "deform", "done" if done == train_config.steps else "running", done,
+                               train_config.steps, rec["seconds"], history)
+                last_preview = time.perf_counter()
+                if on_preview is not None and by_steps:
                     on_preview(model, done)
                 net.train()
     bar.close()

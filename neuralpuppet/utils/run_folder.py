@@ -6,6 +6,7 @@ A run of ``neuralpuppet train`` is a folder::
     RUN/manifest.json      the frames and the split (:mod:`neuralpuppet.data.split`)
     RUN/checkpoint.pt      the deformation stage's weights, optimiser, RNG states, history
     RUN/joints.json        the frames' review of the joints (:mod:`neuralpuppet.deform.joints`)
+    RUN/progress.json      where a training stage is (step, steps, seconds, recent losses): for live views
     RUN/puppet/            a copy of the puppet
     RUN/refine/            the refinement stage: checkpoint.pt, config.json, losses.json, previews
 
@@ -34,6 +35,9 @@ JOINTS = "joints.json"
 PUPPET_DIR = "puppet"
 REFINE_DIR = "refine"
 LOSSES = "losses.json"
+PROGRESS = "progress.json"
+#: the most loss records :func:`write_progress` keeps (evenly thinned, the latest always in)
+PROGRESS_POINTS = 400
 
 
 def checkpoint_format(stage: str) -> str:
@@ -67,6 +71,31 @@ def set_rng_state(state: dict, gen: torch.Generator) -> None:
     py = json.loads(state["python"]) if isinstance(state["python"], str) else state["python"]
     version, internal, gauss = py
     random.setstate((version, tuple(internal), gauss))
+
+
+def write_progress(run_dir: Path, stage: str, state: str, step: int, steps: int, seconds: float,
+                   history: list[dict], keys: tuple[str, ...] = ("total", "rec")) -> Path:
+    """Write ``RUN/progress.json`` atomically: where a training stage is, for a live view.
+
+    Args:
+        state: "running", "done" or "stopped".
+        step: optimisation steps done of ``steps``; seconds: training time so far.
+        history: the stage's loss records (dicts with "step" and ``keys``); at most
+            :data:`PROGRESS_POINTS` of them are written, evenly thinned.
+
+    The estimate of the time left is the mean time per step of this run so far.
+    """
+    from neuralpuppet.utils.io import write_json
+
+    n = len(history)
+    keep = history if n <= PROGRESS_POINTS else [history[round(i * (n - 1) / (PROGRESS_POINTS - 1))]
+                                                  for i in range(PROGRESS_POINTS)]
+    per_step = seconds / step if step else None
+    doc = {"stage": stage, "state": state, "step": int(step), "steps": int(steps), "seconds": round(float(seconds), 2),
+           "eta_seconds": None if per_step is None else round(per_step * max(0, steps - step), 1),
+           "keys": list(keys),
+           "losses": [[int(r["step"])] + [round(float(r[k]), 6) if k in r else None for k in keys] for r in keep]}
+    return write_json(Path(run_dir) / PROGRESS, doc)
 
 
 def save_checkpoint(path: Path, stage: str, version: int, state: dict) -> Path:
