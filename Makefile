@@ -6,7 +6,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 TORCH_PIN := torch==2.13.0
 
-.PHONY: demo test install clean
+.PHONY: demo test install clean browser
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -26,7 +26,17 @@ install: $(VENV)/.installed
 demo: $(VENV)/.installed
 	$(BIN)/neuralpuppet demo --out demo-output
 
-test: $(VENV)/.installed-test
+# the browser tests drive Debian's chromium through chromedriver: installed here when missing
+# and this is a Debian machine where we are root (otherwise those tests say what to install)
+browser:
+	@if ! command -v chromium >/dev/null || ! command -v chromedriver >/dev/null; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    echo "installing chromium and chromium-driver for the browser tests"; \
+	    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver) >/dev/null; \
+	  else echo "note: no chromium/chromedriver; the browser tests will skip (apt-get install chromium chromium-driver)"; fi; \
+	fi
+
+test: $(VENV)/.installed-test browser
 	$(BIN)/python -m pytest
 
 clean:

@@ -16,7 +16,8 @@ Layers, bottom to top (a module imports only from its own layer or those below i
 - ``pipeline``  a trained run: deformation then refinement, and the refinement stage's data
 - ``apps``      in-betweening, constrained deformation, correspondence, high resolution, export (section 4)
 - ``eval``      the paper's evaluation: Table 1 and 2, the flow and DAE baselines, reports
-- ``serve``     the local web page over a run
+- ``serve``     the local web pages: the start screen (frames in, painted template, training
+                jobs, keypoints) and the posing page over a run
 - ``cli``       the command line; nothing imports it
 """
 

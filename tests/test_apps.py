@@ -35,12 +35,18 @@ def run(tiny_run):
 
 
 def _inside_point(model, vertices, part=None):
-    """A point inside a face of the top-most part (canvas px) and that face."""
+    """A point inside a face of the top-most part (canvas px) and that face: the centroid of its
+    largest triangle in this pose, so that a slightly different pose (another fit of the same
+    frame) still has the point inside the drawing."""
     faces = model.puppet.faces
     fp = model.puppet.face_part
     k = int(fp.max()) if part is None else part
-    f = int(np.nonzero(fp == k)[0][0])
-    return (vertices.reshape(-1, 2)[faces[f]].mean(0) * model.canvas_size).numpy(), f
+    v = vertices.reshape(-1, 2).detach().numpy()
+    cand = np.nonzero(fp == k)[0]
+    a, b, c = (v[faces[cand][:, i]] for i in range(3))
+    area = np.abs((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+    f = int(cand[np.argmax(area)])
+    return (vertices.reshape(-1, 2)[faces[f]].mean(0) * model.canvas_size).detach().numpy(), f
 
 
 # ---- in-betweening -------------------------------------------------------------------------
@@ -277,9 +283,8 @@ def test_cli_deform(run, tmp_path, capsys):
     from neuralpuppet.apps.images import load_run_image
 
     ri = load_run_image(model, img)
-    z = fit_frames(model, ri.image, ri.mask).z  # deform starts from the latent of the default fit
-    with torch.no_grad():
-        v = model.network.decode(z)[0]
+    # deform places its controls on the default fit (as `fit` draws it), so the point is taken there
+    v = fit_frames(model, ri.image, ri.mask).vertices[0]
     p, _ = _inside_point(model, v)
     q = ri.to_original(p[None])[0]
     out = tmp_path / "df"

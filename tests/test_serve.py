@@ -85,11 +85,14 @@ def test_page_is_served_and_references_only_local_static_files(client):
     r = client.get("/")
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
     refs = re.findall(r'(?:src|href)="([^"]+)"', r.text)
-    assert {"/static/app.js", "/static/style.css"} <= set(refs)
+    # relative, so that the same page works mounted under /runs/NAME/ of the studio
+    assert {"static/app.js", "static/style.css"} <= set(refs)
     for ref in refs:
-        assert ref.startswith("/static/"), ref
-        assert client.get(ref).status_code == 200, ref
-    for name in ("index.html", "app.js", "style.css"):
+        if ref == "../../":  # the way back to the start screen, shown when mounted under /runs/NAME/
+            continue
+        assert ref.startswith("static/"), ref
+        assert client.get("/" + ref).status_code == 200, ref
+    for name in ("index.html", "app.js", "style.css", "studio.html", "studio.js", "studio.css"):
         text = (STATIC_DIR / name).read_text()
         assert not re.search(r"(https?:)?//[a-z0-9.-]+\.[a-z]{2,}/", text, re.I), f"{name} references a remote URL"
         assert "@import" not in text
@@ -193,6 +196,12 @@ def test_upload_an_image_fits_it(client, run, info):
     d = r.json()
     assert d["same_footage"] is True and len(d["vertices"]) == info["num_vertices"]
     assert d["name"] == "my pose.png"
+    # a name in another script arrives as itself (percent-encoded UTF-8: headers carry Latin-1 only)
+    from urllib.parse import quote
+
+    r = client.post("/api/sessions/upload", content=data,
+                    headers={"content-type": "image/png", "x-filename": quote("Ünïcode 字.png")})
+    assert r.status_code == 200 and r.json()["name"] == "Ünïcode 字.png"
     # nothing is left behind in the temporary folder
     assert not any(p.is_file() for p in (client.tmp / "uploads").iterdir())
 

@@ -11,12 +11,18 @@ from neuralpuppet.cli.options import add_device_option
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
-    p = sub.add_parser("serve", help="a local web page to pose the puppet by hand, in-between and export",
-                       description="Start a local web server over RUN: pick or upload a frame, drag points of the "
-                       "character (constrained deformation on the learned pose space, with the vertex-space solve "
-                       "beside it), scrub in-betweens of two keyframes, click correspondences, and export PNG, "
-                       "GIF, MP4 or a sprite sheet. Binds to 127.0.0.1 unless --host says otherwise.")
-    p.add_argument("run", type=Path, help="run folder from `neuralpuppet train`")
+    p = sub.add_parser("serve", help="the web page: from frames to a puppet, then pose it by hand, in-between and export",
+                       description="Start a local web server. With RUN (a trained run): pick or upload a frame, drag "
+                       "points of the character (constrained deformation on the learned pose space, with the "
+                       "vertex-space solve beside it), scrub in-betweens of two keyframes, click correspondences, "
+                       "and export PNG, GIF, MP4 or a sprite sheet. Without RUN, or with a folder of runs: the "
+                       "start screen, where frames come in, the template is painted, the puppet built, trained "
+                       "with live previews and keypoints annotated. Binds to 127.0.0.1 unless --host says otherwise.")
+    p.add_argument("run", type=Path, nargs="?", default=None,
+                   help="a run folder from `neuralpuppet train` (the posing page), or a folder of runs and "
+                   "projects (the start screen); default: the start screen over --workspace")
+    p.add_argument("--workspace", type=Path, default=Path("neuralpuppet-projects"),
+                   help="the start screen's folder of projects when no RUN is given (default ./neuralpuppet-projects)")
     p.add_argument("--host", default="127.0.0.1",
                    help="address to bind (default 127.0.0.1, this machine only; anything else exposes the run)")
     p.add_argument("--port", type=int, default=8765, help="port (default 8765; 0 picks a free one)")
@@ -65,13 +71,23 @@ def run(args) -> int:
     loopback = is_loopback(args.host)
     if not loopback:
         print(_banner(args.host), file=sys.stderr)
-    print(f"loading {args.run} ...", file=sys.stderr)
     from neuralpuppet.serve.app import LOOPBACK_HOSTS, host_name
+    from neuralpuppet.serve.studio import create_studio, is_run
 
     wildcard = args.host.strip("[]") in ("0.0.0.0", "::", "")
     # bound to loopback: only loopback names (no DNS rebinding); to a named address: that name too
     hosts = None if wildcard else tuple(dict.fromkeys(LOOPBACK_HOSTS + (host_name(args.host),)))
-    app = create_app(args.run, device=args.device, allowed_hosts=hosts)
+    if args.run is not None and not args.run.exists():
+        raise InputError(f"{args.run}: no such run folder")
+    looks_like_run = args.run is not None and (not args.run.is_dir() or is_run(args.run) or any(
+        (args.run / f).exists() for f in ("config.json", "checkpoint.pt", "manifest.json")))
+    if looks_like_run:  # a run, or a broken one: the posing page's loader says what is wrong
+        print(f"loading {args.run} ...", file=sys.stderr)
+        app = create_app(args.run, device=args.device, allowed_hosts=hosts)
+    else:
+        workspace = args.run if args.run is not None else args.workspace
+        print(f"start screen over {workspace} (projects and runs)", file=sys.stderr)
+        app = create_studio(workspace, device=args.device, local_paths=loopback, allowed_hosts=hosts)
     family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
     # proto IPPROTO_TCP, not 0: asyncio sets TCP_NODELAY only on sockets that say they are TCP,
     # and without it every response waits ~40 ms for a delayed ACK (Nagle)

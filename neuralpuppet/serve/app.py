@@ -403,6 +403,14 @@ def decode_upload(data: bytes) -> np.ndarray:
                                  f"{', '.join(UPLOAD_FORMATS)}") from None
 
 
+def header_name(value: str | None) -> str | None:
+    """A file name sent in a header: percent-encoded UTF-8 (headers carry Latin-1 only), so that
+    ``Ünïcode 字.png`` arrives as itself."""
+    from urllib.parse import unquote
+
+    return None if value is None else unquote(value, errors="replace")
+
+
 def _safe_label(text: str | None) -> str:
     """A display name from the client (never used as a path)."""
     base = (text or "").replace("\\", "/").rsplit("/", 1)[-1]
@@ -410,12 +418,59 @@ def _safe_label(text: str | None) -> str:
     return keep or "upload"
 
 
+def install_common(app: FastAPI, allowed_hosts: tuple[str, ...] | None, body_limit) -> None:
+    """What every page of the server shares: errors as ``{"error": message}``, the ``Host``
+    check against DNS rebinding (``allowed_hosts``; None: any) and body limits
+    (``body_limit(path) -> bytes``), streamed bodies included."""
+    # -- errors as {"error": message} ---------------------------------------------------------
+    @app.exception_handler(NeuralPuppetError)
+    async def _np_error(_req, exc):
+        return _error(400, str(exc))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(_req, exc):
+        msg = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
+        if exc.status_code == 404 and msg == "Not Found":
+            msg = "not found"
+        return _error(exc.status_code, msg)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(_req, exc):
+        parts = []
+        for e in exc.errors()[:3]:
+            loc = ".".join(str(x) for x in e.get("loc", ()) if x != "body")
+            parts.append(f"{loc or 'body'}: {e.get('msg', 'invalid')}")
+        return _error(422, "bad request: " + "; ".join(parts))
+
+    # inside the middleware below (added first, so it wraps the app directly): counts the bytes
+    # of every body as they arrive, a chunked body without Content-Length included; raised
+    # from here, its 413 reaches the exception handlers as itself, not in an exception group
+    app.add_middleware(StreamedBodyLimit, limit_of=body_limit)
+
+    @app.middleware("http")
+    async def _limit_json(request: Request, call_next):
+        if allowed_hosts is not None and host_name(request.headers.get("host", "")) not in allowed_hosts:
+            return _error(400, f"host {request.headers.get('host', '')!r} is not served here (this server answers "
+                               f"{', '.join(allowed_hosts)} only; start it with --host to serve another name)")
+        n = request.headers.get("content-length")
+        limit = body_limit(request.url.path)
+        if n is not None and n.isdigit() and int(n) > limit:
+            return _error(413, f"request body of {n} bytes is over the limit of {limit} bytes "
+                               f"({limit / (1024 * 1024):g} MiB)")
+        try:
+            return await call_next(request)
+        except BodyTooLarge as exc:
+            return _error(413, exc.detail)
+        except Exception as exc:  # noqa: BLE001 (a bug: still one JSON line for the page)
+            return _error(500, f"internal error: {exc.__class__.__name__}: {exc}")
+
+
 # ---------------------------------------------------------------------------------------------
 # the application
 # ---------------------------------------------------------------------------------------------
 def create_app(run_dir, device: str = "cpu", tmp_dir=None, warm_up: bool = True,
                max_upload_bytes: int = MAX_UPLOAD_BYTES,
-               allowed_hosts: tuple[str, ...] | None = LOOPBACK_HOSTS) -> FastAPI:
+               allowed_hosts: tuple[str, ...] | None = LOOPBACK_HOSTS, title: str | None = None) -> FastAPI:
     """The FastAPI application serving ``run_dir``.
 
     Args:
@@ -428,6 +483,7 @@ def create_app(run_dir, device: str = "cpu", tmp_dir=None, warm_up: bool = True,
             default the loopback names, so that a web page the user visits cannot reach the
             server through DNS rebinding (its requests carry the attacker's host name).
             None: any host (``serve --host`` on a public address).
+        title: the name the page shows (default the run folder's name).
     """
     own_tmp = tmp_dir is None
     tmp = Path(tempfile.mkdtemp(prefix="neuralpuppet-serve-")) if own_tmp else Path(tmp_dir)
@@ -454,50 +510,7 @@ def create_app(run_dir, device: str = "cpu", tmp_dir=None, warm_up: bool = True,
     app = FastAPI(title="neuralpuppet", docs_url=None, redoc_url=None, openapi_url=None, lifespan=lifespan)
     app.state.server = srv
 
-    # -- errors as {"error": message} ---------------------------------------------------------
-    @app.exception_handler(NeuralPuppetError)
-    async def _np_error(_req, exc):
-        return _error(400, str(exc))
-
-    @app.exception_handler(StarletteHTTPException)
-    async def _http_error(_req, exc):
-        msg = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
-        if exc.status_code == 404 and msg == "Not Found":
-            msg = "not found"
-        return _error(exc.status_code, msg)
-
-    @app.exception_handler(RequestValidationError)
-    async def _validation_error(_req, exc):
-        parts = []
-        for e in exc.errors()[:3]:
-            loc = ".".join(str(x) for x in e.get("loc", ()) if x != "body")
-            parts.append(f"{loc or 'body'}: {e.get('msg', 'invalid')}")
-        return _error(422, "bad request: " + "; ".join(parts))
-
-    def body_limit(path: str) -> int:
-        return max_upload_bytes if path.endswith("/upload") else MAX_JSON_BYTES
-
-    # inside the middleware below (added first, so it wraps the app directly): counts the bytes
-    # of every body as they arrive, a chunked body without Content-Length included; raised
-    # from here, its 413 reaches the exception handlers as itself, not in an exception group
-    app.add_middleware(StreamedBodyLimit, limit_of=body_limit)
-
-    @app.middleware("http")
-    async def _limit_json(request: Request, call_next):
-        if allowed_hosts is not None and host_name(request.headers.get("host", "")) not in allowed_hosts:
-            return _error(400, f"host {request.headers.get('host', '')!r} is not served here (this server answers "
-                               f"{', '.join(allowed_hosts)} only; start it with --host to serve another name)")
-        n = request.headers.get("content-length")
-        limit = body_limit(request.url.path)
-        if n is not None and n.isdigit() and int(n) > limit:
-            return _error(413, f"request body of {n} bytes is over the limit of {limit} bytes "
-                               f"({limit / (1024 * 1024):g} MiB)")
-        try:
-            return await call_next(request)
-        except BodyTooLarge as exc:
-            return _error(413, exc.detail)
-        except Exception as exc:  # noqa: BLE001 (a bug: still one JSON line for the page)
-            return _error(500, f"internal error: {exc.__class__.__name__}: {exc}")
+    install_common(app, allowed_hosts, lambda path: max_upload_bytes if path.endswith("/upload") else MAX_JSON_BYTES)
 
     # -- page ---------------------------------------------------------------------------------
     @app.get("/", include_in_schema=False)
@@ -518,7 +531,7 @@ def create_app(run_dir, device: str = "cpu", tmp_dir=None, warm_up: bool = True,
             train = set(srv.train.tolist())
             frames = [{"index": i, "name": n, "split": "train" if i in train else "test"}
                       for i, n in enumerate(srv.frames.names)]
-        return {"run": srv.run_dir.name, "canvas_size": S, "num_vertices": int(pz.num_vertices),
+        return {"run": title or srv.run_dir.name, "canvas_size": S, "num_vertices": int(pz.num_vertices),
                 "faces": np.asarray(pz.faces).tolist(), "vertex_part": np.asarray(pz.vertex_part).tolist(),
                 "part_names": list(pz.part_names), "part_colours": part_colours(len(pz.part_names)).tolist(),
                 "joints": np.asarray(pz.joints).tolist(), "has_generator": srv.pipe.generator is not None,
@@ -555,7 +568,7 @@ def create_app(run_dir, device: str = "cpu", tmp_dir=None, warm_up: bool = True,
 
         data = await read_limited(request, max_upload_bytes)
         pixels = decode_upload(data)
-        name = _safe_label(request.headers.get("x-filename"))
+        name = _safe_label(header_name(request.headers.get("x-filename")))
 
         def work():
             from neuralpuppet.apps.images import load_run_image

@@ -152,7 +152,7 @@ async function sessionFor(value) {
   if (value.startsWith("s:")) return value.slice(2);
   const i = Number(value.slice(2));
   if (!state.frameSessions.has(i)) {
-    const doc = await api("POST", "/api/sessions", {frame: i}, {label: `fitting frame ${i}…`});
+    const doc = await api("POST", "api/sessions", {frame: i}, {label: `fitting frame ${i}…`});
     state.frameSessions.set(i, doc.id);
   }
   return state.frameSessions.get(i);
@@ -165,6 +165,7 @@ async function showPose(doc) {
   state.images.vertex = null;
   state.pose.vertex_space = null;
   state.pose.vertexAt = null;
+  $("pose-stats").textContent = ""; $("vertex-stats").textContent = "";  // figures of the previous session
   if ($("view").value === "generated") await loadGenerated();
   redrawPose();
 }
@@ -172,9 +173,9 @@ async function showPose(doc) {
 async function openValue(value) {
   let doc;
   if (value.startsWith("f:")) {
-    doc = await api("POST", "/api/sessions", {frame: Number(value.slice(2))}, {label: "fitting the frame…"});
+    doc = await api("POST", "api/sessions", {frame: Number(value.slice(2))}, {label: "fitting the frame…"});
   } else {
-    doc = await api("GET", `/api/sessions/${encodeURIComponent(value.slice(2))}`, undefined, {label: "loading…"});
+    doc = await api("GET", `api/sessions/${encodeURIComponent(value.slice(2))}`, undefined, {label: "loading…"});
   }
   await showPose(doc);
 }
@@ -188,9 +189,9 @@ $("upload").onchange = async (ev) => {
   const limit = state.info.max_upload_bytes;
   if (file.size > limit) { showError(`${file.name} is ${(file.size / 1048576).toFixed(1)} MiB: the limit is ${limit / 1048576} MiB`); return; }
   try {
-    const doc = await api("POST", "/api/sessions/upload", undefined, {
+    const doc = await api("POST", "api/sessions/upload", undefined, {
       raw: file, label: "uploading and fitting…",
-      headers: {"Content-Type": file.type || "application/octet-stream", "X-Filename": file.name.replace(/[^\w .()-]/g, "_")}});
+      headers: {"Content-Type": file.type || "application/octet-stream", "X-Filename": encodeURIComponent(safeName(file.name))}});
     state.uploads.unshift({id: doc.id, name: doc.name});
     refreshSelects();
     $("frame-select").value = `s:${doc.id}`;
@@ -198,6 +199,9 @@ $("upload").onchange = async (ev) => {
     if (!doc.same_footage) showError(`note: ${doc.name} is not the size of the training frames, so it was fitted into the canvas on its own`);
   } catch (e) { /* shown */ }
 };
+
+// a display name for an upload: letters and digits of any script (the u flag), ._-() and spaces
+function safeName(name) { return name.replace(/[^\p{L}\p{N} ._()-]/gu, "_"); }
 
 // ---- pose tab: pins and dragging ------------------------------------------------------------
 function redrawPose() {
@@ -248,7 +252,9 @@ async function applyDrag(res) {
     if (res.vertex_space.rendered) state.images.vertex = await loadImage(res.vertex_space.rendered);
     const vs = res.vertex_space;
     $("vertex-stats").textContent = `— ${vs.iterations} it, ${vs.solve_ms.toFixed(0)} ms, ` +
-      `${(vs.distance_px.reduce((a, b) => a + b, 0) / vs.distance_px.length).toFixed(1)} px off`;
+      `${(vs.distance_px.reduce((a, b) => a + b, 0) / vs.distance_px.length).toFixed(1)} px off` +
+      (d.pins.length === 1 ? " — one pin: as-rigid-as-possible with one point is a rigid move, so the vertex " +
+       "space can only shift the whole character; pin a second point to bend it" : "");
   }
   redrawPose();
 }
@@ -264,7 +270,7 @@ async function pumpDrag() {
   state.inFlight = true;
   const def = state.info.defaults;
   try {
-    const res = await api("POST", `/api/sessions/${state.pose.id}/drag`, {
+    const res = await api("POST", `api/sessions/${state.pose.id}/drag`, {
       targets, steps: settle ? def.settle_steps : def.drag_steps,
       vertex_space: $("compare").checked, vertex_steps: settle ? 200 : def.vertex_steps, image: "rendered",
     }, {label: settle ? "settling the pose…" : "solving…"});
@@ -277,7 +283,7 @@ async function pumpDrag() {
 
 async function loadGenerated() {
   if (!state.pose || !state.info.has_generator) return;
-  const res = await api("GET", `/api/sessions/${state.pose.id}/image.png?which=current&kind=generated`, undefined,
+  const res = await api("GET", `api/sessions/${state.pose.id}/image.png?which=current&kind=generated`, undefined,
                         {blob: true, label: "generating…"});
   state.images.generated = await loadImage(URL.createObjectURL(await res.blob()));
   redrawPose();
@@ -285,7 +291,7 @@ async function loadGenerated() {
 
 async function removePin(pid) {
   try {
-    const r = await api("DELETE", `/api/sessions/${state.pose.id}/pins/${encodeURIComponent(pid)}`);
+    const r = await api("DELETE", `api/sessions/${state.pose.id}/pins/${encodeURIComponent(pid)}`);
     state.pose.pins = r.pins;
     state.settleAfter = true;
     pumpDrag();
@@ -306,7 +312,7 @@ poseCanvas.addEventListener("pointerdown", async (ev) => {
   const near = nearestPin(pt);
   if (near) { state.dragPin = near.id; return; }
   try {
-    const r = await api("POST", `/api/sessions/${state.pose.id}/pins`, {x: pt[0], y: pt[1]}, {label: "pinning…"});
+    const r = await api("POST", `api/sessions/${state.pose.id}/pins`, {x: pt[0], y: pt[1]}, {label: "pinning…"});
     state.pose.pins = r.pins;
     if (state.down) state.dragPin = r.id;  // still held: drag the new pin
     redrawPose();
@@ -333,7 +339,7 @@ $("compare").onchange = () => { if ($("compare").checked && state.pose && state.
 $("reset").onclick = async () => {
   if (!state.pose) return;
   try {
-    const d = await api("POST", `/api/sessions/${state.pose.id}/reset`);
+    const d = await api("POST", `api/sessions/${state.pose.id}/reset`);
     Object.assign(state.pose, d, {vertexAt: null});
     state.images.pose = await loadImage(d.rendered);
     state.images.vertex = null; state.images.generated = null;
@@ -345,7 +351,7 @@ $("export-png").onclick = () => {
   if (!state.pose) { showError("open a frame first"); return; }
   const kind = $("view").value === "generated" ? "generated" : "rendered";
   const size = Number($("export-size").value) || 0;
-  download(`/api/sessions/${state.pose.id}/export.png?which=current&kind=${kind}&size=${size}`, "pose.png", "exporting…").catch(() => {});
+  download(`api/sessions/${state.pose.id}/export.png?which=current&kind=${kind}&size=${size}`, "pose.png", "exporting…").catch(() => {});
 };
 
 // ---- in-betweens ----------------------------------------------------------------------------
@@ -354,7 +360,7 @@ $("ib-make").onclick = async () => {
     const va = $("key-a").value, vb = $("key-b").value;
     const keys = [await sessionFor(va), await sessionFor(vb)];
     const pose = va === "pose" || vb === "pose" ? "current" : "fit";
-    const seq = await api("POST", "/api/inbetween", {keys, steps: Number($("ib-steps").value), pose}, {label: "in-betweening…"});
+    const seq = await api("POST", "api/inbetween", {keys, steps: Number($("ib-steps").value), pose}, {label: "in-betweening…"});
     seq.images = await Promise.all(seq.frames.map(async (f) => ({
       rendered: await loadImage(f.rendered), generated: f.generated ? await loadImage(f.generated) : null})));
     state.seq = seq;
@@ -374,7 +380,7 @@ function showSeqFrame(t) {
   drawScene($("ib-canvas"), img, f.vertices, {wireframe: $("ib-wireframe").checked});
   $("ib-label").textContent = `frame ${t + 1} / ${seq.count}` + (f.keyframe !== null ? ` (keyframe ${f.keyframe === 0 ? "A" : "B"})` : "");
   if (f.nearest) {
-    $("ib-nearest").src = `/api/frames/${f.nearest.index}.png`;
+    $("ib-nearest").src = `api/frames/${f.nearest.index}.png`;
     $("ib-nearest-label").textContent = `nearest training frame: ${f.nearest.index} ${f.nearest.name} (distance ${f.nearest.distance.toFixed(1)})`;
   } else {
     $("ib-nearest").removeAttribute("src");
@@ -403,17 +409,17 @@ function seqParams() {
 $("ib-export").onclick = () => {
   const fmt = $("ib-format").value;
   if (fmt === "mp4" && !state.info.ffmpeg) { showError("MP4 needs ffmpeg on the server: pip install imageio-ffmpeg"); return; }
-  download(`/api/inbetween/${state.seq.id}/export?format=${fmt}&${seqParams()}`, `inbetween.${fmt === "sheet" ? "zip" : fmt}`, "exporting…").catch(() => {});
+  download(`api/inbetween/${state.seq.id}/export?format=${fmt}&${seqParams()}`, `inbetween.${fmt === "sheet" ? "zip" : fmt}`, "exporting…").catch(() => {});
 };
 $("ib-export-frame").onclick = () => {
-  download(`/api/inbetween/${state.seq.id}/export?format=png&index=${state.seqIndex}&${seqParams()}`, "inbetween.png", "exporting…").catch(() => {});
+  download(`api/inbetween/${state.seq.id}/export?format=png&index=${state.seqIndex}&${seqParams()}`, "inbetween.png", "exporting…").catch(() => {});
 };
 
 // ---- correspondences ------------------------------------------------------------------------
 async function loadCorrespond() {
   try {
     const a = await sessionFor($("cor-a").value), b = await sessionFor($("cor-b").value);
-    const [da, db] = await Promise.all([api("GET", `/api/sessions/${a}`), api("GET", `/api/sessions/${b}`)]);
+    const [da, db] = await Promise.all([api("GET", `api/sessions/${a}`), api("GET", `api/sessions/${b}`)]);
     state.cor = {a, b, imgA: await loadImage(da.input), imgB: await loadImage(db.input), pointsA: [], pointsB: []};
     drawCorrespond();
   } catch (e) { /* shown */ }
@@ -431,7 +437,7 @@ $("cor-a-canvas").addEventListener("click", async (ev) => {
   if (!c.a) return;
   const pts = [...c.pointsA, canvasPoint($("cor-a-canvas"), ev)];
   try {
-    const r = await api("POST", "/api/correspond", {a: c.a, b: c.b, points: pts}, {label: "corresponding…"});
+    const r = await api("POST", "api/correspond", {a: c.a, b: c.b, points: pts}, {label: "corresponding…"});
     const i = pts.length - 1;
     if (!r.inside[i]) { showError(`point ${i + 1} is outside the character in A: click on the drawing`); return; }
     c.pointsA = pts; c.pointsB = r.points;
@@ -449,8 +455,10 @@ for (const b of document.querySelectorAll("#tabs button")) {
 }
 
 (async function start() {
+  // mounted under /runs/NAME/ of the start screen: a way back to it
+  $("studio-link").hidden = !/\/runs\/[^/]+\/$/.test(location.pathname);
   try {
-    const info = await api("GET", "/api/info", undefined, {label: "loading the run…"});
+    const info = await api("GET", "api/info", undefined, {label: "loading the run…"});
     state.info = info; state.S = info.canvas_size;
     $("run-name").textContent = `— ${info.run} (${info.canvas_size} px, ${info.num_vertices} vertices)`;
     $("upload-hint").textContent = `${info.upload_formats.join(", ")}, up to ${info.max_upload_bytes / 1048576} MiB`;

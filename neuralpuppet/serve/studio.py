@@ -1,0 +1,800 @@
+"""The studio: from a character's frames to a trained puppet in the browser.
+
+``neuralpuppet serve`` with no run, or with a folder of runs, opens this start screen; a run
+opens in the posing page of :mod:`neuralpuppet.serve.app`, mounted under ``/runs/NAME/``.
+
+A *workspace* is a folder of projects (and of runs trained elsewhere). A project is one
+character, laid out so that the command line can redo every step::
+
+    WORKSPACE/NAME/project.json       where the frames are, the canvas size, the reference frame
+    WORKSPACE/NAME/frames/            uploaded frames (absent when the frames are a local path)
+    WORKSPACE/NAME/template/          the painted template, beside the frames:
+        reference.png                   the reference frame, full resolution
+        masks/00_body.png ...           one amodal mask per part, numbered back to front
+        joints.json                     the joint edits made on the page (puppet build --joints)
+        BUILD.txt                       the `neuralpuppet puppet build` command that rebuilds the puppet
+    WORKSPACE/NAME/puppet/            the puppet built from the template
+    WORKSPACE/NAME/run/               the training run (neuralpuppet train --out)
+    WORKSPACE/NAME/train.log          the training job's log
+    WORKSPACE/NAME/keypoints.json     named points clicked on frames, in the point-tracks format
+                                      of :mod:`neuralpuppet.data.truth` (evaluate --ground-truth)
+
+Painting happens in the page (one canvas per part, so parts may overlap); the server receives
+finished masks. Training runs as a child process (:mod:`neuralpuppet.serve.jobs`), one at a
+time. Local paths are read only when the server is bound to loopback (``local_paths``);
+otherwise frames and templates come in as uploads.
+"""
+
+from __future__ import annotations
+
+import base64
+import re
+import shutil
+import tempfile
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from fastapi import FastAPI, HTTPException, Request
+from fastapi.responses import FileResponse, RedirectResponse, Response
+from pydantic import BaseModel, Field
+
+from neuralpuppet.errors import InputError
+from neuralpuppet.serve.app import (LOOPBACK_HOSTS, MAX_JSON_BYTES, STATIC_DIR, _json, _png, _safe_label,
+                                    decode_upload, header_name, install_common, read_limited)
+from neuralpuppet.serve.jobs import JobBusy, JobRunner, TrainingJob, read_progress, train_command
+from neuralpuppet.utils import run_folder
+from neuralpuppet.utils.io import atomic_dir, atomic_path, read_json, write_json
+
+PROJECT_FILE = "project.json"
+FRAMES_DIR, TEMPLATE_DIR, PUPPET_DIR, RUN_DIR = "frames", "template", "puppet", "run"
+KEYPOINTS_FILE, LOG_FILE = "keypoints.json", "train.log"
+#: largest frame, video or layered-file upload, bytes
+MAX_STUDIO_UPLOAD = 64 * 1024 * 1024
+#: largest template (the painted masks, PNG data URLs in JSON), bytes
+MAX_TEMPLATE_BYTES = 32 * 1024 * 1024
+MAX_PARTS = 32
+#: a project name: letters or digits of any script, then also space . _ -
+PROJECT_NAME = re.compile(r"^[^\W_][\w .-]{0,59}$")
+PROJECT_VERSION = 1
+
+
+# ---------------------------------------------------------------------------------------------
+# request bodies
+# ---------------------------------------------------------------------------------------------
+class NewProject(BaseModel):
+    name: str = Field(min_length=1, max_length=60)
+    canvas_size: int = Field(128, description="training canvas S (power of two, 32..512)")
+
+
+class FramesPath(BaseModel):
+    path: str = Field(min_length=1, max_length=4096)
+    sheet_grid: str | None = Field(None, max_length=40, description="ROWSxCOLS or cell:WxH for a sprite sheet")
+
+
+class Reference(BaseModel):
+    frame: int = Field(ge=0)
+
+
+class PaintedPart(BaseModel):
+    name: str = Field(min_length=1, max_length=60)
+    mask: str = Field(description="PNG data URL (or base64) of the part's mask: alpha or brightness >= 50 %")
+
+
+class Template(BaseModel):
+    parts: list[PaintedPart] = Field(min_length=1, max_length=MAX_PARTS, description="back to front")
+
+
+class JointEditBody(BaseModel):
+    parts: tuple[str, str]
+    at: tuple[float, float] | None = None
+    remove: bool = False
+
+
+class Build(BaseModel):
+    joints: list[JointEditBody] | None = Field(None, description="joint edits (None: keep the saved ones)")
+    target_vertices: int | None = Field(None, ge=20, le=20000)
+
+
+class TemplateImport(BaseModel):
+    path: str = Field(min_length=1, max_length=4096)
+    order: str | None = Field(None, max_length=4000)
+
+
+class TrainRequest(BaseModel):
+    steps: int = Field(3000, ge=1, le=200000)
+    batch_size: int = Field(16, ge=1, le=256)
+    search: bool = True
+    pose_augment: int | None = Field(None, ge=0, le=64)
+    replace: bool = Field(False, description="start over: the existing run of this project is deleted")
+
+
+class Keypoints(BaseModel):
+    points: list[str] = Field(max_length=200, description="the point names")
+    frames: dict[str, dict[str, list[float]]] = Field(
+        default_factory=dict, description="frame name -> point name -> [x, y] (visible) or [x, y, 0] (hidden)")
+
+
+# ---------------------------------------------------------------------------------------------
+# projects
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class Project:
+    """One character's folder and its ``project.json``."""
+
+    name: str
+    folder: Path
+    doc: dict
+
+    @property
+    def template(self) -> Path:
+        return self.folder / TEMPLATE_DIR
+
+    @property
+    def run_dir(self) -> Path:
+        return self.folder / RUN_DIR
+
+    @property
+    def puppet_dir(self) -> Path:
+        return self.folder / PUPPET_DIR
+
+    @property
+    def canvas_size(self) -> int:
+        return int(self.doc["canvas_size"])
+
+    @property
+    def source(self) -> Path | None:
+        s = self.doc.get("frames", {}).get("source")
+        if s is None:
+            return None
+        p = Path(s)
+        return p if p.is_absolute() else self.folder / p
+
+    def save(self) -> None:
+        write_json(self.folder / PROJECT_FILE, self.doc)
+
+
+def is_run(folder: Path) -> bool:
+    return (folder / run_folder.CONFIG).is_file() and (folder / run_folder.CHECKPOINT).is_file()
+
+
+def _data_url_bytes(text: str, what: str) -> bytes:
+    payload = text.split(",", 1)[1] if text.startswith("data:") else text
+    try:
+        return base64.b64decode(payload, validate=True)
+    except ValueError:
+        raise InputError(f"{what}: not a base64 PNG") from None
+
+
+def _mask_png(mask: np.ndarray) -> bytes:
+    """(H, W) bool -> PNG of white on transparent (the mask-folder format)."""
+    rgba = np.zeros(mask.shape + (4,), np.uint8)
+    rgba[mask] = 255
+    return _png(rgba)
+
+
+def _parse_canvas(size: int) -> int:
+    if size < 32 or size > 512 or size & (size - 1):
+        raise InputError(f"canvas size must be a power of two from 32 to 512, got {size}")
+    return size
+
+
+class Studio:
+    """The workspace, its projects' cached frames, the training jobs and the posing pages."""
+
+    def __init__(self, workspace: Path, tmp: Path, local_paths: bool, device: str = "cpu",
+                 allowed_hosts: tuple[str, ...] | None = LOOPBACK_HOSTS):
+        self.workspace = Path(workspace)
+        self.workspace.mkdir(parents=True, exist_ok=True)
+        self.tmp, self.local_paths, self.device, self.allowed_hosts = tmp, local_paths, device, allowed_hosts
+        self.jobs = JobRunner()
+        self.lock = threading.Lock()
+        self._frames: dict[str, tuple[tuple, object, list]] = {}
+        self.run_apps: dict[str, tuple[float, FastAPI]] = {}
+
+    # -- projects ------------------------------------------------------------------------------
+    def project(self, name: str) -> Project:
+        folder = self.workspace / name
+        if not PROJECT_NAME.match(name) or not (folder / PROJECT_FILE).is_file():
+            raise HTTPException(404, f"no project {name!r} in {self.workspace}")
+        doc = read_json(folder / PROJECT_FILE)
+        if not isinstance(doc, dict) or doc.get("version") != PROJECT_VERSION or "canvas_size" not in doc:
+            raise InputError(f"{folder / PROJECT_FILE}: not a neuralpuppet project file (version {PROJECT_VERSION})")
+        return Project(name, folder, doc)
+
+    def create(self, name: str, canvas_size: int) -> Project:
+        name = name.strip()
+        if not PROJECT_NAME.match(name):
+            raise InputError(f"project name {name!r}: use letters, digits, spaces, '.', '_' or '-' "
+                             "(at most 60, starting with a letter or digit)")
+        folder = self.workspace / name
+        if folder.exists():
+            raise HTTPException(409, f"{name!r} already exists in the workspace: open it, or choose another name")
+        folder.mkdir(parents=True)
+        p = Project(name, folder, {"version": PROJECT_VERSION, "canvas_size": _parse_canvas(canvas_size),
+                                   "frames": {}, "reference": None})
+        p.save()
+        return p
+
+    def listing(self) -> dict:
+        projects, runs = [], []
+        for sub in sorted(self.workspace.iterdir()) if self.workspace.is_dir() else []:
+            if not sub.is_dir():
+                continue
+            if (sub / PROJECT_FILE).is_file():
+                try:
+                    p = self.project(sub.name)
+                except (HTTPException, InputError):
+                    continue
+                projects.append({"name": p.name, "has_frames": p.source is not None,
+                                 "has_puppet": (p.puppet_dir / "puppet.json").is_file(),
+                                 "has_run": is_run(p.run_dir), "reference": p.doc.get("reference")})
+            elif is_run(sub):
+                runs.append({"name": sub.name})
+        job = self.jobs.active()
+        return {"workspace": str(self.workspace), "local_paths": self.local_paths, "projects": projects,
+                "runs": runs, "job": None if job is None else job.status(),
+                "limits": {"upload_bytes": MAX_STUDIO_UPLOAD, "parts": MAX_PARTS}}
+
+    # -- frames --------------------------------------------------------------------------------
+    def frameset(self, p: Project):
+        """The project's frames as the trainer will load them, and the raw frames (cached)."""
+        from neuralpuppet.data.frames import _make_source, load_frames, parse_sheet_grid
+
+        src = p.source
+        if src is None:
+            raise HTTPException(409, "this project has no frames yet: choose a folder, video, GIF or sprite "
+                                     "sheet, or upload frames")
+        grid = p.doc["frames"].get("sheet_grid")
+        stamp = tuple(sorted((f.name, f.stat().st_mtime_ns) for f in src.iterdir())) if src.is_dir() else (
+            src.stat().st_mtime_ns if src.exists() else None)
+        key = (str(src), grid, p.canvas_size, stamp)
+        cached = self._frames.get(p.name)
+        if cached is not None and cached[0] == key:
+            return cached[1], cached[2]
+        fs = load_frames(src, canvas_size=p.canvas_size, sheet_grid=grid)
+        frames_of, _ = _make_source(src, parse_sheet_grid(grid))
+        raw = [frame for _, frame, _ in frames_of()]
+        self._frames[p.name] = (key, fs, raw)
+        return fs, raw
+
+    def split(self, p: Project, fs) -> list[str]:
+        """"train" / "test" per frame, as ``train`` will split them (seed 0, the reference trains)."""
+        from neuralpuppet.data.split import split_frames
+
+        ref = p.doc.get("reference")
+        reference = fs.images[fs.names.index(ref)] if ref in fs.names else None
+        if len(fs) < 2:
+            return ["train"] * len(fs)
+        s = split_frames(fs.images, seed=0, reference=reference)
+        train = set(np.asarray(s.train).tolist())
+        return ["train" if i in train else "test" for i in range(len(fs))]
+
+    def frames_doc(self, p: Project) -> dict:
+        fs, raw = self.frameset(p)
+        split = self.split(p, fs)
+        return {"count": len(fs), "canvas_size": fs.canvas_size, "reference": p.doc.get("reference"),
+                "source": str(p.source), "sheet_grid": p.doc["frames"].get("sheet_grid"),
+                "frames": [{"index": i, "name": n, "split": split[i], "size": [int(r.shape[1]), int(r.shape[0])]}
+                           for i, (n, r) in enumerate(zip(fs.names, raw))]}
+
+    # -- template and puppet -------------------------------------------------------------------
+    def reference_path(self, p: Project) -> Path:
+        path = p.template / "reference.png"
+        if not path.is_file():
+            raise HTTPException(409, "choose the reference frame first")
+        return path
+
+    def build(self, p: Project, target_vertices: int | None = None) -> dict:
+        """Build the puppet from the saved template (the command of BUILD.txt) and describe it."""
+        import warnings
+
+        from neuralpuppet.puppet.build import BuildSettings, build_puppet, read_joints_file
+        from neuralpuppet.puppet.info import describe
+        from neuralpuppet.puppet.model import save_puppet
+        from neuralpuppet.puppet.sources import read_parts
+
+        masks = p.template / "masks"
+        if not masks.is_dir() or not any(masks.iterdir()):
+            raise HTTPException(409, "paint at least one part first")
+        joints_file = p.template / "joints.json"
+        settings = BuildSettings(canvas_size=p.canvas_size, target_vertices=target_vertices).validate()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            source = read_parts(masks, self.reference_path(p))
+            joints = read_joints_file(joints_file) if joints_file.is_file() else None
+            puppet = build_puppet(source, settings, joints)
+        with atomic_dir(p.puppet_dir, force=True) as tmp:
+            save_puppet(puppet, tmp)
+        self._write_build_txt(p, target_vertices)
+        info = describe(puppet)
+        info["warnings"] = sorted({str(w.message) for w in caught} | set(info.get("warnings", [])))
+        return {"info": info, "mesh": {"vertices": np.round(puppet.vertices, 2).tolist(),
+                                       "faces": np.asarray(puppet.faces).tolist(),
+                                       "vertex_part": np.asarray(puppet.vertex_part).tolist()},
+                "joints_file": read_json(joints_file) if joints_file.is_file() else None}
+
+    def _write_build_txt(self, p: Project, target_vertices: int | None) -> None:
+        t = p.template
+        cmd = (f'neuralpuppet puppet build --image "{t / "reference.png"}" --parts "{t / "masks"}" '
+               f'--canvas-size {p.canvas_size} --out "{p.puppet_dir}" --force')
+        if (t / "joints.json").is_file():
+            cmd += f' --joints "{t / "joints.json"}"'
+        if target_vertices:
+            cmd += f" --target-vertices {target_vertices}"
+        with atomic_path(t / "BUILD.txt") as tmp:
+            tmp.write_text("# rebuilds the puppet the page built from this template\n" + cmd + "\n")
+
+    # -- posing pages --------------------------------------------------------------------------
+    def run_dir(self, name: str) -> Path:
+        """A run of the workspace by name: WORKSPACE/NAME (a run) or a project's WORKSPACE/NAME/run."""
+        if not PROJECT_NAME.match(name):
+            raise HTTPException(404, f"no run {name!r}")
+        for d in (self.workspace / name, self.workspace / name / RUN_DIR):
+            if is_run(d):
+                return d
+        raise HTTPException(404, f"no trained run {name!r} in {self.workspace} (train it first)")
+
+    def run_app(self, name: str) -> FastAPI:
+        """The posing page of a run, made once and again when its checkpoint changes."""
+        from neuralpuppet.serve.app import create_app
+
+        d = self.run_dir(name)
+        job = self.jobs.get(name)
+        if job is not None and job.running:
+            raise HTTPException(409, f"{name!r} is still training: open it when the job is done or stopped")
+        stamp = (d / run_folder.CHECKPOINT).stat().st_mtime
+        with self.lock:
+            have = self.run_apps.get(name)
+            if have is None or have[0] != stamp:
+                sub = self.tmp / f"run-{len(self.run_apps)}-{abs(hash(name)) % 10**6}"
+                app = create_app(d, device=self.device, tmp_dir=sub, allowed_hosts=self.allowed_hosts, title=name)
+                self.run_apps[name] = have = (stamp, app)
+            return have[1]
+
+
+class RunPages:
+    """ASGI app mounted at ``/runs/{name}``: hands each request to that run's posing page."""
+
+    def __init__(self, studio: Studio):
+        self.studio = studio
+
+    async def __call__(self, scope, receive, send):
+        from starlette.concurrency import run_in_threadpool
+
+        from neuralpuppet.serve.app import _error
+
+        name = scope.get("path_params", {}).get("name", "")
+        if scope["type"] == "http" and scope["path"] == scope.get("root_path", ""):
+            return await RedirectResponse(scope["path"] + "/")(scope, receive, send)
+        try:
+            app = await run_in_threadpool(self.studio.run_app, name)
+        except HTTPException as exc:
+            return await _error(exc.status_code, exc.detail)(scope, receive, send)
+        except InputError as exc:
+            return await _error(400, str(exc))(scope, receive, send)
+        await app(scope, receive, send)
+
+
+# ---------------------------------------------------------------------------------------------
+# the application
+# ---------------------------------------------------------------------------------------------
+def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: bool = True,
+                  allowed_hosts: tuple[str, ...] | None = LOOPBACK_HOSTS) -> FastAPI:
+    """The FastAPI application of the start screen over ``workspace``.
+
+    Args:
+        workspace: folder of projects and runs (created if missing).
+        local_paths: read frames and templates from paths on this machine (only when bound to
+            loopback: a page on another machine must not read this one's files).
+        allowed_hosts: as for :func:`~neuralpuppet.serve.app.create_app`.
+    """
+    from contextlib import asynccontextmanager
+
+    from starlette.concurrency import run_in_threadpool
+    from starlette.routing import Mount
+
+    own_tmp = tmp_dir is None
+    tmp = Path(tempfile.mkdtemp(prefix="neuralpuppet-studio-")) if own_tmp else Path(tmp_dir)
+    tmp.mkdir(parents=True, exist_ok=True)
+    st = Studio(Path(workspace), tmp, local_paths, device, allowed_hosts)
+
+    @asynccontextmanager
+    async def lifespan(_app):
+        yield
+        st.jobs.shutdown()
+        if own_tmp:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    app = FastAPI(title="neuralpuppet studio", docs_url=None, redoc_url=None, openapi_url=None, lifespan=lifespan)
+    app.state.studio = st
+
+    def body_limit(path: str) -> int:
+        if path.startswith("/runs/"):
+            return MAX_STUDIO_UPLOAD  # the posing page checks its own limits
+        if path.endswith("/upload"):
+            return MAX_STUDIO_UPLOAD
+        if path.endswith("/template"):
+            return MAX_TEMPLATE_BYTES
+        return MAX_JSON_BYTES
+
+    install_common(app, allowed_hosts, body_limit)
+    app.router.routes.append(Mount("/runs/{name}", app=RunPages(st)))
+
+    def need_local() -> None:
+        if not st.local_paths:
+            raise HTTPException(403, "this server reads no paths of its machine (it is not bound to loopback): "
+                                     "upload the files instead")
+
+    # -- page ---------------------------------------------------------------------------------
+    @app.get("/", include_in_schema=False)
+    def index():
+        return FileResponse(STATIC_DIR / "studio.html", media_type="text/html")
+
+    from fastapi.staticfiles import StaticFiles
+
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+
+    @app.get("/api/studio")
+    def studio_info():
+        return st.listing()
+
+    @app.post("/api/projects")
+    def new_project(body: NewProject):
+        p = st.create(body.name, body.canvas_size)
+        return {"name": p.name}
+
+    @app.get("/api/projects/{name}")
+    def get_project(name: str):
+        p = st.project(name)
+        out = {"name": p.name, "canvas_size": p.canvas_size, "reference": p.doc.get("reference"),
+               "frames": None, "template": None, "has_puppet": (p.puppet_dir / "puppet.json").is_file(),
+               "has_run": is_run(p.run_dir), "train": train_status(p)}
+        if p.source is not None:
+            out["frames"] = st.frames_doc(p)
+        masks = p.template / "masks"
+        if masks.is_dir():
+            out["template"] = {"parts": [f.stem.split("_", 1)[1] for f in sorted(masks.glob("*.png"))]}
+        return out
+
+    # -- frames in ----------------------------------------------------------------------------
+    @app.post("/api/projects/{name}/frames/path")
+    def frames_from_path(name: str, body: FramesPath):
+        from neuralpuppet.data.frames import parse_sheet_grid
+
+        need_local()
+        p = st.project(name)
+        src = Path(body.path).expanduser()
+        if not src.exists():
+            raise InputError(f"{src}: no such file or folder on this machine")
+        parse_sheet_grid(body.sheet_grid)  # a bad grid: one line now, not at training
+        old = dict(p.doc["frames"])
+        p.doc["frames"] = {"source": str(src.resolve()), "sheet_grid": body.sheet_grid}
+        try:
+            doc = st.frames_doc(p)
+        except BaseException:
+            p.doc["frames"] = old
+            raise
+        p.doc["reference"] = None
+        p.save()
+        return doc
+
+    @app.post("/api/projects/{name}/frames/upload")
+    async def frames_upload(name: str, request: Request, kind: str = "image", sheet_grid: str | None = None):
+        """One file as the body: kind=image adds a frame to the project's frames folder;
+        kind=video (or GIF) and kind=sheet (with sheet_grid) make the file the project's frames."""
+        from neuralpuppet.data.frames import VIDEO_SUFFIXES, parse_sheet_grid
+
+        p = st.project(name)
+        if kind not in ("image", "video", "sheet"):
+            raise HTTPException(422, f"kind must be image, video or sheet, got {kind!r}")
+        data = await read_limited(request, MAX_STUDIO_UPLOAD)
+        label = _safe_label(header_name(request.headers.get("x-filename")))
+        folder = p.folder / FRAMES_DIR
+
+        def work():
+            if kind == "video":
+                suffix = Path(label).suffix.lower()
+                if suffix not in VIDEO_SUFFIXES:
+                    raise HTTPException(415, f"{label}: not a video or GIF (accepted: {', '.join(VIDEO_SUFFIXES)})")
+                if not data:
+                    raise HTTPException(400, "empty upload")
+                dest = _fresh(folder, Path(label).stem, suffix, replace_all=True)
+                dest.write_bytes(data)
+                source = dest
+                grid = None
+            else:
+                pixels = decode_upload(data)  # a non-image: 415 with a clear message
+                grid = None
+                if kind == "sheet":
+                    parse_sheet_grid(sheet_grid)
+                    grid = sheet_grid
+                was_folder = p.source is not None and p.source == folder
+                dest = _fresh(folder, Path(label).stem, ".png", replace_all=kind == "sheet" or not was_folder)
+                with atomic_path(dest) as t:
+                    t.write_bytes(_png(pixels))
+                source = dest if kind == "sheet" else folder
+            p.doc["frames"] = {"source": str(source.relative_to(p.folder)), "sheet_grid": grid}
+            p.doc["reference"] = p.doc.get("reference") if kind == "image" else None
+            p.save()
+            return {"saved": dest.name, **st.frames_doc(p)}
+
+        return await run_in_threadpool(work)
+
+    @app.get("/api/projects/{name}/frames")
+    def frames_info(name: str):
+        return st.frames_doc(st.project(name))
+
+    @app.get("/api/projects/{name}/frames/sheet.png")
+    def frames_sheet(name: str):
+        """The contact sheet of the frames on the training canvas, each labelled with its split."""
+        from neuralpuppet.data.contact import contact_sheet
+
+        p = st.project(name)
+        fs, _ = st.frameset(p)
+        split = st.split(p, fs)
+        ref = p.doc.get("reference")
+        labels = [f"{i} {'REF' if n == ref else split[i]}" for i, n in enumerate(fs.names)]
+        return Response(_png(contact_sheet(list(fs.images), labels=labels)), media_type="image/png")
+
+    @app.get("/api/projects/{name}/frames/{index}.png")
+    def frame_png(name: str, index: int, canvas: bool = False):
+        """A frame: at its own resolution (default, RGBA) or as the trainer sees it (canvas=1)."""
+        p = st.project(name)
+        fs, raw = st.frameset(p)
+        if not 0 <= index < len(fs):
+            raise HTTPException(404, f"no frame {index}: the project has {len(fs)}")
+        img = fs.images[index] if canvas else raw[index]
+        return Response(_png(img), media_type="image/png")
+
+    @app.post("/api/projects/{name}/reference")
+    def set_reference(name: str, body: Reference):
+        p = st.project(name)
+        fs, raw = st.frameset(p)
+        if body.frame >= len(fs):
+            raise HTTPException(404, f"no frame {body.frame}: the project has {len(fs)}")
+        if p.doc.get("reference") not in (None, fs.names[body.frame]) and (p.template / "masks").is_dir():
+            shutil.rmtree(p.template / "masks")  # masks of another frame do not fit this one
+        p.template.mkdir(parents=True, exist_ok=True)
+        rgba = raw[body.frame] if raw[body.frame].shape[2] == 4 else np.dstack(
+            [raw[body.frame], np.full(raw[body.frame].shape[:2], 255, np.uint8)])
+        with atomic_path(p.template / "reference.png") as t:
+            t.write_bytes(_png(rgba))
+        p.doc["reference"] = fs.names[body.frame]
+        p.save()
+        return st.frames_doc(p)
+
+    # -- template -----------------------------------------------------------------------------
+    @app.post("/api/projects/{name}/template")
+    def save_template(name: str, body: Template):
+        """The painted parts, back to front: saved as the mask folder ``template/masks``."""
+        from neuralpuppet.puppet.sources import _mask_from_image
+        from neuralpuppet.utils.io import read_image
+
+        p = st.project(name)
+        ref = read_image(st.reference_path(p), "RGBA")
+        H, W = ref.shape[:2]
+        names = [q.name.strip() for q in body.parts]
+        if len(set(names)) != len(names):
+            raise InputError("two parts have the same name: part names must be unique")
+        masks = []
+        for q, n in zip(body.parts, names):
+            if not PROJECT_NAME.match(n):
+                raise InputError(f"part name {n!r}: use letters, digits, spaces, '.', '_' or '-'")
+            arr = decode_upload(_data_url_bytes(q.mask, f"part {n}"))
+            if arr.shape[:2] != (H, W):
+                raise InputError(f"part {n}: mask of {arr.shape[1]} x {arr.shape[0]} px, the reference is {W} x {H}")
+            m = _mask_from_image(arr if arr.shape[2] == 4 else np.dstack([arr, np.full((H, W), 255, np.uint8)]))
+            if not m.any():
+                raise InputError(f"part {n}: nothing painted (an empty mask)")
+            masks.append(m)
+        with atomic_dir(p.template / "masks", force=True) as tmpdir:
+            for k, (n, m) in enumerate(zip(names, masks)):
+                (tmpdir / f"{k:02d}_{n}.png").write_bytes(_mask_png(m))
+        return {"parts": names, "saved": str(p.template / "masks")}
+
+    @app.get("/api/projects/{name}/template/masks/{index}.png")
+    def template_mask(name: str, index: int):
+        """The saved mask of the part ``index`` (back to front), white on transparent."""
+        p = st.project(name)
+        files = sorted((p.template / "masks").glob("*.png")) if (p.template / "masks").is_dir() else []
+        if not 0 <= index < len(files):
+            raise HTTPException(404, f"no saved mask {index}")
+        return Response(files[index].read_bytes(), media_type="image/png", headers={"Cache-Control": "no-store"})
+
+    def _import(p: Project, path: Path, order: str | None) -> dict:
+        from neuralpuppet.puppet.sources import parse_order, read_parts
+
+        ref = p.template / "reference.png"
+        src = read_parts(path, ref if ref.is_file() else None, parse_order(order))
+        if ref.is_file():
+            have = src.reference.shape[:2]
+            from neuralpuppet.utils.io import read_image
+
+            want = read_image(ref, "RGBA").shape[:2]
+            if have != want:
+                raise InputError(f"{path.name}: {have[1]} x {have[0]} px, the reference frame is {want[1]} x {want[0]}")
+        return {"parts": [{"name": layer.name, "mask": "data:image/png;base64," +
+                           base64.b64encode(_mask_png(layer.mask)).decode()} for layer in src.parts]}
+
+    @app.post("/api/projects/{name}/template/import")
+    def import_template(name: str, body: TemplateImport):
+        """A label map, a mask folder, a PSD or an ORA on this machine, as masks to paint on."""
+        need_local()
+        p = st.project(name)
+        return _import(p, Path(body.path).expanduser(), body.order)
+
+    @app.post("/api/projects/{name}/template/upload")
+    async def upload_template(name: str, request: Request, order: str | None = None):
+        p = st.project(name)
+        data = await read_limited(request, MAX_STUDIO_UPLOAD)
+        if not data:
+            raise HTTPException(400, "empty upload")
+        suffix = ".psd" if data[:4] == b"8BPS" else ".ora" if data[:2] == b"PK" else ".png"
+
+        def work():
+            work_dir = Path(tempfile.mkdtemp(dir=st.tmp))
+            try:
+                path = work_dir / f"parts{suffix}"
+                if suffix == ".png":
+                    path.write_bytes(_png(decode_upload(data)))
+                else:
+                    path.write_bytes(data)
+                return _import(p, path, order)
+            finally:
+                shutil.rmtree(work_dir, ignore_errors=True)
+
+        return await run_in_threadpool(work)
+
+    @app.post("/api/projects/{name}/puppet")
+    def build(name: str, body: Build):
+        """Build the puppet from the saved template; ``joints`` replaces template/joints.json."""
+        p = st.project(name)
+        if body.joints is not None:
+            edits = []
+            for e in body.joints:
+                if e.remove:
+                    edits.append({"parts": list(e.parts), "remove": True})
+                elif e.at is not None:
+                    edits.append({"parts": list(e.parts), "at": [float(e.at[0]), float(e.at[1])]})
+                else:
+                    raise InputError(f"joint {e.parts[0]}-{e.parts[1]}: give 'at' or 'remove'")
+            if edits:
+                write_json(p.template / "joints.json", {"auto": True, "joints": edits})
+            else:
+                (p.template / "joints.json").unlink(missing_ok=True)
+        return _json(st.build(p, body.target_vertices))
+
+    @app.get("/api/projects/{name}/puppet/preview.png")
+    def puppet_preview(name: str):
+        from neuralpuppet.puppet.model import load_puppet
+        from neuralpuppet.puppet.show import preview
+
+        p = st.project(name)
+        return Response(_png(preview(load_puppet(p.puppet_dir))), media_type="image/png")
+
+    # -- training -----------------------------------------------------------------------------
+    def train_status(p: Project) -> dict:
+        job = st.jobs.get(p.name)
+        if job is not None:
+            return job.status()
+        progress = read_progress(p.run_dir)
+        state = "none" if progress is None and not is_run(p.run_dir) else (
+            "done" if progress and progress.get("state") == "done" else "stopped")
+        return {"project": p.name, "state": state, "progress": progress, "log": []}
+
+    def start_job(job: TrainingJob) -> dict:
+        try:
+            return st.jobs.start(job).status()
+        except JobBusy as exc:
+            raise HTTPException(409, str(exc)) from None
+
+    @app.post("/api/projects/{name}/train")
+    def start_training(name: str, body: TrainRequest):
+        p = st.project(name)
+        if not (p.puppet_dir / "puppet.json").is_file():
+            raise HTTPException(409, "build the puppet first")
+        st.frameset(p)  # frames that do not load: one line now, not in the job's log
+        try:
+            st.jobs.check_free()  # before anything is deleted
+        except JobBusy as exc:
+            raise HTTPException(409, str(exc)) from None
+        if p.run_dir.exists():
+            if not body.replace:
+                raise HTTPException(409, f"{p.name} already has a run: resume it, or start over (replace)")
+            shutil.rmtree(p.run_dir)
+        cmd = train_command(str(p.source), p.puppet_dir, p.run_dir, steps=body.steps, size=p.canvas_size,
+                            batch_size=body.batch_size, sheet_grid=p.doc["frames"].get("sheet_grid"),
+                            search=body.search, pose_augment=body.pose_augment)
+        return start_job(TrainingJob(p.name, p.run_dir, cmd, p.folder / LOG_FILE))
+
+    @app.post("/api/projects/{name}/train/resume")
+    def resume_training(name: str):
+        p = st.project(name)
+        if not is_run(p.run_dir):
+            raise HTTPException(409, "no stopped run to resume: start training first")
+        cmd = train_command(str(p.source), p.puppet_dir, p.run_dir, steps=0, size=p.canvas_size, batch_size=1,
+                            resume=True)
+        return start_job(TrainingJob(p.name, p.run_dir, cmd, p.folder / LOG_FILE, resume=True))
+
+    @app.post("/api/projects/{name}/train/stop")
+    def stop_training(name: str):
+        p = st.project(name)
+        job = st.jobs.get(p.name)
+        if job is None or not job.running:
+            raise HTTPException(409, "no training job of this project is running")
+        job.stop()
+        return job.status()
+
+    @app.get("/api/projects/{name}/train")
+    def get_training(name: str):
+        return train_status(st.project(name))
+
+    @app.get("/api/projects/{name}/train/preview.png")
+    def training_preview(name: str):
+        p = st.project(name)
+        path = p.run_dir / "preview_latest.png"
+        if not path.is_file():
+            raise HTTPException(404, "no preview yet")
+        return Response(path.read_bytes(), media_type="image/png", headers={"Cache-Control": "no-store"})
+
+    # -- keypoints ----------------------------------------------------------------------------
+    @app.get("/api/projects/{name}/keypoints")
+    def get_keypoints(name: str):
+        p = st.project(name)
+        path = p.folder / KEYPOINTS_FILE
+        if not path.is_file():
+            return {"points": [], "frames": {}}
+        return read_json(path)
+
+    @app.put("/api/projects/{name}/keypoints")
+    def put_keypoints(name: str, body: Keypoints):
+        """Saved in the point-tracks format (checked by the same reader ``evaluate`` uses)."""
+        from neuralpuppet.data.truth import PointTracks, load_truth
+
+        p = st.project(name)
+        fs, raw = st.frameset(p)
+        names = [n.strip() for n in body.points]
+        if len(set(names)) != len(names) or any(not n for n in names):
+            raise InputError("point names must be unique and not empty")
+        sizes = {Path(n).name: (r.shape[1], r.shape[0]) for n, r in zip(fs.names, raw)}
+        frames = sorted(body.frames, key=lambda f: fs.names.index(f) if f in fs.names else 1 << 30)
+        xy = np.full((len(frames), len(names), 2), np.nan)
+        vis = np.zeros((len(frames), len(names)), bool)
+        for i, f in enumerate(frames):
+            if Path(f).name not in sizes:
+                raise InputError(f"keypoints: no frame {f!r} in this project")
+            W, H = sizes[Path(f).name]
+            for pt, v in body.frames[f].items():
+                if pt not in names:
+                    raise InputError(f"keypoints: frame {f}: point {pt!r} is not in the list of points")
+                if len(v) not in (2, 3) or not all(np.isfinite(v)):
+                    raise InputError(f"keypoints: frame {f}: point {pt}: expected [x, y] or [x, y, 0]")
+                if not (0 <= v[0] <= W and 0 <= v[1] <= H):
+                    raise InputError(f"keypoints: frame {f}: point {pt} at ({v[0]:g}, {v[1]:g}) is outside "
+                                     f"the {W} x {H} frame")
+                j = names.index(pt)
+                xy[i, j] = v[:2]
+                vis[i, j] = len(v) == 2 or v[2] != 0
+        tracks = PointTracks(tuple(names), tuple(frames), xy, vis, (None,) * len(names), source="studio")
+        path = write_json(p.folder / KEYPOINTS_FILE, tracks.to_json())
+        load_truth(path)  # what evaluate will read: fails here, not there
+        return {"saved": str(path), "points": len(names), "frames": len(frames)}
+
+    return app
+
+
+def _fresh(folder: Path, stem: str, suffix: str, replace_all: bool = False) -> Path:
+    """A new file name in ``folder`` (``stem.png``, ``stem-2.png``...); ``replace_all`` empties it first."""
+    if replace_all and folder.exists():
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    stem = stem.replace(" ", "_") or "frame"
+    dest, k = folder / f"{stem}{suffix}", 2
+    while dest.exists():
+        dest, k = folder / f"{stem}-{k}{suffix}", k + 1
+    return dest
+
+
+__all__ = ["create_studio", "Studio", "Project", "is_run"]
