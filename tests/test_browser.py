@@ -231,6 +231,16 @@ def test_studio_from_frames_to_pose_in_a_real_browser(driver, studio, tmp_path):
     after = d.execute_script("return arguments[0].toDataURL();", pose)
     assert after != before  # the rendering changed
     shot(d, "07_pose_drag")
+    # with one pin, the vertex-space comparison says why it can only shift the whole character
+    by_id(d, "compare").click()
+    wait(d, "document.getElementById('vertex-stats').textContent.includes('px off') && !state.inFlight",
+         what="the vertex-space solve")
+    assert "one pin" in by_id(d, "vertex-stats").text
+    # another frame: the previous solve's figures are gone from the captions
+    d.execute_script("document.getElementById('frame-select').value = 'f:1';")
+    by_id(d, "open-frame").click()
+    wait(d, "state.pose && state.pose.frame === 1", what="frame 1")
+    assert by_id(d, "pose-stats").text == "" and by_id(d, "vertex-stats").text == ""
 
     # -- an in-between of two frames, scrubbed with the slider --------------------------------
     d.find_element("css selector", "#tabs [data-tab=inbetween]").click()

@@ -148,6 +148,14 @@ def test_built_puppet_is_what_the_saved_command_rebuilds(client, char):
     assert len(doc["mesh"]["vertices"]) == info["vertices"] and len(doc["mesh"]["faces"]) == info["triangles"]
     tpl = client.ws / "p" / "template"
     assert sorted(f.name for f in (tpl / "masks").iterdir()) == ["00_body.png", "01_arm.png"]
+    assert (tpl / "order.txt").read_text().split() == ["body", "arm"]
+    # the label map: the front-most part where the two overlap, and it reads back as the same parts
+    from neuralpuppet.puppet.sources import read_parts
+
+    src = read_parts(tpl / "labels.png", tpl / "reference.png")
+    a, b = _bands(64, 64)
+    assert [part.name for part in src.parts] == ["body", "arm"]
+    assert (src.parts[1].mask == b).all() and (src.parts[0].mask == (a & ~b)).all()
     # the command of BUILD.txt, run as a user would, gives the same puppet
     cmd = [line for line in (tpl / "BUILD.txt").read_text().splitlines() if line.startswith("neuralpuppet")][0]
     args = shlex.split(cmd)[1:]
@@ -239,3 +247,33 @@ def test_keypoints_saved_as_point_tracks(client, char):
                      ({"points": ["a", "a"], "frames": {}}, "unique")):
         r = client.put("/api/projects/k/keypoints", json=bad)
         assert r.status_code == 400 and msg in r.json()["error"], (bad, r.json())
+
+
+def test_template_imports_masks_and_layered_files(client, char, tmp_path):
+    from neuralpuppet.puppet.sources import write_ora
+
+    client.post("/api/projects", json={"name": "i", "canvas_size": 32})
+    client.post("/api/projects/i/frames/path", json={"path": str(char["frames"])})
+    r = client.post("/api/projects/i/template/import", json={"path": str(tmp_path)})
+    assert r.status_code == 409 and "reference" in r.json()["error"]
+    client.post("/api/projects/i/reference", json={"frame": 0})
+    r = client.post("/api/projects/i/template/import", json={"path": str(tmp_path)})
+    assert r.status_code == 400 and "no mask images" in r.json()["error"]
+    a, b = _bands(64, 64)
+    folder = tmp_path / "masks"
+    folder.mkdir()
+    for k, (n, m) in enumerate((("body", a), ("arm", b))):
+        Image.fromarray((m * 255).astype(np.uint8)).save(folder / f"{k:02d}_{n}.png")
+    doc = client.post("/api/projects/i/template/import", json={"path": str(folder)}).json()
+    assert [q["name"] for q in doc["parts"]] == ["body", "arm"]
+    got = np.array(Image.open(io.BytesIO(base64.b64decode(doc["parts"][1]["mask"].split(",", 1)[1]))))
+    assert ((got[..., 3] > 0) == b).all()
+    # an ORA upload: its layers, bottom first; a layered file of another size is refused
+    layers = [("torso", np.dstack([np.full((64, 64, 3), 90, np.uint8), (a * 255).astype(np.uint8)])),
+              ("head", np.dstack([np.full((64, 64, 3), 200, np.uint8), (b * 255).astype(np.uint8)]))]
+    ora = write_ora(tmp_path / "char.ora", layers)
+    doc = client.post("/api/projects/i/template/upload", content=ora.read_bytes()).json()
+    assert [q["name"] for q in doc["parts"]] == ["torso", "head"]
+    small = write_ora(tmp_path / "small.ora", [(n, im[:32, :32]) for n, im in layers])
+    r = client.post("/api/projects/i/template/upload", content=small.read_bytes())
+    assert r.status_code == 400 and "64x64" in r.json()["error"] and "32x32" in r.json()["error"]

@@ -11,6 +11,8 @@ character, laid out so that the command line can redo every step::
     WORKSPACE/NAME/template/          the painted template, beside the frames:
         reference.png                   the reference frame, full resolution
         masks/00_body.png ...           one amodal mask per part, numbered back to front
+        order.txt                       the part names, back to front
+        labels.png, labels.json         the visible parts as a label map (front-most wins)
         joints.json                     the joint edits made on the page (puppet build --joints)
         BUILD.txt                       the `neuralpuppet puppet build` command that rebuilds the puppet
     WORKSPACE/NAME/puppet/            the puppet built from the template
@@ -592,6 +594,7 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
         with atomic_dir(p.template / "masks", force=True) as tmpdir:
             for k, (n, m) in enumerate(zip(names, masks)):
                 (tmpdir / f"{k:02d}_{n}.png").write_bytes(_mask_png(m))
+        _write_label_map(p.template, names, masks)
         return {"parts": names, "saved": str(p.template / "masks")}
 
     @app.get("/api/projects/{name}/template/masks/{index}.png")
@@ -606,15 +609,8 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
     def _import(p: Project, path: Path, order: str | None) -> dict:
         from neuralpuppet.puppet.sources import parse_order, read_parts
 
-        ref = p.template / "reference.png"
-        src = read_parts(path, ref if ref.is_file() else None, parse_order(order))
-        if ref.is_file():
-            have = src.reference.shape[:2]
-            from neuralpuppet.utils.io import read_image
-
-            want = read_image(ref, "RGBA").shape[:2]
-            if have != want:
-                raise InputError(f"{path.name}: {have[1]} x {have[0]} px, the reference frame is {want[1]} x {want[0]}")
+        # the reference frame is given, so read_parts checks the sizes against it
+        src = read_parts(path, st.reference_path(p), parse_order(order))
         return {"parts": [{"name": layer.name, "mask": "data:image/png;base64," +
                            base64.b64encode(_mask_png(layer.mask)).decode()} for layer in src.parts]}
 
@@ -783,6 +779,21 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
         return {"saved": str(path), "points": len(names), "frames": len(frames)}
 
     return app
+
+
+def _write_label_map(template: Path, names: list[str], masks: list[np.ndarray]) -> None:
+    """``order.txt`` (back to front) and the visible parts as a label map, ``labels.png`` (label
+    k + 1 = the k-th part, 0 background, the front-most part where parts overlap) with its
+    sidecar ``labels.json``, for tools that take one; the amodal masks stay the source of the
+    puppet (``BUILD.txt``), since a label map cannot hold what lies under another part."""
+    labels = np.zeros(masks[0].shape, np.uint8 if len(masks) < 255 else np.uint16)
+    for k, m in enumerate(masks):  # back to front: the front-most wins
+        labels[m] = k + 1
+    with atomic_path(template / "labels.png") as t:
+        t.write_bytes(_png(labels))
+    write_json(template / "labels.json", {"parts": [{"name": n, "label": k + 1} for k, n in enumerate(names)]})
+    with atomic_path(template / "order.txt") as t:
+        t.write_text("\n".join(names) + "\n")
 
 
 def _fresh(folder: Path, stem: str, suffix: str, replace_all: bool = False) -> Path:
