@@ -351,3 +351,31 @@ def test_the_latent_nearest_to_a_fit(run):
     with torch.no_grad():
         after = (model.network.decode(found) - target).norm(dim=-1).mean()
     assert float(after) < 0.2 * float(before) and float(after) * model.canvas_size < 0.5
+
+
+def test_eq7_and_eq9_against_a_hand_written_loop(run):
+    """user_loss is Eq. 7 summed point by point; optimizer="gd" is Eq. 9 step by step."""
+    from neuralpuppet.apps.constrain import USER_UNIT, user_loss
+
+    model = run["model"]
+    z0 = model.network.encode(run["x"][:1]).detach()
+    with torch.no_grad():
+        v = model.network.decode(z0)
+    p, _ = _inside_point(model, v)
+    controls = locate_controls(model, v[0], [p])
+    targets = torch.tensor([[p[0] + 3.0, p[1] - 2.0]]) / model.canvas_size
+    pos = torch.tensor([[[0.1, 0.2], [0.5, 0.4]]])
+    trg = torch.tensor([[0.15, 0.1], [0.5, 0.5]])
+    hand = sum(((pos[0, i, k] - trg[i, k]) * USER_UNIT) ** 2 for i in range(2) for k in range(2))
+    torch.testing.assert_close(user_loss(pos, trg), hand.reshape(1))
+    eta, steps = 3e-4, 3
+    z = z0.clone()
+    for _ in range(steps):  # z <- z - eta * grad_z L_deform, by autograd of Eq. 8
+        z.requires_grad_(True)
+        e = deform_energy(model, model.network.decode(z), controls, targets)["total"].sum()
+        (g,) = torch.autograd.grad(e, z)
+        z = (z - eta * g).detach()
+    r = constrained_deformation(model, z0, controls, targets, optimizer="gd", lr=eta, steps=steps, tolerance_px=0.0,
+                                min_improvement=0.0)
+    assert r.iterations == steps
+    torch.testing.assert_close(r.z, z, rtol=1e-5, atol=1e-6)

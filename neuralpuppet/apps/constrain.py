@@ -139,6 +139,29 @@ def control_positions(faces: torch.Tensor, controls: Controls, vertices: torch.T
     return (controls.bary[None, :, :, None] * tri).sum(2)
 
 
+def user_loss(positions: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """L_user of Eq. 7: sum_i ||p_i(v) - p_i^trg||^2 per pose.
+
+    Args:
+        positions: (B, N, 2) control-point positions p_i(v) (:func:`control_positions`),
+            normalised canvas coordinates; targets: (N, 2) the same.
+
+    Returns:
+        (B,) squared distances summed over the points, in pixels of the 128 px reference
+        canvas (``USER_UNIT``; see the module doc).
+    """
+    return (((positions - targets[None]) * USER_UNIT) ** 2).sum((1, 2))
+
+
+def latent_gradient_step(z: torch.Tensor, eta: float) -> torch.Tensor:
+    """Eq. 9 as printed: z <- z - eta * grad_z L_deform, in place on ``z`` (whose ``.grad``
+    holds the gradient of Eq. 8). ``optimizer="gd"`` of :func:`constrained_deformation`; the
+    default solve (Gauss-Newton, :func:`_gauss_newton`) is beyond the paper."""
+    with torch.no_grad():
+        z.add_(z.grad, alpha=-eta)
+    return z
+
+
 def arap_terms(model: DeformationModel, rest: str = "start", v0: torch.Tensor | None = None) -> ArapTerms:
     """The ARAP terms L_reg is measured with.
 
@@ -172,8 +195,7 @@ def deform_energy(model: DeformationModel, vertices: torch.Tensor, controls: Con
         (Eq. 3) in NMR [-1, 1] units, total (Eq. 8); see the module doc.
     """
     faces = model.renderer.faces
-    p = control_positions(faces, controls, vertices)  # (B, N, 2) normalised
-    user = (((p - targets[None]) * USER_UNIT) ** 2).sum((1, 2))
+    user = user_loss(control_positions(faces, controls, vertices), targets)  # Eq. 7
     v = nmr_coordinates(vertices)
     reg = arap_energy(arap if arap is not None else model.arap, v, reduction="sum")
     jl = joints_energy(v, model.joints)
@@ -205,8 +227,8 @@ def _solve(var: torch.Tensor, to_vertices, model: DeformationModel, controls, ta
     """
     if optimizer == "adam":
         opt = torch.optim.Adam([var], lr=lr)
-    elif optimizer == "gd":
-        opt = torch.optim.SGD([var], lr=lr)
+    elif optimizer == "gd":  # Eq. 9
+        opt = None
     else:  # "lbfgs" (constrained_deformation checked the name)
         opt = torch.optim.LBFGS([var], lr=lr, max_iter=1, history_size=20, line_search_fn="strong_wolfe")
 
@@ -245,9 +267,12 @@ def _solve(var: torch.Tensor, to_vertices, model: DeformationModel, controls, ta
         e = deform_energy(model, v, controls, targets, alpha_1, alpha_2, arap)["total"].sum()
         if stop(v, float(e.detach())) or it == steps:
             break
-        opt.zero_grad(set_to_none=True)
+        var.grad = None
         e.backward()
-        opt.step()
+        if opt is None:
+            latent_gradient_step(var, lr)
+        else:
+            opt.step()
     return var, it
 
 
