@@ -65,13 +65,14 @@ def run(args) -> int:
     try:
         import uvicorn
 
-        from neuralpuppet.serve.app import MAX_UPLOAD_BYTES, create_app
+        from neuralpuppet.serve.app import create_app
+        from neuralpuppet.serve.http import MAX_UPLOAD_BYTES
     except ImportError as exc:
         raise InputError(f"serve needs the web server packages: pip install fastapi uvicorn ({exc})") from None
     loopback = is_loopback(args.host)
     if not loopback:
         print(_banner(args.host), file=sys.stderr)
-    from neuralpuppet.serve.app import LOOPBACK_HOSTS, host_name
+    from neuralpuppet.serve.http import LOOPBACK_HOSTS, host_name
     from neuralpuppet.serve.studio import create_studio, is_run
 
     wildcard = args.host.strip("[]") in ("0.0.0.0", "::", "")

@@ -18,21 +18,19 @@ Safety: frames are addressed by index, sessions and sequences by server-made ids
 path; uploads are raw image bodies of at most :data:`MAX_UPLOAD_BYTES`, decoded by Pillow
 only (PNG, JPEG, WebP, BMP, GIF; at most :data:`MAX_UPLOAD_PIXELS`), and re-encoded as PNG
 under a server-made name in the server's temporary folder; exports are written there and
-deleted once sent. The run's frames are read once, at start-up, from its manifest.
+deleted once sent. The run's frames are read once, at start-up, from its manifest. The HTTP
+plumbing this page shares with the start screen (:mod:`neuralpuppet.serve.studio`) is in
+:mod:`neuralpuppet.serve.http`.
 """
 
 from __future__ import annotations
 
-import base64
-import io
-import json
 import math
 import shutil
 import tempfile
 import threading
 import time
 import uuid
-import warnings
 import zipfile
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -41,22 +39,17 @@ from pathlib import Path
 import numpy as np
 import torch
 from fastapi import FastAPI, HTTPException, Request
-from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.responses import FileResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
-from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from neuralpuppet.errors import InputError, NeuralPuppetError
+from neuralpuppet.serve.http import (LOOPBACK_HOSTS, MAX_JSON_BYTES, MAX_UPLOAD_BYTES, MAX_UPLOAD_PIXELS,  # noqa: F401
+                                     UPLOAD_FORMATS, b64 as _b64, decode_upload, error as _error, header_name,
+                                     host_name, install_common, json_response as _json, png as _png, read_limited,
+                                     safe_label as _safe_label)
 
 STATIC_DIR = Path(__file__).with_name("static")
-#: largest upload accepted, bytes (8 MiB)
-MAX_UPLOAD_BYTES = 8 * 1024 * 1024
-#: largest upload accepted, pixels (W * H), against decompression bombs
-MAX_UPLOAD_PIXELS = 4096 * 4096
-UPLOAD_FORMATS = ("PNG", "JPEG", "WEBP", "BMP", "GIF")
-#: largest JSON body accepted, bytes
-MAX_JSON_BYTES = 1024 * 1024
 #: most iterations of the latent solve per drag update (Gauss-Newton, 3-5 ms each at 128 px on one core)
 DRAG_STEPS = 10
 #: iterations of the vertex-space solve per drag update (it restarts from the fit each time)
@@ -158,33 +151,9 @@ class _Store(OrderedDict):
         return self[key]
 
 
-def _png(array: np.ndarray) -> bytes:
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(array)).save(buf, "PNG", compress_level=1)
-    return buf.getvalue()
-
-
-def _b64(array: np.ndarray) -> str:
-    return "data:image/png;base64," + base64.b64encode(_png(array)).decode("ascii")
-
-
 def _px(vertices: torch.Tensor, S: int) -> list:
     """(1, V, 2) or (V, 2) normalised -> nested list of canvas px, 2 decimals."""
     return np.round(vertices.detach().reshape(-1, 2).cpu().numpy().astype(np.float64) * S, 2).tolist()
-
-
-def _json(obj) -> Response:
-    """A JSON response of plain lists, dicts and numbers, serialised directly (FastAPI's
-    ``jsonable_encoder`` walks every float of a vertex list: ~10 ms of a drag's budget)."""
-    import json
-
-    return Response(json.dumps(obj, separators=(",", ":"), allow_nan=False), media_type="application/json")
-
-
-def _error(status: int, message: str) -> JSONResponse:
-    return JSONResponse({"error": message}, status_code=status)
 
 
 class Server:
@@ -288,184 +257,6 @@ class Server:
 
 
 # ---------------------------------------------------------------------------------------------
-# request checks: host names, body sizes
-# ---------------------------------------------------------------------------------------------
-#: the ``Host`` names of a server bound to loopback
-LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
-
-
-def host_name(header: str) -> str:
-    """The host of a ``Host`` header without its port: ``[::1]:8765`` -> ``::1``."""
-    h = header.strip().lower()
-    if h.startswith("["):
-        return h[1:h.find("]")] if "]" in h else h
-    return h.rsplit(":", 1)[0] if h.count(":") == 1 else h
-
-
-class BodyTooLarge(StarletteHTTPException):
-    """A request body went over its limit while it was being read (HTTP 413, wherever the
-    body is read: FastAPI passes HTTP exceptions through its body parsing)."""
-
-    def __init__(self, message: str):
-        super().__init__(413, message)
-
-
-class StreamedBodyLimit:
-    """ASGI middleware: stop reading a request body once it passes its limit (413).
-
-    ``Content-Length`` alone is not enough: a chunked body declares no length, and would
-    otherwise be read into memory whole by the JSON parser.
-    """
-
-    def __init__(self, app, limit_of):
-        self.app, self.limit_of = app, limit_of
-
-    async def __call__(self, scope, receive, send):
-        if scope["type"] != "http":
-            return await self.app(scope, receive, send)
-        limit, total = self.limit_of(scope["path"]), 0
-        started = False
-
-        async def counted_receive():
-            nonlocal total
-            message = await receive()
-            if message["type"] == "http.request":
-                total += len(message.get("body", b""))
-                if total > limit:
-                    raise BodyTooLarge(f"request body is over the limit of {limit} bytes "
-                                       f"({limit / (1024 * 1024):g} MiB)")
-            return message
-
-        async def tracked_send(message):
-            nonlocal started
-            started = started or message["type"] == "http.response.start"
-            await send(message)
-
-        try:
-            await self.app(scope, counted_receive, tracked_send)
-        except BodyTooLarge as exc:
-            if started:
-                raise
-            body = json.dumps({"error": exc.detail}).encode()
-            await send({"type": "http.response.start", "status": 413,
-                        "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-                                    (b"connection", b"close")]})
-            await send({"type": "http.response.body", "body": body})
-async def read_limited(request: Request, limit: int) -> bytes:
-    """The request body, refusing (413) as soon as it passes ``limit`` bytes."""
-    declared = request.headers.get("content-length")
-    if declared is not None:
-        try:
-            if int(declared) > limit:
-                raise HTTPException(413, f"upload of {int(declared)} bytes is over the limit of {limit} bytes "
-                                         f"({limit // (1024 * 1024)} MiB)")
-        except ValueError:
-            raise HTTPException(400, "bad Content-Length header") from None
-    chunks, n = [], 0
-    async for chunk in request.stream():
-        n += len(chunk)
-        if n > limit:
-            raise HTTPException(413, f"upload is over the limit of {limit} bytes ({limit // (1024 * 1024)} MiB)")
-        chunks.append(chunk)
-    return b"".join(chunks)
-
-
-def decode_upload(data: bytes) -> np.ndarray:
-    """Bytes of an uploaded image -> (H, W, 3|4) uint8, Pillow only (no code-executing loads).
-
-    Raises:
-        HTTPException: 400 empty body, 415 not an image of an accepted format, 413 too many pixels.
-    """
-    from PIL import Image, UnidentifiedImageError
-
-    if not data:
-        raise HTTPException(400, "empty upload: send the image file as the request body")
-    try:
-        with Image.open(io.BytesIO(data)) as im:
-            if im.format not in UPLOAD_FORMATS:
-                raise HTTPException(415, f"{im.format} images are not accepted: upload "
-                                         f"{', '.join(UPLOAD_FORMATS)}")
-            W, H = im.size
-            if W * H > MAX_UPLOAD_PIXELS or W < 8 or H < 8:
-                raise HTTPException(413 if W * H > MAX_UPLOAD_PIXELS else 400,
-                                    f"image of {W} x {H} pixels: accepted 8 x 8 up to {MAX_UPLOAD_PIXELS} pixels")
-            with warnings.catch_warnings():
-                warnings.simplefilter("error", Image.DecompressionBombWarning)
-                im.seek(0)
-                im.load()
-                alpha = im.mode in ("RGBA", "LA", "PA") or "transparency" in im.info
-                return np.array(im.convert("RGBA" if alpha else "RGB"))
-    except HTTPException:
-        raise
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombError,
-            Image.DecompressionBombWarning) as exc:
-        raise HTTPException(415, f"not a readable image ({exc.__class__.__name__}): upload "
-                                 f"{', '.join(UPLOAD_FORMATS)}") from None
-
-
-def header_name(value: str | None) -> str | None:
-    """A file name sent in a header: percent-encoded UTF-8 (headers carry Latin-1 only), so that
-    ``Ünïcode 字.png`` arrives as itself."""
-    from urllib.parse import unquote
-
-    return None if value is None else unquote(value, errors="replace")
-
-
-def _safe_label(text: str | None) -> str:
-    """A display name from the client (never used as a path)."""
-    base = (text or "").replace("\\", "/").rsplit("/", 1)[-1]
-    keep = "".join(ch for ch in base if ch.isalnum() or ch in " ._-()")[:60].strip(" .")
-    return keep or "upload"
-
-
-def install_common(app: FastAPI, allowed_hosts: tuple[str, ...] | None, body_limit) -> None:
-    """What every page of the server shares: errors as ``{"error": message}``, the ``Host``
-    check against DNS rebinding (``allowed_hosts``; None: any) and body limits
-    (``body_limit(path) -> bytes``), streamed bodies included."""
-    # -- errors as {"error": message} ---------------------------------------------------------
-    @app.exception_handler(NeuralPuppetError)
-    async def _np_error(_req, exc):
-        return _error(400, str(exc))
-
-    @app.exception_handler(StarletteHTTPException)
-    async def _http_error(_req, exc):
-        msg = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
-        if exc.status_code == 404 and msg == "Not Found":
-            msg = "not found"
-        return _error(exc.status_code, msg)
-
-    @app.exception_handler(RequestValidationError)
-    async def _validation_error(_req, exc):
-        parts = []
-        for e in exc.errors()[:3]:
-            loc = ".".join(str(x) for x in e.get("loc", ()) if x != "body")
-            parts.append(f"{loc or 'body'}: {e.get('msg', 'invalid')}")
-        return _error(422, "bad request: " + "; ".join(parts))
-
-    # inside the middleware below (added first, so it wraps the app directly): counts the bytes
-    # of every body as they arrive, a chunked body without Content-Length included; raised
-    # from here, its 413 reaches the exception handlers as itself, not in an exception group
-    app.add_middleware(StreamedBodyLimit, limit_of=body_limit)
-
-    @app.middleware("http")
-    async def _limit_json(request: Request, call_next):
-        if allowed_hosts is not None and host_name(request.headers.get("host", "")) not in allowed_hosts:
-            return _error(400, f"host {request.headers.get('host', '')!r} is not served here (this server answers "
-                               f"{', '.join(allowed_hosts)} only; start it with --host to serve another name)")
-        n = request.headers.get("content-length")
-        limit = body_limit(request.url.path)
-        if n is not None and n.isdigit() and int(n) > limit:
-            return _error(413, f"request body of {n} bytes is over the limit of {limit} bytes "
-                               f"({limit / (1024 * 1024):g} MiB)")
-        try:
-            return await call_next(request)
-        except BodyTooLarge as exc:
-            return _error(413, exc.detail)
-        except Exception as exc:  # noqa: BLE001 (a bug: still one JSON line for the page)
-            return _error(500, f"internal error: {exc.__class__.__name__}: {exc}")
-
-
-# ---------------------------------------------------------------------------------------------
 # the application
 # ---------------------------------------------------------------------------------------------
 def create_app(run_dir, device: str = "cpu", tmp_dir=None, warm_up: bool = True,
@@ -496,9 +287,6 @@ def create_app(run_dir, device: str = "cpu", tmp_dir=None, warm_up: bool = True,
         if own_tmp:
             shutil.rmtree(tmp, ignore_errors=True)
         raise
-    S = srv.S
-    model = srv.model
-
     from contextlib import asynccontextmanager
 
     @asynccontextmanager
@@ -518,6 +306,17 @@ def create_app(run_dir, device: str = "cpu", tmp_dir=None, warm_up: bool = True,
         return FileResponse(STATIC_DIR / "index.html", media_type="text/html")
 
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+
+    _run_routes(app, srv, max_upload_bytes, title)
+    _session_routes(app, srv, max_upload_bytes)
+    _inbetween_routes(app, srv)
+    _correspond_routes(app, srv)
+    return app
+
+
+def _run_routes(app: FastAPI, srv: Server, max_upload_bytes: int, title: str | None) -> None:
+    """GET /api/info (the run, its mesh, frames and limits) and the run's frames as PNGs."""
+    S, model = srv.S, srv.model
 
     # -- run ----------------------------------------------------------------------------------
     @app.get("/api/info")
@@ -549,6 +348,11 @@ def create_app(run_dir, device: str = "cpu", tmp_dir=None, warm_up: bool = True,
         if index not in srv._frame_png:
             srv._frame_png[index] = _png(srv.frames.images[index])
         return Response(srv._frame_png[index], media_type="image/png")
+
+
+def _session_routes(app: FastAPI, srv: Server, max_upload_bytes: int) -> None:
+    """Sessions (a frame or an upload, fitted), pins, drags, their images and exports."""
+    S, model = srv.S, srv.model
 
     # -- sessions -----------------------------------------------------------------------------
     @app.post("/api/sessions")
@@ -730,6 +534,11 @@ def create_app(run_dir, device: str = "cpu", tmp_dir=None, warm_up: bool = True,
         return Response(_png(rgba), media_type="image/png",
                         headers={"Content-Disposition": f'attachment; filename="{name}"'})
 
+
+def _inbetween_routes(app: FastAPI, srv: Server) -> None:
+    """In-betweens of keyframe sessions (4.1) and their exports."""
+    S, model = srv.S, srv.model
+
     # -- in-betweening ------------------------------------------------------------------------
     @app.post("/api/inbetween")
     def make_inbetween(body: Inbetween):
@@ -825,6 +634,11 @@ def create_app(run_dir, device: str = "cpu", tmp_dir=None, warm_up: bool = True,
             shutil.rmtree(work, ignore_errors=True)
         return Response(data, media_type=media, headers={"Content-Disposition": f'attachment; filename="{path.name}"'})
 
+
+def _correspond_routes(app: FastAPI, srv: Server) -> None:
+    """Points of one session carried to another through the puppet (4.3)."""
+    model = srv.model
+
     # -- correspondence -----------------------------------------------------------------------
     @app.post("/api/correspond")
     def correspond(body: Correspond):
@@ -839,5 +653,3 @@ def create_app(run_dir, device: str = "cpu", tmp_dir=None, warm_up: bool = True,
             inside = ~np.isnan(pb[:, 0])
         return {"points": [[round(float(x), 2), round(float(y), 2)] if ok else None
                            for (x, y), ok in zip(pb, inside)], "inside": [bool(v) for v in inside]}
-
-    return app

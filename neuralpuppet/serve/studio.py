@@ -43,8 +43,12 @@ from fastapi.responses import FileResponse, RedirectResponse, Response
 from pydantic import BaseModel, Field
 
 from neuralpuppet.errors import InputError
-from neuralpuppet.serve.app import (LOOPBACK_HOSTS, MAX_JSON_BYTES, STATIC_DIR, _json, _png, _safe_label,
-                                    decode_upload, header_name, install_common, read_limited)
+from neuralpuppet.serve.app import STATIC_DIR
+from neuralpuppet.serve.http import (LOOPBACK_HOSTS, MAX_JSON_BYTES, decode_upload, header_name, install_common,
+                                     read_limited)
+from neuralpuppet.serve.http import json_response as _json
+from neuralpuppet.serve.http import png as _png
+from neuralpuppet.serve.http import safe_label as _safe_label
 from neuralpuppet.serve.jobs import JobBusy, JobRunner, TrainingJob, read_progress, train_command
 from neuralpuppet.utils import run_folder
 from neuralpuppet.utils.io import atomic_dir, atomic_path, read_json, write_json
@@ -365,7 +369,7 @@ class RunPages:
     async def __call__(self, scope, receive, send):
         from starlette.concurrency import run_in_threadpool
 
-        from neuralpuppet.serve.app import _error
+        from neuralpuppet.serve.http import error as _error
 
         name = scope.get("path_params", {}).get("name", "")
         if scope["type"] == "http" and scope["path"] == scope.get("root_path", ""):
