@@ -15,6 +15,7 @@ result as an uninterrupted run on the same machine.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import random
 import shutil
@@ -49,6 +50,7 @@ from neuralpuppet.utils import run_folder
 from neuralpuppet.utils.run_folder import write_progress
 from neuralpuppet.utils.io import sweep_temporaries, write_json
 from neuralpuppet.utils.signals import stop_between_steps
+from neuralpuppet.utils.stage_log import StageLog
 
 
 @dataclass
@@ -385,8 +387,6 @@ def train_deformation(
     """
     import time
 
-    from tqdm import tqdm
-
     from neuralpuppet.deform.preview import write_loss_plot, write_preview
 
     run_dir = Path(run_dir)
@@ -427,12 +427,8 @@ def train_deformation(
 
     start, history = run.start, run.history
     end = train_config.steps if stop_after is None else min(train_config.steps, start + stop_after)
-    bar = tqdm(range(start, end), initial=start, total=train_config.steps, disable=not progress,
-               desc="deform", dynamic_ncols=True)
-
-    def say(msg: str) -> None:
-        if progress:
-            bar.write(msg)
+    log = StageLog("deform", train_config.steps, start, progress)
+    say = log.say
 
     t0 = time.perf_counter()
     prior_seconds = history[-1]["seconds"] if history else 0.0
@@ -441,14 +437,14 @@ def train_deformation(
     search_steps = train_config.search_steps_at()
     skipped = [s for s in train_config.planned_search_steps() if s not in search_steps]
     if skipped and start == 0:
-        print(f"note: limb search skipped at step(s) {', '.join(map(str, skipped))}: fewer than "
-              f"{train_config.search_min_steps} steps before it (train longer, or --search-at none)", file=sys.stderr)
+        log.note(f"note: limb search skipped at step(s) {', '.join(map(str, skipped))}: fewer than "
+                 f"{train_config.search_min_steps} steps before it (train longer, or --search-at none)")
     release_step = train_config.release_step()
     write_progress(run_dir, "deform", "running", start, train_config.steps, prior_seconds, history)
     last_preview = time.perf_counter()
 
-    with stop_between_steps() as stop:
-        for step in bar:
+    with stop_between_steps() as stop, contextlib.closing(log):
+        for step in range(start, end):
             for g in optimizer.param_groups:
                 g["lr"] = train_config.lr_at(step)
             history_note, found = _search_step(run, step, search_steps, train_config, say)
@@ -457,9 +453,8 @@ def train_deformation(
             rec = {"step": step + 1, "lr": optimizer.param_groups[0]["lr"], **terms.items(), **history_note,
                    "seconds": prior_seconds + time.perf_counter() - t0}
             history.append(rec)
-            bar.set_postfix(total=f"{rec['total']:.1f}", rec=f"{rec['rec']:.1f}", reg=f"{rec['reg']:.2e}",
-                            joints=f"{rec['joints']:.2e}", **{k: f"{rec[k]:.1f}" for k in ("pseudo", "pose") if k in rec},
-                            refresh=False)
+            log.step(total=f"{rec['total']:.1f}", rec=f"{rec['rec']:.1f}", reg=f"{rec['reg']:.2e}",
+                     joints=f"{rec['joints']:.2e}", **{k: f"{rec[k]:.1f}" for k in ("pseudo", "pose") if k in rec})
             if writer is not None:
                 for k in ("total", "rec", "reg", "joints", "mask", "lr", "pseudo", "pose"):
                     if k in rec:
@@ -470,8 +465,8 @@ def train_deformation(
                 last_good = str(run_dir / CHECKPOINT)
             if stop:
                 write_progress(run_dir, "deform", "stopped", done, train_config.steps, rec["seconds"], history)
-                print(f"stopped at step {done} of {train_config.steps} ({stop.name}); checkpoint written: "
-                      f"train --out {run_dir} --resume continues", file=sys.stderr)
+                log.note(f"stopped at step {done} of {train_config.steps} ({stop.name}); checkpoint written: "
+                         f"train --out {run_dir} --resume continues")
                 raise KeyboardInterrupt
             by_steps = done % train_config.preview_every == 0 or done == train_config.steps
             by_time = (train_config.preview_seconds is not None
@@ -488,7 +483,6 @@ def train_deformation(
                 if on_preview is not None and by_steps:
                     on_preview(model, done)
                 net.train()
-    bar.close()
     if writer is not None:
         writer.close()
     net.eval()

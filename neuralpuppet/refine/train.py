@@ -21,9 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import logging
 import random
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,7 +31,6 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
-from tqdm.auto import tqdm
 
 from neuralpuppet.errors import CheckpointError, InputError, TrainingError
 from neuralpuppet.refine.config import RESUMABLE_FIELDS, RefineConfig
@@ -43,8 +40,8 @@ from neuralpuppet.utils import run_folder
 from neuralpuppet.utils.images import to_uint8
 from neuralpuppet.utils.io import atomic_path, write_image, write_json
 from neuralpuppet.utils.signals import stop_between_steps
+from neuralpuppet.utils.stage_log import StageLog
 
-logger = logging.getLogger(__name__)
 
 CHECKPOINT_VERSION = 1
 OLD_FORMATS = ("neuralpuppet-refine",)  # the format tag of the release before, still read
@@ -234,6 +231,178 @@ def _check_config_compatible(saved: dict, config: RefineConfig, path: Path) -> N
         )
 
 
+def _check_inputs(rendered: Tensor, targets: Tensor, real_pool: Tensor, masks: Tensor | None,
+                  real_masks: Tensor | None, config: RefineConfig) -> Tensor | None:
+    """Shapes, ranges and sizes of the training tensors (see :func:`train_refinement`);
+    returns ``real_masks``, which default to ``masks`` when the critic's pool is the targets."""
+    _check_stack(rendered, "rendered", 3, None, None)
+    N, _, H, W = rendered.shape
+    _check_stack(targets, "targets", 3, N, (H, W))
+    _check_stack(real_pool, "real_pool", 3, None, (H, W))
+    _check_stack(masks, "masks", 1, N, (H, W))
+    _check_stack(real_masks, "real_masks", 1, len(real_pool), (H, W))
+    if real_masks is not None and masks is None:
+        raise InputError("real_masks given without masks: pass masks for the rendered frames too")
+    if masks is not None and real_masks is None:
+        if real_pool is targets or (real_pool.shape == targets.shape and torch.equal(real_pool, targets)):
+            real_masks = masks
+        else:
+            raise InputError("masks given but real_pool is not targets: pass real_masks for real_pool")
+    multiple = 2**config.depth
+    min_critic = 3 * 2**config.critic_layers
+    if H % multiple or W % multiple:
+        raise InputError(f"rendered: image size {H}x{W} must be a multiple of 2**depth = {multiple}")
+    if min(H, W) < min_critic:
+        raise InputError(f"rendered: image size {H}x{W} is below {min_critic}, the least the critic with {config.critic_layers} layers takes")
+    return real_masks
+
+
+@dataclass(eq=False)
+class _RefineRun:
+    """One refinement run in memory: the networks, their optimisers, the data on the device,
+    the sampler's RNG and the history; saved to and restored from ``run_dir``."""
+
+    config: RefineConfig
+    run_dir: Path
+    generator: UNetGenerator
+    critic: PatchCritic
+    opt_g: torch.optim.Optimizer
+    opt_d: torch.optim.Optimizer
+    data_rng: torch.Generator
+    fingerprint: str
+    history: list[dict[str, float]]
+    start: int = 0
+    last_good: Path | None = None
+    rendered: Tensor | None = None
+    targets: Tensor | None = None
+    real_pool: Tensor | None = None
+    masks: Tensor | None = None
+    real_masks: Tensor | None = None
+    l1_rendered: float = 0.0
+    preview_rows: Tensor | None = None
+
+    @property
+    def checkpoint(self) -> Path:
+        return self.run_dir / CHECKPOINT_NAME
+
+    def restore(self, device: torch.device) -> None:
+        """Continue from the checkpoint: the same settings and data, or a CheckpointError."""
+        state = _load_checkpoint(self.checkpoint, map_location=device)
+        _check_config_compatible(state["config"], self.config, self.checkpoint)
+        if state["data"]["fingerprint"] != self.fingerprint:
+            raise CheckpointError(f"{self.checkpoint}: cannot resume, the run was trained on other frames or renderings")
+        self.generator.load_state_dict(state["generator"])
+        self.critic.load_state_dict(state["critic"])
+        self.opt_g.load_state_dict(state["opt_generator"])
+        self.opt_d.load_state_dict(state["opt_critic"])
+        run_folder.set_rng_state(state["rng"], self.data_rng)
+        self.history = list(state["history"])
+        self.start = int(state["step"])
+        self.last_good = self.checkpoint
+
+    def to_device(self, device: torch.device, rendered, targets, real_pool, masks, real_masks) -> None:
+        self.rendered, self.targets, self.real_pool = (t.to(device).clamp(0, 1) for t in (rendered, targets, real_pool))
+        self.masks = None if masks is None else masks.to(device).clamp(0, 1)
+        self.real_masks = None if real_masks is None else real_masks.to(device).clamp(0, 1)
+        N = len(self.rendered)
+        self.l1_rendered = _l1_baseline(self.rendered, self.targets, self.masks)
+        self.preview_rows = torch.linspace(0, N - 1, min(self.config.preview_rows, N)).round().long().unique().to(device)
+
+    # -- one step --------------------------------------------------------------------------------
+    def sample_pairs(self) -> tuple[Tensor, Tensor, Tensor | None]:
+        """A batch of (rendering, frame, mask), shifted together by up to ``max_shift`` px."""
+        c, device = self.config, self.rendered.device
+        idx = torch.randint(0, len(self.rendered), (c.batch_size,), generator=self.data_rng).to(device)
+        return tuple(_shift([self.rendered[idx], self.targets[idx], None if self.masks is None else self.masks[idx]],
+                            c.max_shift, self.data_rng))
+
+    def sample_real(self) -> Tensor:
+        """A batch x_real of the critic's pool (masked for characters in the wild)."""
+        c, device = self.config, self.rendered.device
+        idx = torch.randint(0, len(self.real_pool), (c.batch_size,), generator=self.data_rng).to(device)
+        real, m = _shift([self.real_pool[idx], None if self.real_masks is None else self.real_masks[idx]], c.max_shift,
+                         self.data_rng)
+        return real if m is None else real * m
+
+    def fail(self, what: str, value: Tensor, step: int) -> TrainingError:
+        where = str(self.last_good) if self.last_good is not None else "none written yet"
+        return TrainingError(f"refine: {what} is {float(value.detach())} at step {step}; last good checkpoint: {where}")
+
+    def critic_update(self, step: int) -> tuple[Tensor, dict]:
+        """One critic update, Eq. 6, on a fresh batch (the generator held)."""
+        rend, _, m = self.sample_pairs()
+        real = self.sample_real()
+        with torch.no_grad():
+            fake = self.generator(rend)  # (B, 3, H, W)
+            if m is not None:
+                fake = fake * m
+        eps = torch.rand(self.config.batch_size, generator=self.data_rng)
+        loss_d, parts_d = critic_loss(self.critic, real, fake, self.config.gamma_2, eps=eps)
+        if not torch.isfinite(loss_d):
+            raise self.fail("critic loss", loss_d, step)
+        self.opt_d.zero_grad(set_to_none=True)
+        loss_d.backward()
+        self.opt_d.step()
+        return loss_d, parts_d
+
+    def generator_update(self, step: int) -> tuple[Tensor, dict]:
+        """One generator update, Eq. 5 (the critic frozen by the caller)."""
+        rend, tgt, m = self.sample_pairs()
+        fake = self.generator(rend)
+        loss_g, parts_g = generator_loss(self.critic, fake, tgt, self.config.gamma_1, mask=m)
+        if not torch.isfinite(loss_g):
+            raise self.fail("generator loss", loss_g, step)
+        self.opt_g.zero_grad(set_to_none=True)
+        loss_g.backward()
+        self.opt_g.step()
+        return loss_g, parts_g
+
+    # -- checkpoint and report -------------------------------------------------------------------
+    def save(self, step: int) -> None:
+        if not _all_finite(self.generator, self.critic):
+            raise TrainingError(
+                f"refine: non-finite network weights at step {step}, checkpoint not written; "
+                f"last good checkpoint: {self.last_good if self.last_good is not None else 'none written yet'}"
+            )
+        _, _, H, W = self.rendered.shape
+        state = {
+            "config": self.config.to_dict(),
+            "step": step,
+            "generator": self.generator.state_dict(),
+            "critic": self.critic.state_dict(),
+            "opt_generator": self.opt_g.state_dict(),
+            "opt_critic": self.opt_d.state_dict(),
+            "rng": run_folder.rng_state(self.data_rng),
+            "history": self.history,
+            "data": {"n": len(self.rendered), "size": [H, W], "fingerprint": self.fingerprint},
+        }
+        run_folder.save_checkpoint(self.checkpoint, "refine", CHECKPOINT_VERSION, state)
+        write_json(self.run_dir / CONFIG_NAME, self.config.to_dict())
+        self.last_good = self.checkpoint
+
+    def report(self, step: int) -> None:
+        """Previews (input | rendered | generated), losses.json and the loss plot."""
+        args = (self.generator, self.rendered, self.targets, self.preview_rows)
+        _write_preview(self.run_dir / PREVIEW_DIR / f"step_{step:06d}.png", *args)
+        _write_preview(self.run_dir / PREVIEW_NAME, *args)
+        write_json(self.run_dir / LOSSES_NAME, {"l1_rendered": self.l1_rendered, "history": self.history})
+        if self.history:
+            _write_loss_plot(self.run_dir / PLOT_NAME, self.history, self.l1_rendered)
+
+
+def _new_run(config: RefineConfig, run_dir: Path, device: torch.device, fingerprint: str) -> _RefineRun:
+    """The networks and optimisers, seeded first (their initialisation draws from torch's global RNG)."""
+    torch.manual_seed(config.seed)
+    np.random.seed(config.seed)
+    random.seed(config.seed)
+    data_rng = torch.Generator().manual_seed(config.seed)
+    generator = UNetGenerator(config).to(device)
+    critic = PatchCritic(config).to(device)
+    opt_g = torch.optim.Adam(generator.parameters(), lr=config.generator_lr, betas=config.betas)
+    opt_d = torch.optim.Adam(critic.parameters(), lr=config.critic_lr, betas=config.betas)
+    return _RefineRun(config, run_dir, generator, critic, opt_g, opt_d, data_rng, fingerprint, [])
+
+
 def train_refinement(
     rendered: Tensor,
     targets: Tensor,
@@ -277,155 +446,39 @@ def train_refinement(
         CheckpointError: resuming a run trained with other settings or other data.
     """
     t_start = time.perf_counter()
-    _check_stack(rendered, "rendered", 3, None, None)
-    N, _, H, W = rendered.shape
-    _check_stack(targets, "targets", 3, N, (H, W))
-    _check_stack(real_pool, "real_pool", 3, None, (H, W))
-    _check_stack(masks, "masks", 1, N, (H, W))
-    _check_stack(real_masks, "real_masks", 1, len(real_pool), (H, W))
-    if real_masks is not None and masks is None:
-        raise InputError("real_masks given without masks: pass masks for the rendered frames too")
-    if masks is not None and real_masks is None:
-        if real_pool is targets or (real_pool.shape == targets.shape and torch.equal(real_pool, targets)):
-            real_masks = masks
-        else:
-            raise InputError("masks given but real_pool is not targets: pass real_masks for real_pool")
-    multiple = 2**config.depth
-    min_critic = 3 * 2**config.critic_layers
-    if H % multiple or W % multiple:
-        raise InputError(f"rendered: image size {H}x{W} must be a multiple of 2**depth = {multiple}")
-    if min(H, W) < min_critic:
-        raise InputError(f"rendered: image size {H}x{W} is below {min_critic}, the least the critic with {config.critic_layers} layers takes")
-
+    real_masks = _check_inputs(rendered, targets, real_pool, masks, real_masks, config)
     run_dir = Path(run_dir)
-    ckpt_path = run_dir / CHECKPOINT_NAME
-    if ckpt_path.exists() and not resume:
+    if (run_dir / CHECKPOINT_NAME).exists() and not resume:
         raise TrainingError(f"{run_dir}: a refinement run exists here (use --resume to continue it, or another folder)")
     device = torch.device(device)
-    fingerprint = _fingerprint(rendered, targets, real_pool, masks, real_masks)
-
-    # Seed before building the networks (their initialisation draws from torch's global RNG).
-    torch.manual_seed(config.seed)
-    np.random.seed(config.seed)
-    random.seed(config.seed)
-    data_rng = torch.Generator().manual_seed(config.seed)
-    generator = UNetGenerator(config).to(device)
-    critic = PatchCritic(config).to(device)
-    opt_g = torch.optim.Adam(generator.parameters(), lr=config.generator_lr, betas=config.betas)
-    opt_d = torch.optim.Adam(critic.parameters(), lr=config.critic_lr, betas=config.betas)
-    history: list[dict[str, float]] = []
-    start = 0
-    last_good: Path | None = None
-
-    if resume and ckpt_path.exists():
-        state = _load_checkpoint(ckpt_path, map_location=device)
-        _check_config_compatible(state["config"], config, ckpt_path)
-        if state["data"]["fingerprint"] != fingerprint:
-            raise CheckpointError(f"{ckpt_path}: cannot resume, the run was trained on other frames or renderings")
-        generator.load_state_dict(state["generator"])
-        critic.load_state_dict(state["critic"])
-        opt_g.load_state_dict(state["opt_generator"])
-        opt_d.load_state_dict(state["opt_critic"])
-        run_folder.set_rng_state(state["rng"], data_rng)
-        history = list(state["history"])
-        start = int(state["step"])
-        last_good = ckpt_path
-        logger.info("refine: resuming %s at step %d of %d", run_dir, start, config.steps)
+    run = _new_run(config, run_dir, device, _fingerprint(rendered, targets, real_pool, masks, real_masks))
+    restored = resume and run.checkpoint.exists()
+    if restored:
+        run.restore(device)
+    log = StageLog("refine", config.steps, run.start, progress)
+    if restored:
+        log.say(f"refine: resuming {run_dir} at step {run.start} of {config.steps}")
     elif resume:
-        logger.warning("refine: --resume but no checkpoint in %s; starting afresh", run_dir)
-
+        log.note(f"refine: --resume but no checkpoint in {run_dir}; starting afresh")
     run_dir.mkdir(parents=True, exist_ok=True)
     write_json(run_dir / CONFIG_NAME, config.to_dict())
+    run.to_device(device, rendered, targets, real_pool, masks, real_masks)
 
-    rendered, targets, real_pool = (t.to(device).clamp(0, 1) for t in (rendered, targets, real_pool))
-    masks = None if masks is None else masks.to(device).clamp(0, 1)
-    real_masks = None if real_masks is None else real_masks.to(device).clamp(0, 1)
-    M = len(real_pool)
-    B = config.batch_size
-    l1_rendered = _l1_baseline(rendered, targets, masks)
-    preview_rows = torch.linspace(0, N - 1, min(config.preview_rows, N)).round().long().unique().to(device)
-
-    def sample_pairs() -> tuple[Tensor, Tensor, Tensor | None]:
-        idx = torch.randint(0, N, (B,), generator=data_rng).to(device)
-        rend, tgt, m = _shift([rendered[idx], targets[idx], None if masks is None else masks[idx]], config.max_shift, data_rng)
-        return rend, tgt, m
-
-    def sample_real() -> Tensor:
-        idx = torch.randint(0, M, (B,), generator=data_rng).to(device)
-        real, m = _shift([real_pool[idx], None if real_masks is None else real_masks[idx]], config.max_shift, data_rng)
-        return real if m is None else real * m
-
-    def fail(what: str, value: Tensor, step: int) -> TrainingError:
-        where = str(last_good) if last_good is not None else "none written yet"
-        return TrainingError(f"refine: {what} is {float(value.detach())} at step {step}; last good checkpoint: {where}")
-
-    def save(step: int) -> None:
-        nonlocal last_good
-        if not _all_finite(generator, critic):
-            raise TrainingError(
-                f"refine: non-finite network weights at step {step}, checkpoint not written; "
-                f"last good checkpoint: {last_good if last_good is not None else 'none written yet'}"
-            )
-        state = {
-            "config": config.to_dict(),
-            "step": step,
-            "generator": generator.state_dict(),
-            "critic": critic.state_dict(),
-            "opt_generator": opt_g.state_dict(),
-            "opt_critic": opt_d.state_dict(),
-            "rng": run_folder.rng_state(data_rng),
-            "history": history,
-            "data": {"n": N, "size": [H, W], "fingerprint": fingerprint},
-        }
-        run_folder.save_checkpoint(ckpt_path, "refine", CHECKPOINT_VERSION, state)
-        write_json(run_dir / CONFIG_NAME, config.to_dict())
-        last_good = ckpt_path
-
-    def report(step: int) -> None:
-        _write_preview(run_dir / PREVIEW_DIR / f"step_{step:06d}.png", generator, rendered, targets, preview_rows)
-        _write_preview(run_dir / PREVIEW_NAME, generator, rendered, targets, preview_rows)
-        write_json(run_dir / LOSSES_NAME, {"l1_rendered": l1_rendered, "history": history})
-        if history:
-            _write_loss_plot(run_dir / PLOT_NAME, history, l1_rendered)
-
+    generator, critic = run.generator, run.critic
     generator.train()
     critic.train()
-    prior_seconds = float(history[-1].get("seconds", 0.0)) if history else 0.0
+    prior_seconds = float(run.history[-1].get("seconds", 0.0)) if run.history else 0.0
     t_loop = time.perf_counter()
-    bar = tqdm(total=config.steps, initial=start, desc="refine", disable=not progress, dynamic_ncols=True)
     with contextlib.ExitStack() as stack:
         stop = stack.enter_context(stop_between_steps())
-        stack.callback(bar.close)
+        stack.callback(log.close)
         stack.callback(critic.requires_grad_, True)
-        for step in range(start + 1, config.steps + 1):
-            # --- critic: Eq. 6, critic_steps times on fresh batches ---
+        for step in range(run.start + 1, config.steps + 1):
             critic.requires_grad_(True)
-            for _ in range(config.critic_steps):
-                rend, _, m = sample_pairs()
-                real = sample_real()
-                with torch.no_grad():
-                    fake = generator(rend)  # (B, 3, H, W)
-                    if m is not None:
-                        fake = fake * m
-                eps = torch.rand(B, generator=data_rng)
-                loss_d, parts_d = critic_loss(critic, real, fake, config.gamma_2, eps=eps)
-                if not torch.isfinite(loss_d):
-                    raise fail("critic loss", loss_d, step)
-                opt_d.zero_grad(set_to_none=True)
-                loss_d.backward()
-                opt_d.step()
-
-            # --- generator: Eq. 5, the critic frozen ---
+            for _ in range(config.critic_steps):  # Eq. 6, critic_steps times on fresh batches
+                loss_d, parts_d = run.critic_update(step)
             critic.requires_grad_(False)
-            rend, tgt, m = sample_pairs()
-            fake = generator(rend)
-            loss_g, parts_g = generator_loss(critic, fake, tgt, config.gamma_1, mask=m)
-            if not torch.isfinite(loss_g):
-                raise fail("generator loss", loss_g, step)
-            opt_g.zero_grad(set_to_none=True)
-            loss_g.backward()
-            opt_g.step()
-
+            _, parts_g = run.generator_update(step)  # Eq. 5
             record = {
                 "step": float(step),
                 "critic": float(loss_d.detach()),
@@ -435,31 +488,34 @@ def train_refinement(
                 "l1": float(parts_g["l1"]),
                 "seconds": prior_seconds + time.perf_counter() - t_loop,  # training time so far, resumes included
             }
-            history.append(record)
-            bar.update(1)
-            bar.set_postfix(l1=f"{record['l1']:.4f}", W=f"{record['wasserstein']:.3f}", gp=f"{record['gp']:.3f}")
+            run.history.append(record)
+            log.step(l1=f"{record['l1']:.4f}", W=f"{record['wasserstein']:.3f}", gp=f"{record['gp']:.3f}")
             if callback is not None:
                 callback(step, record)
             if step % config.preview_interval == 0 or step == config.steps:
-                report(step)
+                run.report(step)
             if step % config.checkpoint_interval == 0 or step == config.steps or stop:
-                save(step)
+                run.save(step)
+            if step % config.preview_interval == 0 or step == config.steps or stop:
+                run_folder.write_progress(run_dir, "refine", "stopped" if stop else (
+                    "done" if step == config.steps else "running"), step, config.steps, record["seconds"],
+                    run.history, keys=("l1", "wasserstein"))
             if stop:
-                print(f"refine: stopped at step {step} of {config.steps} ({stop.name}); checkpoint written: "
-                      "train --stage refine --resume continues", file=sys.stderr)
+                log.note(f"refine: stopped at step {step} of {config.steps} ({stop.name}); checkpoint written: "
+                         "train --stage refine --resume continues")
                 raise KeyboardInterrupt
 
     generator.eval()
-    l1_generated = _evaluate_l1(generator, rendered, targets, masks)
-    logger.info("refine: L1 rendered %.5f -> generated %.5f after %d steps", l1_rendered, l1_generated, config.steps)
+    l1_generated = _evaluate_l1(generator, run.rendered, run.targets, run.masks)
+    log.say(f"refine: L1 rendered {run.l1_rendered:.5f} -> generated {l1_generated:.5f} after {config.steps} steps")
     return RefineResult(
         generator=generator,
         config=config,
         run_dir=run_dir,
-        checkpoint=ckpt_path,
-        steps=max(start, config.steps),
-        history=history,
-        l1_rendered=l1_rendered,
+        checkpoint=run.checkpoint,
+        steps=max(run.start, config.steps),
+        history=run.history,
+        l1_rendered=run.l1_rendered,
         l1_generated=l1_generated,
         seconds=time.perf_counter() - t_start,
     )
