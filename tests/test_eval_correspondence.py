@@ -86,7 +86,7 @@ def test_truth_track_sets_through_the_rig_are_exact(tiny_run):
     the reference and between two different frames."""
     from neuralpuppet.data.split import read_manifest
     from neuralpuppet.data.truth import load_truth
-    from neuralpuppet.deform.metrics import correspond
+    from neuralpuppet.geometry.locate import correspond
     from neuralpuppet.deform.stage import load_deformation_model
     from neuralpuppet.eval.evaluate import locate_template, truth_track_sets
     from neuralpuppet.eval.template import gt_vertices

@@ -58,7 +58,7 @@ from neuralpuppet.deform.arap import (
     rotate2d,
 )
 from neuralpuppet.deform.losses import REFERENCE_SIDE, nmr_coordinates
-from neuralpuppet.deform.metrics import locate_points
+from neuralpuppet.geometry.locate import locate_points
 from neuralpuppet.deform.model import frozen
 from neuralpuppet.errors import InputError
 

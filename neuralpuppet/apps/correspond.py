@@ -2,7 +2,7 @@
 
 Both frames are fitted; a point of frame A is located on A's fitted mesh (top-most
 triangle, barycentric coordinates) and carried with the same coordinates to B's fit
-(:func:`neuralpuppet.deform.metrics.correspond`).
+(:func:`neuralpuppet.geometry.locate.correspond`).
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from neuralpuppet.deform.metrics import correspond
+from neuralpuppet.geometry.locate import correspond
 
 if TYPE_CHECKING:
     from neuralpuppet.deform.stage import DeformationModel

@@ -559,7 +559,7 @@ def _run_history(run_dir: Path) -> list[dict]:
 
 def _correspondences(truth_src, manifest, fs, model: DeformationModel, test, names, truth, ref_img, vpx, dae_model, st, timing,
                      progress) -> dict:
-    from neuralpuppet.deform.metrics import correspond
+    from neuralpuppet.geometry.locate import correspond
     from neuralpuppet.eval.baselines import flow as flowlib
     from neuralpuppet.geometry.locate import carry_points
 
@@ -630,7 +630,7 @@ def _correspondences(truth_src, manifest, fs, model: DeformationModel, test, nam
 
 def _template_fit(corr: dict, fit_masks: dict, true_masks: np.ndarray, key: str) -> dict:
     """Ours' headline fit figures from the correspondence tables, plus coverage IoU."""
-    from neuralpuppet.deform.metrics import mask_iou
+    from neuralpuppet.eval.metrics import mask_iou
 
     out = {"iou": float(np.mean([mask_iou(a, b / 255.0) for a, b in zip(fit_masks[key], true_masks)]))}
     sets = corr["sets"]

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from neuralpuppet.deform.metrics import correspond, locate_points, mask_iou, pck, vertex_errors
+from neuralpuppet.eval.metrics import mask_iou, pck, vertex_errors
+from neuralpuppet.geometry.locate import correspond, locate_points
 
 
 def gt_vertices(rest_px: np.ndarray, vertex_part: np.ndarray, affines: np.ndarray, transform=None) -> np.ndarray:

@@ -112,3 +112,15 @@ def carry_points(face: np.ndarray, bary: np.ndarray, faces: np.ndarray, vertices
     tri = np.asarray(vertices_b, float)[np.asarray(faces)[face[ok]]]  # (n, 3, 2)
     out[ok] = (bary[ok, :, None] * tri).sum(1)
     return out
+
+
+def correspond(vertices_a: np.ndarray, vertices_b: np.ndarray, faces: np.ndarray, face_layer: np.ndarray,
+               points_a: np.ndarray) -> np.ndarray:
+    """Carry points of frame A to frame B through the template (paper section 4.3).
+
+    Each point is located on A's fitted mesh (top-most triangle, barycentric coordinates)
+    and moved with the same coordinates on B's fitted mesh. (N, 2); NaN for points outside
+    the character in A.
+    """
+    face, bary = locate_points(vertices_a, faces, face_layer, points_a)
+    return carry_points(face, bary, faces, vertices_b)

@@ -642,7 +642,7 @@ def _correspond_routes(app: FastAPI, srv: Server) -> None:
     # -- correspondence -----------------------------------------------------------------------
     @app.post("/api/correspond")
     def correspond(body: Correspond):
-        from neuralpuppet.deform.metrics import correspond as carry
+        from neuralpuppet.geometry.locate import correspond as carry
 
         with srv.lock:  # through the two fits on the page (the sessions' fits, as shown)
             a, b = srv.sessions.get_or_404(body.a), srv.sessions.get_or_404(body.b)

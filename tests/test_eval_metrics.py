@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from neuralpuppet.deform.metrics import correspond, locate_points, mask_iou, pck, vertex_errors
+from neuralpuppet.eval.metrics import mask_iou, pck, vertex_errors
+from neuralpuppet.geometry.locate import correspond, locate_points
 
 
 def square_two_layers():

@@ -1,4 +1,6 @@
-"""Fit quality against ground truth: template-point error, PCK, coverage IoU, correspondences.
+"""Fit quality against ground truth: template-point error, PCK, coverage IoU.
+
+Correspondences through the template are :func:`neuralpuppet.geometry.locate.correspond`.
 
 All positions in pixels of the evaluation canvas unless stated otherwise. PCK follows the
 paper (section 4.3): a point is correct when it lies within ``alpha * L`` of the truth,
@@ -9,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from neuralpuppet.geometry.locate import carry_points, locate_points  # noqa: F401 (re-exported)
+from neuralpuppet.geometry.locate import correspond  # noqa: F401 (with the metrics it is scored by)
 
 
 def vertex_errors(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -31,15 +33,3 @@ def mask_iou(a: np.ndarray, b: np.ndarray, threshold: float = 0.5) -> float:
     b = np.asarray(b, float) > threshold
     union = np.logical_or(a, b).sum()
     return float(np.logical_and(a, b).sum() / union) if union else 1.0
-
-
-def correspond(vertices_a: np.ndarray, vertices_b: np.ndarray, faces: np.ndarray, face_layer: np.ndarray,
-               points_a: np.ndarray) -> np.ndarray:
-    """Carry points of frame A to frame B through the template (paper section 4.3).
-
-    Each point is located on A's fitted mesh (top-most triangle, barycentric coordinates)
-    and moved with the same coordinates on B's fitted mesh. (N, 2); NaN for points outside
-    the character in A.
-    """
-    face, bary = locate_points(vertices_a, faces, face_layer, points_a)
-    return carry_points(face, bary, faces, vertices_b)
