@@ -246,7 +246,8 @@ class Studio:
     # -- frames --------------------------------------------------------------------------------
     def frameset(self, p: Project):
         """The project's frames as the trainer will load them, and the raw frames (cached)."""
-        from neuralpuppet.data.frames import _make_source, load_frames, parse_sheet_grid
+        from neuralpuppet.data.frames import load_frames, parse_sheet_grid
+        from neuralpuppet.data.readers import _make_source
 
         src = p.source
         if src is None:
