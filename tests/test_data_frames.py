@@ -229,11 +229,11 @@ def test_only_non_images(tmp_path):
 
 
 def test_video_without_frames(tmp_path, monkeypatch):
-    import neuralpuppet.data.frames as frames
+    import neuralpuppet.data.readers as readers
 
     path = tmp_path / "empty.mp4"
     path.write_bytes(b"")
-    monkeypatch.setattr(frames, "_iter_video", lambda p: iter(()))
+    monkeypatch.setattr(readers, "_iter_video", lambda p: iter(()))
     with pytest.raises(InputError, match="yields no frames"):
         load_frames(path)
 
