@@ -92,7 +92,7 @@ def test_page_is_served_and_references_only_local_static_files(client):
             continue
         assert ref.startswith("static/"), ref
         assert client.get("/" + ref).status_code == 200, ref
-    for name in ("index.html", "app.js", "style.css", "studio.html", "studio.js", "studio.css"):
+    for name in ("index.html", "common.js", "app.js", "style.css", "studio.html", "studio.js", "studio.css"):
         text = (STATIC_DIR / name).read_text()
         assert not re.search(r"(https?:)?//[a-z0-9.-]+\.[a-z]{2,}/", text, re.I), f"{name} references a remote URL"
         assert "@import" not in text

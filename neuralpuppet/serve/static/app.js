@@ -2,7 +2,6 @@
 // are canvas pixels of the run (0..S, x right, y down); canvases show them scaled by D / S.
 "use strict";
 
-const $ = (id) => document.getElementById(id);
 const state = {
   info: null, S: 128,
   frameSessions: new Map(),   // frame index -> session id
@@ -13,52 +12,6 @@ const state = {
   seq: null, seqIndex: 0, playing: null,
   cor: {a: null, b: null, pointsA: [], pointsB: []},
 };
-
-// ---- requests: progress after 0.5 s, errors as one clear message ---------------------------
-let busy = 0, busyTimer = null;
-function startBusy(label) {
-  busy += 1;
-  $("progress-label").textContent = label || "working…";
-  if (!busyTimer) busyTimer = setTimeout(() => { if (busy > 0) $("progress").hidden = false; }, 500);
-}
-function endBusy() {
-  busy = Math.max(0, busy - 1);
-  if (busy === 0) { clearTimeout(busyTimer); busyTimer = null; $("progress").hidden = true; }
-}
-function showError(msg) { $("error-text").textContent = msg; $("error").hidden = false; }
-$("error-close").onclick = () => { $("error").hidden = true; };
-
-async function errorOf(res) {
-  try { const j = await res.json(); return j.error || JSON.stringify(j); }
-  catch (e) { return `${res.status} ${res.statusText}`; }
-}
-
-// fetch JSON (or a blob with {blob: true}); throws Error(message) after showing it
-async function api(method, url, body, opts = {}) {
-  startBusy(opts.label);
-  try {
-    const init = {method, headers: {}};
-    if (opts.raw !== undefined) { init.body = opts.raw; Object.assign(init.headers, opts.headers || {}); }
-    else if (body !== undefined) { init.body = JSON.stringify(body); init.headers["Content-Type"] = "application/json"; }
-    let res;
-    try { res = await fetch(url, init); }
-    catch (e) { throw new Error(`the server did not answer (${e.message}): is neuralpuppet serve still running?`); }
-    if (!res.ok) throw new Error(await errorOf(res));
-    return opts.blob ? res : await res.json();
-  } catch (e) {
-    if (!opts.quiet) showError(e.message);
-    throw e;
-  } finally { endBusy(); }
-}
-
-function loadImage(src) {
-  return new Promise((resolve, reject) => {
-    const im = new Image();
-    im.onload = () => resolve(im);
-    im.onerror = () => reject(new Error("could not load an image from the server"));
-    im.src = src;
-  });
-}
 
 async function download(url, fallbackName, label) {
   const res = await api("GET", url, undefined, {blob: true, label});
@@ -200,8 +153,6 @@ $("upload").onchange = async (ev) => {
   } catch (e) { /* shown */ }
 };
 
-// a display name for an upload: letters and digits of any script (the u flag), ._-() and spaces
-function safeName(name) { return name.replace(/[^\p{L}\p{N} ._()-]/gu, "_"); }
 
 // ---- pose tab: pins and dragging ------------------------------------------------------------
 function redrawPose() {

@@ -3,7 +3,6 @@
 // frame's resolution, so parts may overlap); the server gets finished masks as PNGs.
 "use strict";
 
-const $ = (id) => document.getElementById(id);
 const PART_COLOURS = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
   [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]];
 const state = {
@@ -17,53 +16,8 @@ const state = {
 // what the browser tests read: milliseconds from a pointer event to the repainted view
 window.studioStats = {strokeMs: [], frameMs: [], previews: []};
 
-// ---- requests (the posing page's conventions: errors in the banner) -------------------------
-let busy = 0, busyTimer = null;
-function startBusy(label) {
-  busy += 1;
-  $("progress-label").textContent = label || "working…";
-  if (!busyTimer) busyTimer = setTimeout(() => { if (busy > 0) $("progress").hidden = false; }, 400);
-}
-function endBusy() {
-  busy = Math.max(0, busy - 1);
-  if (busy === 0) { clearTimeout(busyTimer); busyTimer = null; $("progress").hidden = true; }
-}
-function showError(msg) { $("error-text").textContent = msg; $("error").hidden = false; }
-$("error-close").onclick = () => { $("error").hidden = true; };
-
-async function api(method, url, body, opts = {}) {
-  startBusy(opts.label);
-  try {
-    const init = {method, headers: {}};
-    if (opts.raw !== undefined) { init.body = opts.raw; Object.assign(init.headers, opts.headers || {}); }
-    else if (body !== undefined) { init.body = JSON.stringify(body); init.headers["Content-Type"] = "application/json"; }
-    let res;
-    try { res = await fetch(url, init); }
-    catch (e) { throw new Error(`the server did not answer (${e.message}): is neuralpuppet serve still running?`); }
-    if (!res.ok) {
-      let msg;
-      try { const j = await res.json(); msg = j.error || JSON.stringify(j); } catch (e) { msg = `${res.status} ${res.statusText}`; }
-      throw new Error(msg);
-    }
-    return await res.json();
-  } catch (e) {
-    if (!opts.quiet) showError(e.message);
-    throw e;
-  } finally { endBusy(); }
-}
 const enc = encodeURIComponent;
 const P = (path) => `api/projects/${enc(state.project.name)}${path}`;
-function loadImage(src) {
-  return new Promise((resolve, reject) => {
-    const im = new Image();
-    im.onload = () => resolve(im);
-    im.onerror = () => reject(new Error(`could not load ${src}`));
-    im.src = src;
-  });
-}
-// letters and digits of any script survive (the u flag); the server cleans the name again
-function safeName(name) { return name.replace(/[^\p{L}\p{N} ._()-]/gu, "_"); }
-
 // ---- start screen ---------------------------------------------------------------------------
 async function showStart() {
   stopPolling();
