@@ -223,6 +223,14 @@ def test_training_jobs_one_at_a_time_stop_and_resume(client, char):
     assert info["canvas_size"] == 32 and len(info["frames"]) == 10
     assert client.get("/runs/b", follow_redirects=False).status_code in (307, 308)
     assert client.get("/runs/nope/api/info").status_code == 404
+    # a workspace that holds runs trained elsewhere (RUN/ or NAME/run/) lists them beside the projects
+    import shutil
+
+    shutil.copytree(client.ws / "b" / "run", client.ws / "elsewhere" / "run")
+    shutil.copytree(client.ws / "b" / "run", client.ws / "plain")
+    listing = client.get("/api/studio").json()
+    assert {r["name"] for r in listing["runs"]} == {"elsewhere", "plain"}
+    assert client.get("/runs/plain/api/info").json()["run"] == "plain"
 
 
 def test_keypoints_saved_as_point_tracks(client, char):

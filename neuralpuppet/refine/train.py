@@ -507,7 +507,6 @@ def train_refinement(
 
     generator.eval()
     l1_generated = _evaluate_l1(generator, run.rendered, run.targets, run.masks)
-    log.say(f"refine: L1 rendered {run.l1_rendered:.5f} -> generated {l1_generated:.5f} after {config.steps} steps")
     return RefineResult(
         generator=generator,
         config=config,

@@ -236,7 +236,7 @@ class Studio:
                 projects.append({"name": p.name, "has_frames": p.source is not None,
                                  "has_puppet": (p.puppet_dir / "puppet.json").is_file(),
                                  "has_run": is_run(p.run_dir), "reference": p.doc.get("reference")})
-            elif is_run(sub):
+            elif is_run(sub) or is_run(sub / RUN_DIR):  # a run, or a folder holding one as run/
                 runs.append({"name": sub.name})
         job = self.jobs.active()
         return {"workspace": str(self.workspace), "local_paths": self.local_paths, "projects": projects,
