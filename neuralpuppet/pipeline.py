@@ -42,7 +42,7 @@ def render_fits(model: DeformationModel, images: torch.Tensor, masks: torch.Tens
 
 
 def train_refine_stage(run_dir: str | Path, config, device: str = "cpu", resume: bool = False,
-                       progress: bool = True):
+                       progress: bool = True, preview_seconds: float | None = None):
     """Train the refinement network of a run whose deformation stage is trained.
 
     The fitted puppet is rendered once for every training frame (the deformation network is
@@ -66,7 +66,8 @@ def train_refine_stage(run_dir: str | Path, config, device: str = "cpu", resume:
         with torch.no_grad():
             cover = torch.cat([model.render(verts[i:i + 16]).mask for i in range(0, len(verts), 16)]).cpu()
     return train_refinement(rendered.cpu(), targets, targets, config, run_dir / REFINE_DIR,
-                            device=device, resume=resume, progress=progress, masks=cover)
+                            device=device, resume=resume, progress=progress, masks=cover,
+                            preview_seconds=preview_seconds)
 
 
 @dataclass

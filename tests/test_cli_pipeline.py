@@ -77,3 +77,27 @@ def test_train_resume_and_bad_inputs(demo_out, capsys):
         assert rc == 2 and "are for runs trained --in-the-wild" in capsys.readouterr().err
     rc = main(["train", "--puppet", str(demo_out / "nope"), "--frames", str(frames), "--out", str(demo_out / "r2")])
     assert rc == 2 and "nope" in capsys.readouterr().err
+
+
+def test_stage_all_resume_continues_the_refinement_stage(tiny_run, tmp_path):
+    """train --stage all --resume on a run whose refinement stage has a checkpoint continues it
+    (the finished deformation stage untouched) instead of refusing the existing refinement run."""
+    import shutil
+
+    import torch
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run["dir"], run)
+    assert main(["train", "--out", str(run), "--stage", "refine", "--refine-steps", "2", "--quiet"]) == 0
+    def refine_state():
+        return torch.load(run / "refine" / "checkpoint.pt", weights_only=True)
+
+    first = refine_state()["history"]
+    deform_before = (run / "checkpoint.pt").read_bytes()
+    assert main(["train", "--out", str(run), "--stage", "all", "--resume", "--refine-steps", "4", "--quiet"]) == 0
+    state = refine_state()
+    history = state["history"]
+    assert state["step"] == 4 and len(history) == 4
+    assert [h["l1"] for h in history[:2]] == [h["l1"] for h in first]
+    assert (run / "checkpoint.pt").read_bytes() == deform_before
+    assert json.loads((run / "refine" / "progress.json").read_text())["state"] == "done"

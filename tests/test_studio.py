@@ -285,3 +285,21 @@ def test_template_imports_masks_and_layered_files(client, char, tmp_path):
     small = write_ora(tmp_path / "small.ora", [(n, im[:32, :32]) for n, im in layers])
     r = client.post("/api/projects/i/template/upload", content=small.read_bytes())
     assert r.status_code == 400 and "64x64" in r.json()["error"] and "32x32" in r.json()["error"]
+
+
+def test_training_both_stages_from_the_page(client, char):
+    """stage "all": the refinement stage follows, with its own progress and preview."""
+    _project_with_puppet(client, char, "g")
+    r = client.post("/api/projects/g/train", json={"steps": 6, "batch_size": 2, "search": False, "pose_augment": 0,
+                                                  "stage": "all", "refine_steps": 3})
+    assert r.status_code == 200, r.text
+    s = _wait_state(client, "g", {"done", "failed"}, timeout=180)
+    assert s["state"] == "done", s
+    p = s["progress"]
+    assert p["stage"] == "refine" and p["step"] == p["steps"] == 3 and p["keys"] == ["l1", "wasserstein"]
+    assert (client.ws / "g" / "run" / "refine" / "checkpoint.pt").is_file()
+    png = client.get("/api/projects/g/train/preview.png")
+    assert png.status_code == 200
+    assert png.content == (client.ws / "g" / "run" / "refine" / "preview.png").read_bytes()
+    assert "--stage all --refine-steps 3" in (client.ws / "g" / "train.log").read_text()
+    assert client.get("/runs/g/api/info").json()["has_generator"] is True

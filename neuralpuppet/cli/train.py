@@ -50,8 +50,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--mask-weight", type=float, default=1.0, help="weight of the coverage-mask term (default 1; 0: off, as in the paper)")
     p.add_argument("--preview-every", type=int, default=250, help="steps between preview PNGs (default 250)")
     p.add_argument("--preview-seconds", type=float, default=None, metavar="SEC",
-                   help="also write RUN/preview_latest.png and RUN/progress.json at least every SEC seconds "
-                   "(a live view; default: every --preview-every steps only)")
+                   help="also write the latest preview and progress.json (RUN/, RUN/refine/) at least every SEC "
+                   "seconds (a live view; default: at the preview steps only)")
     p.add_argument("--checkpoint-every", type=int, default=250, help="steps between checkpoints (default 250)")
     p.add_argument("--sheet-grid", default=None, help="cut FRAMES as a sprite sheet: ROWSxCOLS or cell:WxH")
     add_device_option(p)
@@ -293,8 +293,14 @@ def run_refine_stage(args):
         overrides["steps"] = args.refine_steps
     if args.critic_steps is not None:
         overrides["critic_steps"] = args.critic_steps
+    from neuralpuppet.utils import run_folder
+
+    # --resume continues the refinement stage where it has a checkpoint (with --stage all too:
+    # a run stopped in its refinement stage resumes there, its finished deformation stage untouched)
+    started = (args.out / run_folder.REFINE_DIR / run_folder.CHECKPOINT).exists()
     result = train_refine_stage(args.out, RefineConfig().replace(**overrides), device=args.device,
-                                resume=args.resume and args.stage == "refine", progress=not args.quiet)
+                                resume=args.resume and (args.stage == "refine" or started), progress=not args.quiet,
+                                preview_seconds=args.preview_seconds)
     print(f"refinement stage: {result.steps} steps; L1 of rendered {result.l1_rendered:.4f} -> generated "
           f"{result.l1_generated:.4f} on the training frames; previews in {args.out / 'refine'}", file=sys.stderr)
     return result

@@ -415,6 +415,7 @@ def train_refinement(
     masks: Tensor | None = None,
     real_masks: Tensor | None = None,
     callback: Callable[[int, dict[str, float]], None] | None = None,
+    preview_seconds: float | None = None,
 ) -> RefineResult:
     """Train the refinement cGAN on renderings of the frozen, fitted puppet.
 
@@ -435,6 +436,8 @@ def train_refinement(
         real_masks: (M, 1, S, S) masks of ``real_pool``; may be omitted when ``real_pool`` is
             ``targets``, then ``masks`` are used.
         callback: called as ``callback(step, losses)`` after every step (1-based step).
+        preview_seconds: also write ``preview.png`` and ``progress.json`` once this many seconds
+            have passed since the last ones (a live view; they draw no random numbers).
 
     Returns:
         :class:`RefineResult`.
@@ -468,7 +471,9 @@ def train_refinement(
     generator.train()
     critic.train()
     prior_seconds = float(run.history[-1].get("seconds", 0.0)) if run.history else 0.0
-    t_loop = time.perf_counter()
+    keys = ("l1", "wasserstein")
+    run_folder.write_progress(run_dir, "refine", "running", run.start, config.steps, prior_seconds, run.history, keys)
+    t_loop = last_live = time.perf_counter()
     with contextlib.ExitStack() as stack:
         stop = stack.enter_context(stop_between_steps())
         stack.callback(log.close)
@@ -492,14 +497,19 @@ def train_refinement(
             log.step(l1=f"{record['l1']:.4f}", W=f"{record['wasserstein']:.3f}", gp=f"{record['gp']:.3f}")
             if callback is not None:
                 callback(step, record)
-            if step % config.preview_interval == 0 or step == config.steps:
+            by_steps = step % config.preview_interval == 0 or step == config.steps
+            live = preview_seconds is not None and time.perf_counter() - last_live >= preview_seconds
+            if by_steps:
                 run.report(step)
+            elif live:  # the latest preview only, for a live view
+                _write_preview(run_dir / PREVIEW_NAME, run.generator, run.rendered, run.targets, run.preview_rows)
             if step % config.checkpoint_interval == 0 or step == config.steps or stop:
                 run.save(step)
-            if step % config.preview_interval == 0 or step == config.steps or stop:
+            if by_steps or live or stop:
                 run_folder.write_progress(run_dir, "refine", "stopped" if stop else (
                     "done" if step == config.steps else "running"), step, config.steps, record["seconds"],
-                    run.history, keys=("l1", "wasserstein"))
+                    run.history, keys)
+                last_live = time.perf_counter()
             if stop:
                 log.note(f"refine: stopped at step {step} of {config.steps} ({stop.name}); checkpoint written: "
                          "train --stage refine --resume continues")

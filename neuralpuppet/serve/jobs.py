@@ -99,13 +99,27 @@ class TrainingJob:
         return doc
 
 
-def read_progress(run_dir: Path) -> dict | None:
-    """``RUN/progress.json``, or None when there is none (yet) or it is being replaced."""
-    path = Path(run_dir) / run_folder.PROGRESS
+def _read(path: Path) -> dict | None:
     try:
         return json.loads(path.read_text())
     except (OSError, ValueError):
         return None
+
+
+def read_progress(run_dir: Path) -> dict | None:
+    """Where the run is: ``RUN/progress.json`` of the deformation stage, or, once the
+    refinement stage has begun, ``RUN/refine/progress.json``; None when there is none (yet)."""
+    deform = _read(Path(run_dir) / run_folder.PROGRESS)
+    refine = _read(Path(run_dir) / run_folder.REFINE_DIR / run_folder.PROGRESS)
+    return refine if refine is not None else deform
+
+
+def preview_path(run_dir: Path) -> Path:
+    """The latest preview of the stage :func:`read_progress` reports."""
+    p = read_progress(run_dir)
+    if p is not None and p.get("stage") == "refine":
+        return Path(run_dir) / run_folder.REFINE_DIR / "preview.png"
+    return Path(run_dir) / "preview_latest.png"
 
 
 def log_tail(path: Path, lines: int = 12) -> list[str]:
@@ -164,10 +178,16 @@ class JobRunner:
 
 def train_command(frames: str, puppet: Path, run_dir: Path, *, steps: int, size: int, batch_size: int,
                   sheet_grid: str | None = None, search: bool = True, pose_augment: int | None = None,
-                  resume: bool = False, preview_seconds: float = PREVIEW_SECONDS) -> list[str]:
-    """The ``neuralpuppet train`` command line of a job (the same a user would type)."""
+                  stage: str = "deform", refine_steps: int | None = None, resume: bool = False,
+                  preview_seconds: float = PREVIEW_SECONDS) -> list[str]:
+    """The ``neuralpuppet train`` command line of a job (the same a user would type).
+
+    ``stage`` "all" adds the refinement stage after the deformation stage (``refine_steps``
+    generator steps; default train's)."""
     cmd = [sys.executable, "-m", "neuralpuppet", "train", "--out", str(run_dir), "--quiet",
-           "--preview-seconds", f"{preview_seconds:g}"]
+           "--preview-seconds", f"{preview_seconds:g}", "--stage", stage]
+    if refine_steps is not None:
+        cmd += ["--refine-steps", str(refine_steps)]
     if resume:
         return cmd + ["--resume"]
     cmd += ["--frames", str(frames), "--puppet", str(puppet), "--steps", str(steps), "--size", str(size),

@@ -49,7 +49,7 @@ from neuralpuppet.serve.http import (LOOPBACK_HOSTS, MAX_JSON_BYTES, decode_uplo
 from neuralpuppet.serve.http import json_response as _json
 from neuralpuppet.serve.http import png as _png
 from neuralpuppet.serve.http import safe_label as _safe_label
-from neuralpuppet.serve.jobs import JobBusy, JobRunner, TrainingJob, read_progress, train_command
+from neuralpuppet.serve.jobs import JobBusy, JobRunner, TrainingJob, preview_path, read_progress, train_command
 from neuralpuppet.utils import run_folder
 from neuralpuppet.utils.io import atomic_dir, atomic_path, read_json, write_json
 
@@ -113,6 +113,9 @@ class TrainRequest(BaseModel):
     batch_size: int = Field(16, ge=1, le=256)
     search: bool = True
     pose_augment: int | None = Field(None, ge=0, le=64)
+    stage: str = Field("deform", pattern="^(deform|all)$",
+                       description="deform: the deformation stage; all: then the refinement stage (generated frames)")
+    refine_steps: int | None = Field(None, ge=1, le=100000)
     replace: bool = Field(False, description="start over: the existing run of this project is deleted")
 
 
@@ -707,7 +710,10 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
             shutil.rmtree(p.run_dir)
         cmd = train_command(str(p.source), p.puppet_dir, p.run_dir, steps=body.steps, size=p.canvas_size,
                             batch_size=body.batch_size, sheet_grid=p.doc["frames"].get("sheet_grid"),
-                            search=body.search, pose_augment=body.pose_augment)
+                            search=body.search, pose_augment=body.pose_augment, stage=body.stage,
+                            refine_steps=body.refine_steps)
+        p.doc["train"] = {"stage": body.stage, "refine_steps": body.refine_steps}
+        p.save()
         return start_job(TrainingJob(p.name, p.run_dir, cmd, p.folder / LOG_FILE))
 
     @app.post("/api/projects/{name}/train/resume")
@@ -715,8 +721,9 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
         p = st.project(name)
         if not is_run(p.run_dir):
             raise HTTPException(409, "no stopped run to resume: start training first")
+        asked = p.doc.get("train", {})
         cmd = train_command(str(p.source), p.puppet_dir, p.run_dir, steps=0, size=p.canvas_size, batch_size=1,
-                            resume=True)
+                            stage=asked.get("stage", "deform"), refine_steps=asked.get("refine_steps"), resume=True)
         return start_job(TrainingJob(p.name, p.run_dir, cmd, p.folder / LOG_FILE, resume=True))
 
     @app.post("/api/projects/{name}/train/stop")
@@ -735,7 +742,7 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
     @app.get("/api/projects/{name}/train/preview.png")
     def training_preview(name: str):
         p = st.project(name)
-        path = p.run_dir / "preview_latest.png"
+        path = preview_path(p.run_dir)
         if not path.is_file():
             raise HTTPException(404, "no preview yet")
         return Response(path.read_bytes(), media_type="image/png", headers={"Cache-Control": "no-store"})

@@ -422,7 +422,8 @@ function toggleJointAt(pt) {
 // ---- 3 train --------------------------------------------------------------------------------
 function trainBody(replace) {
   return {steps: Number($("train-steps").value), batch_size: Number($("train-batch").value), search: $("train-search").checked,
-          pose_augment: Number($("train-augment").value), replace};
+          pose_augment: Number($("train-augment").value), stage: $("train-stage").value,
+          refine_steps: Number($("train-refine-steps").value) || null, replace};
 }
 async function startTraining(replace) {
   const st = await api("POST", P("/train"), trainBody(replace), {label: "starting the training job…"});
@@ -453,14 +454,19 @@ function showTrain(st) {
   const bar = $("train-progress");
   if (p) {
     bar.max = p.steps; bar.value = p.step;
+    const stage = p.stage === "refine" ? "refinement" : "deformation";
     $("train-text").textContent = `${st.state}: step ${p.step} of ${p.steps} · ${fmtTime(p.seconds)}` +
-      (running ? ` · about ${fmtTime(p.eta_seconds)} left` : "");
+      (running ? ` · about ${fmtTime(p.eta_seconds)} left` : "") + ` (${stage} stage)`;
+    $("preview-caption").textContent = p.stage === "refine"
+      ? "latest preview of the refinement stage: input | rendered | generated"
+      : "latest preview: input | rendering | wireframe (train, then test frames)";
     drawLosses(p);
-    if (p.step !== state.lastPreviewStep) {
-      state.lastPreviewStep = p.step;
+    const shown = `${p.stage}:${p.step}`;
+    if (shown !== state.lastPreviewStep) {
+      state.lastPreviewStep = shown;
       const img = $("train-preview");
       img.onload = () => window.studioStats.previews.push({step: p.step, at: performance.now()});
-      img.src = P(`/train/preview.png?step=${p.step}`);
+      img.src = P(`/train/preview.png?stage=${p.stage}&step=${p.step}`);
     }
   } else {
     bar.value = 0; $("train-text").textContent = st.state === "running" ? "starting (loading frames, splitting)…" : st.state === "none" ? "not started" : st.state;
