@@ -170,6 +170,25 @@ def test_studio_from_frames_to_pose_in_a_real_browser(driver, studio, tmp_path):
     after = d.execute_script("return state.parts[1].ctx.getImageData(0,0,state.W,state.H).data.filter((v,i)=>i%4==3&&v>0).length;")
     assert after > before + 50, (before, after)
     shot(d, "03_paint")
+    # a scratch part: the fill takes the flat background around (2, 2), the eraser takes some back;
+    # the order arrows move it; deleted before the build
+    count = ("return state.parts[state.parts.length - 1].ctx.getImageData(0,0,state.W,state.H).data"
+             ".filter((v,i)=>i%4==3&&v>0).length;")
+    by_id(d, "part-name").send_keys("scratch")
+    by_id(d, "part-add").click()
+    by_id(d, "tools").find_element("css selector", "[data-tool=fill]").click()
+    click_at(d, canvas, (2, 2), (W, H))
+    filled = d.execute_script(count)
+    assert filled > W * H // 4, filled  # the background region, not a speck
+    by_id(d, "tools").find_element("css selector", "[data-tool=eraser]").click()
+    drag_on(d, canvas, [(2, 2), (2, H - 2)], (W, H))
+    assert d.execute_script(count) < filled
+    rows = by_id(d, "part-list").find_elements("css selector", "li")
+    rows[2].find_elements("css selector", "button")[0].click()  # scratch one step back
+    assert d.execute_script("return state.parts.map(p => p.name);") == ["body", "scratch", "arm"]
+    by_id(d, "part-list").find_elements("css selector", "li")[1].find_elements("css selector", "button")[2].click()
+    assert d.execute_script("return state.parts.map(p => p.name);") == ["body", "arm"]
+    by_id(d, "tools").find_element("css selector", "[data-tool=brush]").click()
 
     # -- build: mesh, one joint; release it by clicking, make it again -----------------------
     by_id(d, "build").click()
