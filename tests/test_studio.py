@@ -303,3 +303,30 @@ def test_training_both_stages_from_the_page(client, char):
     assert png.content == (client.ws / "g" / "run" / "refine" / "preview.png").read_bytes()
     assert "--stage all --refine-steps 3" in (client.ws / "g" / "train.log").read_text()
     assert client.get("/runs/g/api/info").json()["has_generator"] is True
+
+
+def test_serve_opens_the_page_its_folder_asks_for(tiny_run, tmp_path, capsys):
+    """serve RUN: the posing page; serve FOLDER (or no folder: --workspace): the start screen;
+    a folder that looks like a broken run: the posing page's loader says what is wrong."""
+    import argparse
+
+    from neuralpuppet.cli.serve import make_app
+    from neuralpuppet.errors import NeuralPuppetError
+
+    def args(run, workspace=tmp_path / "ws"):
+        return argparse.Namespace(run=run, workspace=workspace, device="cpu")
+
+    with TestClient(make_app(args(tiny_run["dir"]), None, True), base_url="http://127.0.0.1") as c:
+        assert c.get("/api/info").status_code == 200 and c.get("/api/studio").status_code == 404
+    for a in (args(None), args(tmp_path / "folder")):
+        (tmp_path / "folder").mkdir(exist_ok=True)
+        with TestClient(make_app(a, None, True), base_url="http://127.0.0.1") as c:
+            assert c.get("/api/studio").json()["local_paths"] is True
+    assert (tmp_path / "ws").is_dir()
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "config.json").write_text("{}")
+    with pytest.raises(NeuralPuppetError):
+        make_app(args(broken), None, True)
+    with pytest.raises(NeuralPuppetError, match="no such run folder"):
+        make_app(args(tmp_path / "missing"), None, True)

@@ -49,6 +49,26 @@ def _banner(host: str) -> str:
             f"!! unless you mean it.\n{line}")
 
 
+def make_app(args, hosts, loopback: bool):
+    """The page ``serve`` opens: the posing page over a run (or over a folder that looks like
+    a broken one, so that its loader says what is wrong), else the start screen over the
+    folder given or ``--workspace``."""
+    from neuralpuppet.errors import InputError
+    from neuralpuppet.serve.app import create_app
+    from neuralpuppet.serve.studio import create_studio, is_run
+
+    if args.run is not None and not args.run.exists():
+        raise InputError(f"{args.run}: no such run folder")
+    looks_like_run = args.run is not None and (not args.run.is_dir() or is_run(args.run) or any(
+        (args.run / f).exists() for f in ("config.json", "checkpoint.pt", "manifest.json")))
+    if looks_like_run:  # a run, or a broken one: the posing page's loader says what is wrong
+        print(f"loading {args.run} ...", file=sys.stderr)
+        return create_app(args.run, device=args.device, allowed_hosts=hosts)
+    workspace = args.run if args.run is not None else args.workspace
+    print(f"start screen over {workspace} (projects and runs)", file=sys.stderr)
+    return create_studio(workspace, device=args.device, local_paths=loopback, allowed_hosts=hosts)
+
+
 def run(args) -> int:
     import socket
 
@@ -65,7 +85,6 @@ def run(args) -> int:
     try:
         import uvicorn
 
-        from neuralpuppet.serve.app import create_app
         from neuralpuppet.serve.http import MAX_UPLOAD_BYTES
     except ImportError as exc:
         raise InputError(f"serve needs the web server packages: pip install fastapi uvicorn ({exc})") from None
@@ -73,22 +92,11 @@ def run(args) -> int:
     if not loopback:
         print(_banner(args.host), file=sys.stderr)
     from neuralpuppet.serve.http import LOOPBACK_HOSTS, host_name
-    from neuralpuppet.serve.studio import create_studio, is_run
 
     wildcard = args.host.strip("[]") in ("0.0.0.0", "::", "")
     # bound to loopback: only loopback names (no DNS rebinding); to a named address: that name too
     hosts = None if wildcard else tuple(dict.fromkeys(LOOPBACK_HOSTS + (host_name(args.host),)))
-    if args.run is not None and not args.run.exists():
-        raise InputError(f"{args.run}: no such run folder")
-    looks_like_run = args.run is not None and (not args.run.is_dir() or is_run(args.run) or any(
-        (args.run / f).exists() for f in ("config.json", "checkpoint.pt", "manifest.json")))
-    if looks_like_run:  # a run, or a broken one: the posing page's loader says what is wrong
-        print(f"loading {args.run} ...", file=sys.stderr)
-        app = create_app(args.run, device=args.device, allowed_hosts=hosts)
-    else:
-        workspace = args.run if args.run is not None else args.workspace
-        print(f"start screen over {workspace} (projects and runs)", file=sys.stderr)
-        app = create_studio(workspace, device=args.device, local_paths=loopback, allowed_hosts=hosts)
+    app = make_app(args, hosts, loopback)
     family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
     # proto IPPROTO_TCP, not 0: asyncio sets TCP_NODELAY only on sockets that say they are TCP,
     # and without it every response waits ~40 ms for a delayed ACK (Nagle)
