@@ -330,3 +330,32 @@ def test_serve_opens_the_page_its_folder_asks_for(tiny_run, tmp_path, capsys):
         make_app(args(broken), None, True)
     with pytest.raises(NeuralPuppetError, match="no such run folder"):
         make_app(args(tmp_path / "missing"), None, True)
+
+
+def test_keypoints_from_the_page_are_what_evaluate_scores(client, char, tmp_path):
+    """Points saved through the page give `evaluate` the same PCK tables as the same points
+    written directly in the point-tracks format (here: the synthetic character's true points)."""
+    from neuralpuppet.cli import main
+    from neuralpuppet.data.truth import PointTracks, load_truth
+
+    _project_with_puppet(client, char, "e")
+    client.post("/api/projects/e/train", json={"steps": 8, "batch_size": 2, "search": False, "pose_augment": 0})
+    assert _wait_state(client, "e", {"done", "failed"})["state"] == "done"
+    truth = load_truth(char["frames"].parent).tracks
+    frames = {}
+    for i, f in enumerate(truth.frames):
+        frames[f] = {n: ([float(x), float(y)] if truth.visible[i, j] else [float(x), float(y), 0])
+                     for j, (n, (x, y)) in enumerate(zip(truth.names, truth.xy[i])) if np.isfinite(x)}
+    r = client.put("/api/projects/e/keypoints", json={"points": list(truth.names), "frames": frames})
+    assert r.status_code == 200, r.text
+    direct = tmp_path / "direct.json"
+    direct.write_text(json.dumps(PointTracks(truth.names, truth.frames, truth.xy, truth.visible,
+                                             (None,) * len(truth.names)).to_json()))
+    tables = []
+    for gt, out in ((client.ws / "e" / "keypoints.json", tmp_path / "a"), (direct, tmp_path / "b")):
+        assert main(["evaluate", str(client.ws / "e" / "run"), "--ground-truth", str(gt), "--out", str(out),
+                     "--no-dae", "--flow", "dis", "--quiet"]) == 0
+        sets = json.loads((out / "results.json").read_text())["correspondence"]["sets"]
+        tables.append(json.dumps({k: {s: v[s] for s in ("reference", "pairs") if s in v} for k, v in sets.items()},
+                                 sort_keys=True))
+    assert "pck@0.05" in tables[0] and tables[0] == tables[1]
