@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from neuralpuppet.cli.options import add_device_option, add_out_folder, claim_out_folder
+from neuralpuppet.cli.options import add_device_option, add_out_folder, add_run_argument, claim_out_folder
 from neuralpuppet.deform.fit_settings import add_fit_options, fit_settings
 
 
@@ -17,7 +17,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                        "(top-most part, barycentric coordinates) and carry it to B's fit. Writes correspond.png "
                        "(A | B with lines between matched points) and correspond.json; points outside the "
                        "character in A are reported as such.")
-    p.add_argument("run", type=Path, help="run folder from `neuralpuppet train`")
+    add_run_argument(p)
     p.add_argument("a", type=Path, help="frame A")
     p.add_argument("b", type=Path, help="frame B")
     p.add_argument("--points", nargs="+", required=True, metavar="X,Y", help="points of A in A's pixels")

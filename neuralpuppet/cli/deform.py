@@ -7,8 +7,15 @@ import re
 import sys
 from pathlib import Path
 
-from neuralpuppet.cli.options import (add_device_option, add_json_option, add_out_folder,
-                                      claim_out_folder, emit_json, written_files)
+from neuralpuppet.cli.options import (
+    add_device_option,
+    add_json_option,
+    add_out_folder,
+    add_run_argument,
+    claim_out_folder,
+    emit_json,
+    written_files,
+)
 
 from neuralpuppet.deform.fit_settings import add_fit_options, fit_settings
 
@@ -42,7 +49,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                        "over the latent z (Eq. 9) and, for comparison, directly over the vertices. Writes "
                        "result.png (RGBA), vertex_space.png, compare.png (original | latent | vertex space, with "
                        "arrows) and deform.json.")
-    p.add_argument("run", type=Path, help="run folder from `neuralpuppet train`")
+    add_run_argument(p)
     p.add_argument("image", type=Path, help="the frame to deform")
     p.add_argument("--drag", action="append", required=True, metavar="X,Y:X2,Y2",
                    help="move the point X,Y of the image to X2,Y2 (image pixels); repeat for several points")

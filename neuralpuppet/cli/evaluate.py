@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from neuralpuppet.cli.options import add_device_option, add_out_folder, claim_out_folder
+from neuralpuppet.cli.options import add_device_option, add_out_folder, add_run_argument, claim_out_folder
 
 from neuralpuppet.deform.fit_settings import add_fit_options
 
@@ -19,7 +19,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                        "warped by DIS and TV-L1 optical flow, a deforming autoencoder trained on the same frames), "
                        "and, with ground truth, PCK of correspondences between test-frame pairs. Writes "
                        "REPORT/report.md, a self-contained REPORT/report.html and REPORT/results.json.")
-    p.add_argument("run", type=Path, help="run folder from `neuralpuppet train`")
+    add_run_argument(p)
     p.add_argument("--frames", type=Path, default=None, help="the run's frames, if they moved since training")
     p.add_argument("--ground-truth", type=Path, default=None,
                    help="ground truth: point tracks JSON, COCO keypoints JSON, a rig's ground_truth.json (gbot or "

@@ -8,8 +8,15 @@ import sys
 import warnings
 from pathlib import Path
 
-from neuralpuppet.cli.options import (add_device_option, add_json_option, add_out_folder,
-                                      claim_out_folder, emit_json, written_files)
+from neuralpuppet.cli.options import (
+    add_device_option,
+    add_json_option,
+    add_out_folder,
+    add_run_argument,
+    claim_out_folder,
+    emit_json,
+    written_files,
+)
 
 from neuralpuppet.deform.fit_settings import add_fit_options, fit_settings
 
@@ -19,7 +26,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                        description="Fit the trained puppet of RUN to each IMAGE (v = D(E(x))): writes fit.json "
                        "(vertices in canvas and original pixels), the rendering with alpha, the generated frame "
                        "when the run has a refinement stage, a wireframe over the input, and a contact sheet.")
-    p.add_argument("run", type=Path, help="run folder from `neuralpuppet train`")
+    add_run_argument(p)
     p.add_argument("images", type=Path, nargs="+", help="frames to fit (PNG, JPEG, WebP)")
     add_out_folder(p, "output folder")
     add_fit_options(p)

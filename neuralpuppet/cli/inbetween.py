@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 
 from neuralpuppet.cli.fit import add_wild_options, refuse_wild_options
 from neuralpuppet.cli.options import (
+    add_run_argument,
     add_device_option,
     add_json_option,
     add_out_folder,
@@ -30,7 +31,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                        "decode, render and (when the run has a refinement stage) refine every frame. Writes a PNG "
                        "sequence with alpha, an animated GIF, an MP4, a sprite sheet with its JSON, a contact sheet "
                        "with each frame's nearest training frame (Figure 5), and inbetween.json.")
-    p.add_argument("run", type=Path, help="run folder from `neuralpuppet train`")
+    add_run_argument(p)
     p.add_argument("keyframes", type=Path, nargs="+", help="two or more keyframe images, in order")
     p.add_argument("--steps", type=int, default=8, help="in-between frames per pair of keyframes (default 8)")
     add_out_folder(p, "output folder")

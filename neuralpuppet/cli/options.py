@@ -15,6 +15,11 @@ def say(*parts) -> None:
 DEVICE_HELP = "torch device: cpu, cuda or cuda:N (default cpu)"
 
 
+def add_run_argument(p: argparse.ArgumentParser) -> None:
+    """The positional RUN of every command that uses a trained run."""
+    p.add_argument("run", type=Path, help="run folder from `neuralpuppet train`")
+
+
 def add_device_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cpu", help=DEVICE_HELP)
 

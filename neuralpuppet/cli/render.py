@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from neuralpuppet.cli.options import (
+    add_run_argument,
     add_device_option,
     add_json_option,
     add_out_folder,
@@ -23,7 +24,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                        "normalised vertices at --size from the puppet's layered texture atlas (PNG with alpha). "
                        "The atlas has the reference frame's resolution: that is the limit of texture detail "
                        "(edges stay sharp at any size; texture is sampled bilinearly).")
-    p.add_argument("run", type=Path, help="run folder from `neuralpuppet train`")
+    add_run_argument(p)
     p.add_argument("images", type=Path, nargs="+", help="frames to fit and render")
     p.add_argument("--size", type=int, default=1024, help="output side in pixels, 32..2048 (default 1024)")
     add_out_folder(p, "output folder")
