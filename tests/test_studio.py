@@ -359,3 +359,31 @@ def test_keypoints_from_the_page_are_what_evaluate_scores(client, char, tmp_path
         tables.append(json.dumps({k: {s: v[s] for s in ("reference", "pairs") if s in v} for k, v in sets.items()},
                                  sort_keys=True))
     assert "pck@0.05" in tables[0] and tables[0] == tables[1]
+
+
+def test_an_imported_label_map_builds_the_puppet_puppet_build_makes(client, tmp_path):
+    """gbot's label map imported on the page, saved, built: the same puppet (6 joints from the
+    parts grown under each other) as `puppet build` from the label map itself; the parts'
+    modal masks would give no joint if they were built as a mask folder."""
+    from pathlib import Path
+
+    from neuralpuppet.cli import main
+
+    gbot = Path(__file__).parent / "fixtures" / "gbot_mini"
+    order = "RightArm,RightLeg,Body,LeftLeg,Head,Chin,LeftArm"
+    client.post("/api/projects", json={"name": "gbot", "canvas_size": 128})
+    names = [f["name"] for f in client.post("/api/projects/gbot/frames/path",
+                                            json={"path": str(gbot / "frames")}).json()["frames"]]
+    client.post("/api/projects/gbot/reference", json={"frame": names.index("rest_000.png")})
+    doc = client.post("/api/projects/gbot/template/import",
+                      json={"path": str(gbot / "masks" / "rest_000.png"), "order": order}).json()
+    assert [q["name"] for q in doc["parts"]] == order.split(",")
+    assert client.post("/api/projects/gbot/template", json={"parts": doc["parts"]}).status_code == 200
+    built = client.post("/api/projects/gbot/puppet", json={}).json()
+    assert len(built["info"]["joints"]) == 6 and "labels.png" in (client.ws / "gbot" / "template" / "BUILD.txt").read_text()
+    out = tmp_path / "cli"
+    assert main(["puppet", "build", "--image", str(gbot / "frames" / "rest_000.png"), "--parts",
+                 str(gbot / "masks" / "rest_000.png"), "--order", order, "--out", str(out)]) == 0
+    a = json.loads((client.ws / "gbot" / "puppet" / "puppet.json").read_text())
+    b = json.loads((out / "puppet.json").read_text())
+    assert a["vertices"] == b["vertices"] and a["faces"] == b["faces"] and a["joints"] == b["joints"]

@@ -313,11 +313,13 @@ class Studio:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             source = read_parts(masks, self.reference_path(p))
+            if self.modal(source):  # no part painted under another: what a label map holds
+                source = read_parts(p.template / "labels.png", self.reference_path(p))
             joints = read_joints_file(joints_file) if joints_file.is_file() else None
             puppet = build_puppet(source, settings, joints)
         with atomic_dir(p.puppet_dir, force=True) as tmp:
             save_puppet(puppet, tmp)
-        self._write_build_txt(p, target_vertices)
+        self._write_build_txt(p, target_vertices, "labels.png" if source.modal else "masks")
         info = describe(puppet)
         info["warnings"] = sorted({str(w.message) for w in caught} | set(info.get("warnings", [])))
         return {"info": info, "mesh": {"vertices": np.round(puppet.vertices, 2).tolist(),
@@ -325,9 +327,20 @@ class Studio:
                                        "vertex_part": np.asarray(puppet.vertex_part).tolist()},
                 "joints_file": read_json(joints_file) if joints_file.is_file() else None}
 
-    def _write_build_txt(self, p: Project, target_vertices: int | None) -> None:
+    @staticmethod
+    def modal(source) -> bool:
+        """True when no two parts overlap: the template is then a label map (an imported one, or
+        parts painted edge to edge), and is built as one, so that the builder grows each part
+        a little under the parts in front of it (the hinge overlaps) and joins a part that
+        those parts cut in pieces, as ``puppet build`` does with a label map."""
+        if len(source.parts) < 2:
+            return False
+        count = sum(layer.mask.astype(np.uint8) for layer in source.parts)
+        return int(count.max()) <= 1
+
+    def _write_build_txt(self, p: Project, target_vertices: int | None, parts: str = "masks") -> None:
         t = p.template
-        cmd = (f'neuralpuppet puppet build --image "{t / "reference.png"}" --parts "{t / "masks"}" '
+        cmd = (f'neuralpuppet puppet build --image "{t / "reference.png"}" --parts "{t / parts}" '
                f'--canvas-size {p.canvas_size} --out "{p.puppet_dir}" --force')
         if (t / "joints.json").is_file():
             cmd += f' --joints "{t / "joints.json"}"'
