@@ -16,8 +16,7 @@ import signal
 import subprocess
 import sys
 import threading
-import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from neuralpuppet.errors import InputError
@@ -47,7 +46,6 @@ class TrainingJob:
     log: Path
     resume: bool = False
     process: subprocess.Popen | None = None
-    started: float = field(default_factory=time.time)
     stop_asked: bool = False
 
     def start(self) -> None:
@@ -176,20 +174,21 @@ class JobRunner:
             job.kill()
 
 
+def _base_command(run_dir: Path, stage: str, refine_steps: int | None, preview_seconds: float) -> list[str]:
+    cmd = [sys.executable, "-m", "neuralpuppet", "train", "--out", str(run_dir), "--quiet",
+           "--preview-seconds", f"{preview_seconds:g}", "--stage", stage]
+    return cmd + (["--refine-steps", str(refine_steps)] if refine_steps is not None else [])
+
+
 def train_command(frames: str, puppet: Path, run_dir: Path, *, steps: int, size: int, batch_size: int,
                   sheet_grid: str | None = None, search: bool = True, pose_augment: int | None = None,
-                  stage: str = "deform", refine_steps: int | None = None, resume: bool = False,
+                  stage: str = "deform", refine_steps: int | None = None,
                   preview_seconds: float = PREVIEW_SECONDS) -> list[str]:
-    """The ``neuralpuppet train`` command line of a job (the same a user would type).
+    """The ``neuralpuppet train`` command line of a new job (the same a user would type).
 
     ``stage`` "all" adds the refinement stage after the deformation stage (``refine_steps``
     generator steps; default train's)."""
-    cmd = [sys.executable, "-m", "neuralpuppet", "train", "--out", str(run_dir), "--quiet",
-           "--preview-seconds", f"{preview_seconds:g}", "--stage", stage]
-    if refine_steps is not None:
-        cmd += ["--refine-steps", str(refine_steps)]
-    if resume:
-        return cmd + ["--resume"]
+    cmd = _base_command(run_dir, stage, refine_steps, preview_seconds)
     cmd += ["--frames", str(frames), "--puppet", str(puppet), "--steps", str(steps), "--size", str(size),
             "--batch-size", str(batch_size)]
     if sheet_grid:
@@ -199,3 +198,9 @@ def train_command(frames: str, puppet: Path, run_dir: Path, *, steps: int, size:
     if pose_augment is not None:
         cmd += ["--pose-augment", str(pose_augment)]
     return cmd
+
+
+def resume_command(run_dir: Path, *, stage: str = "deform", refine_steps: int | None = None,
+                   preview_seconds: float = PREVIEW_SECONDS) -> list[str]:
+    """``neuralpuppet train --resume`` of a stopped run (its saved settings apply)."""
+    return _base_command(run_dir, stage, refine_steps, preview_seconds) + ["--resume"]

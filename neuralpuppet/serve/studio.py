@@ -42,6 +42,7 @@ from fastapi import FastAPI, HTTPException, Request
 from fastapi.responses import FileResponse, RedirectResponse, Response
 from pydantic import BaseModel, Field
 
+from neuralpuppet.data.canvas import _as_rgba
 from neuralpuppet.errors import InputError
 from neuralpuppet.serve.app import STATIC_DIR
 from neuralpuppet.serve.http import (LOOPBACK_HOSTS, MAX_JSON_BYTES, decode_upload, header_name, install_common,
@@ -49,7 +50,8 @@ from neuralpuppet.serve.http import (LOOPBACK_HOSTS, MAX_JSON_BYTES, decode_uplo
 from neuralpuppet.serve.http import json_response as _json
 from neuralpuppet.serve.http import png as _png
 from neuralpuppet.serve.http import safe_label as _safe_label
-from neuralpuppet.serve.jobs import JobBusy, JobRunner, TrainingJob, preview_path, read_progress, train_command
+from neuralpuppet.serve.jobs import (JobBusy, JobRunner, TrainingJob, preview_path, read_progress, resume_command,
+                                     train_command)
 from neuralpuppet.utils import run_folder
 from neuralpuppet.utils.io import atomic_dir, atomic_path, read_json, write_json
 
@@ -184,9 +186,10 @@ def _mask_png(mask: np.ndarray) -> bytes:
 
 
 def _parse_canvas(size: int) -> int:
-    if size < 32 or size > 512 or size & (size - 1):
-        raise InputError(f"canvas size must be a power of two from 32 to 512, got {size}")
-    return size
+    """The training canvas, checked by the deformation network's own rule (DeformConfig)."""
+    from neuralpuppet.deform.model import DeformConfig
+
+    return DeformConfig(canvas_size=size).canvas_size
 
 
 class Studio:
@@ -580,10 +583,8 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
         if p.doc.get("reference") not in (None, fs.names[body.frame]) and (p.template / "masks").is_dir():
             shutil.rmtree(p.template / "masks")  # masks of another frame do not fit this one
         p.template.mkdir(parents=True, exist_ok=True)
-        rgba = raw[body.frame] if raw[body.frame].shape[2] == 4 else np.dstack(
-            [raw[body.frame], np.full(raw[body.frame].shape[:2], 255, np.uint8)])
         with atomic_path(p.template / "reference.png") as t:
-            t.write_bytes(_png(rgba))
+            t.write_bytes(_png(_as_rgba(raw[body.frame])))
         p.doc["reference"] = fs.names[body.frame]
         p.save()
         return st.frames_doc(p)
@@ -608,7 +609,7 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
             arr = decode_upload(_data_url_bytes(q.mask, f"part {n}"))
             if arr.shape[:2] != (H, W):
                 raise InputError(f"part {n}: mask of {arr.shape[1]} x {arr.shape[0]} px, the reference is {W} x {H}")
-            m = _mask_from_image(arr if arr.shape[2] == 4 else np.dstack([arr, np.full((H, W), 255, np.uint8)]))
+            m = _mask_from_image(_as_rgba(arr))
             if not m.any():
                 raise InputError(f"part {n}: nothing painted (an empty mask)")
             masks.append(m)
@@ -735,8 +736,7 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
         if not is_run(p.run_dir):
             raise HTTPException(409, "no stopped run to resume: start training first")
         asked = p.doc.get("train", {})
-        cmd = train_command(str(p.source), p.puppet_dir, p.run_dir, steps=0, size=p.canvas_size, batch_size=1,
-                            stage=asked.get("stage", "deform"), refine_steps=asked.get("refine_steps"), resume=True)
+        cmd = resume_command(p.run_dir, stage=asked.get("stage", "deform"), refine_steps=asked.get("refine_steps"))
         return start_job(TrainingJob(p.name, p.run_dir, cmd, p.folder / LOG_FILE, resume=True))
 
     @app.post("/api/projects/{name}/train/stop")
@@ -780,7 +780,8 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
         if len(set(names)) != len(names) or any(not n for n in names):
             raise InputError("point names must be unique and not empty")
         sizes = {Path(n).name: (r.shape[1], r.shape[0]) for n, r in zip(fs.names, raw)}
-        frames = sorted(body.frames, key=lambda f: fs.names.index(f) if f in fs.names else 1 << 30)
+        order = {n: i for i, n in enumerate(fs.names)}
+        frames = sorted(body.frames, key=lambda f: order.get(f, len(order)))
         xy = np.full((len(frames), len(names), 2), np.nan)
         vis = np.zeros((len(frames), len(names)), bool)
         for i, f in enumerate(frames):
@@ -809,8 +810,9 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
 def _write_label_map(template: Path, names: list[str], masks: list[np.ndarray]) -> None:
     """``order.txt`` (back to front) and the visible parts as a label map, ``labels.png`` (label
     k + 1 = the k-th part, 0 background, the front-most part where parts overlap) with its
-    sidecar ``labels.json``, for tools that take one; the amodal masks stay the source of the
-    puppet (``BUILD.txt``), since a label map cannot hold what lies under another part."""
+    sidecar ``labels.json``. The puppet is built from it when no two parts overlap
+    (:meth:`Studio.modal`), else from the amodal masks, since a label map cannot hold what lies
+    under another part; ``BUILD.txt`` names the one used."""
     labels = np.zeros(masks[0].shape, np.uint8 if len(masks) < 255 else np.uint16)
     for k, m in enumerate(masks):  # back to front: the front-most wins
         labels[m] = k + 1
