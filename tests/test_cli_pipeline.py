@@ -101,3 +101,4 @@ def test_stage_all_resume_continues_the_refinement_stage(tiny_run, tmp_path):
     assert [h["l1"] for h in history[:2]] == [h["l1"] for h in first]
     assert (run / "checkpoint.pt").read_bytes() == deform_before
     assert json.loads((run / "refine" / "progress.json").read_text())["state"] == "done"
+    assert json.loads((run / "progress.json").read_text())["state"] == "done"  # the finished stage too

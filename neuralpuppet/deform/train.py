@@ -440,7 +440,8 @@ def train_deformation(
         log.note(f"note: limb search skipped at step(s) {', '.join(map(str, skipped))}: fewer than "
                  f"{train_config.search_min_steps} steps before it (train longer, or --search-at none)")
     release_step = train_config.release_step()
-    write_progress(run_dir, "deform", "running", start, train_config.steps, prior_seconds, history)
+    write_progress(run_dir, "deform", "done" if start >= train_config.steps else "running", start,
+                   train_config.steps, prior_seconds, history)  # a resumed run that has finished stays done
     last_preview = time.perf_counter()
 
     with stop_between_steps() as stop, contextlib.closing(log):
