@@ -14,6 +14,7 @@ import numpy as np
 
 from neuralpuppet.data.readers import ALPHA_THRESHOLD
 from neuralpuppet.errors import InputError
+from neuralpuppet.utils.images import cv2_affine, premultiply, unpremultiply
 
 #: when a frame has no alpha: max channel difference to the background counted as foreground
 ESTIMATE_THRESHOLD = 32
@@ -57,6 +58,11 @@ class CanvasTransform:
         s = self.scale
         return np.array([[s, 0.0, self.offset[0]], [0.0, s, self.offset[1]]])
 
+    def inverse_matrix(self) -> np.ndarray:
+        """(2, 3) float64 affine matrix of :meth:`to_original` (continuous pixel coordinates)."""
+        s, (ox, oy) = self.scale, self.offset
+        return np.array([[1.0 / s, 0.0, -ox / s], [0.0, 1.0 / s, -oy / s]])
+
     def to_dict(self) -> dict:
         return {"scale": float(self.scale), "offset": [float(self.offset[0]), float(self.offset[1])],
                 "canvas_size": int(self.canvas_size)}
@@ -82,7 +88,7 @@ class CanvasTransform:
         """
         rgba = _as_rgba(image)
         premult = _warp_premultiplied(rgba, self)  # (S, S, 4) float32, premultiplied, [0, 1]
-        return _unpremultiply(premult)
+        return unpremultiply(premult)
 
 
 def fit_transform(boxes_or_sizes: np.ndarray | Sequence, canvas_size: int, margin: float = 0.05) -> CanvasTransform:
@@ -152,16 +158,9 @@ def _as_rgba(image: np.ndarray) -> np.ndarray:
     return a
 
 
-def _index_matrix(scale: float, offset: tuple[float, float]) -> np.ndarray:
-    """The continuous-coordinate map p' = s p + o in pixel-index coordinates (for cv2)."""
-    t = 0.5 * scale - 0.5
-    return np.array([[scale, 0.0, offset[0] + t], [0.0, scale, offset[1] + t]], dtype=np.float64)
-
-
 def _warp_premultiplied(rgba: np.ndarray, transform: CanvasTransform) -> np.ndarray:
     """(H, W, 4) uint8 RGBA -> (S, S, 4) float32 premultiplied RGBA in [0, 1] on the canvas."""
-    img = rgba.astype(np.float32) / 255.0
-    img[..., :3] *= img[..., 3:4]
+    img = premultiply(rgba)
     scale, offset = transform.scale, transform.offset
     # halve exactly (area filter) while shrinking by more than 2x: no aliasing
     while scale < 0.5 and min(img.shape[:2]) >= 2:
@@ -170,16 +169,9 @@ def _warp_premultiplied(rgba: np.ndarray, transform: CanvasTransform) -> np.ndar
         img = cv2.resize(img, ((W + 1) // 2, (H + 1) // 2), interpolation=cv2.INTER_AREA)
         scale *= 2.0
     S = transform.canvas_size
-    M = _index_matrix(scale, offset)
+    M = cv2_affine(np.array([[scale, 0.0, offset[0]], [0.0, scale, offset[1]]]))
     out = cv2.warpAffine(img, M, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     return out.reshape(S, S, 4)
-
-
-def _unpremultiply(premult: np.ndarray) -> np.ndarray:
-    a = premult[..., 3:4]
-    rgb = np.where(a > 1e-6, premult[..., :3] / np.maximum(a, 1e-6), 0.0)
-    out = np.concatenate([rgb, a], axis=2)
-    return np.clip(np.rint(out * 255.0), 0, 255).astype(np.uint8)
 
 
 def _composite(premult: np.ndarray, background: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

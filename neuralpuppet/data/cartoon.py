@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from neuralpuppet.puppet.model import Puppet
+from neuralpuppet.utils.images import unpremultiply
 
 PART_NAMES = ("leg_l", "leg_r", "body", "arm_l", "arm_r", "head")
 
@@ -220,10 +221,7 @@ def _with_reference(puppet: Puppet) -> Puppet:
     with torch.no_grad():
         out = PuppetRenderer(puppet, dtype=torch.float64)(
             torch.as_tensor(puppet.normalized_vertices()[None]), (H, W), background=None)
-    rgba = out.rgba[0].permute(1, 2, 0).numpy().copy()
-    a = rgba[..., 3:]
-    rgb = np.where(a > 0, rgba[..., :3] / np.maximum(a, 1e-12), 0.0)  # un-premultiply for the file
-    ref = np.round(np.concatenate([rgb, a], -1).clip(0, 1) * 255).astype(np.uint8)
+    ref = unpremultiply(out.rgba[0].permute(1, 2, 0).numpy(), eps=1e-12)  # straight alpha for the file
     return Puppet(part_names=puppet.part_names, vertices=puppet.vertices, faces=puppet.faces, uvs=puppet.uvs,
                   vertex_part=puppet.vertex_part, joints=puppet.joints, atlas=puppet.atlas, reference=ref,
                   image_size=puppet.image_size, meta=puppet.meta)

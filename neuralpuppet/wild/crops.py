@@ -29,6 +29,7 @@ import numpy as np
 
 from neuralpuppet.data.frames import CanvasTransform
 from neuralpuppet.errors import InputError
+from neuralpuppet.utils.images import cv2_affine
 
 TRACKERS = ("csrt", "mil", "kcf")
 ON_LOST = ("stop", "last")
@@ -251,12 +252,6 @@ def crop_frame(frame: np.ndarray, transform: CanvasTransform, background=(0, 0, 
     return np.clip(np.rint(out * 255.0), 0, 255).astype(np.uint8)
 
 
-def _inverse_index_matrix(t: CanvasTransform) -> np.ndarray:
-    """cv2 matrix (pixel-index coordinates) of canvas -> original, ``to_original``."""
-    s, (ox, oy) = t.scale, t.offset
-    return np.array([[1 / s, 0.0, (0.5 - ox) / s - 0.5], [0.0, 1 / s, (0.5 - oy) / s - 0.5]], np.float64)
-
-
 def composite_into(frame: np.ndarray, rgba: np.ndarray, transform: CanvasTransform) -> np.ndarray:
     """Paste a canvas image back into its original frame.
 
@@ -273,7 +268,7 @@ def composite_into(frame: np.ndarray, rgba: np.ndarray, transform: CanvasTransfo
     if rgba.ndim == 3 and rgba.shape[2] == 3:
         rgba = np.concatenate([rgba, np.ones_like(rgba[..., :1])], axis=2)
     H, W = frame.shape[:2]
-    warped = cv2.warpAffine(rgba, _inverse_index_matrix(transform), (W, H), flags=cv2.INTER_LINEAR,
+    warped = cv2.warpAffine(rgba, cv2_affine(transform.inverse_matrix()), (W, H), flags=cv2.INTER_LINEAR,
                             borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0, 0))
     base = frame[..., :3].astype(np.float32) / 255.0
     out = warped[..., :3] + base * (1.0 - warped[..., 3:])
@@ -364,7 +359,7 @@ def remove_character(frame: np.ndarray, coverage: np.ndarray, transform: CanvasT
         (H, W, 3) uint8.
     """
     H, W = frame.shape[:2]
-    cov = cv2.warpAffine(np.asarray(coverage, np.float32), _inverse_index_matrix(transform), (W, H),
+    cov = cv2.warpAffine(np.asarray(coverage, np.float32), cv2_affine(transform.inverse_matrix()), (W, H),
                          flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     hole = (cov > 0.05).astype(np.uint8)
     if grow_px > 0:

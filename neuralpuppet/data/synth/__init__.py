@@ -42,10 +42,11 @@ from neuralpuppet.data.synth.design import (ANKLE_L, ARM_W, EAR_L, ELBOW_L, FORE
                                             LEG_W, PART_NAMES, SHOULDER_L, SKELETON, SUPERSAMPLE, TAIL, TAIL_W,
                                             TORSO_AX, TORSO_C, WRIST_L, _HINGE_KEYPOINTS, _IDX, _KEYPOINTS,
                                             _PALETTES, _mirror)
-from neuralpuppet.data.synth.draw import _draw_part, _Layer, _unpremultiply
+from neuralpuppet.data.synth.draw import _draw_part, _Layer
 from neuralpuppet.data.synth.pose import _compose_affines, _pose_effects, _poses
-from neuralpuppet.data.synth.render import _premult, _render_one, render_parts  # noqa: F401 (render_parts: API)
+from neuralpuppet.data.synth.render import _render_one, render_parts  # noqa: F401 (render_parts: API)
 from neuralpuppet.errors import InputError
+from neuralpuppet.utils.images import premultiply, unpremultiply
 from neuralpuppet.utils.io import atomic_dir, read_image, read_json, write_image, write_json
 
 if TYPE_CHECKING:
@@ -288,7 +289,7 @@ def synthesize(config: SynthConfig | None = None) -> SynthCharacter:
     def pm(name, osc, face):
         key = (name, float(osc), face if name == "head" else "open")
         if key not in pm_cache:
-            pm_cache[key] = _premult(sprite(name, osc, face))
+            pm_cache[key] = premultiply(sprite(name, osc, face))
         return pm_cache[key]
 
     char = np.empty((N, S, S, 4), np.float32)
@@ -312,8 +313,8 @@ def synthesize(config: SynthConfig | None = None) -> SynthCharacter:
     alpha = np.clip(np.rint(a[..., 0] * 255.0), 0, 255).astype(np.uint8)
 
     # reference and ground truth
-    ref_acc, _ = _render_one([_premult(s) for s in rest], np.tile(np.eye(2, 3), (K, 1, 1)), S)
-    reference = _unpremultiply(ref_acc)
+    ref_acc, _ = _render_one([premultiply(s) for s in rest], np.tile(np.eye(2, 3), (K, 1, 1)), S)
+    reference = unpremultiply(ref_acc)
     kp_names, kp_parts, kp_rest = [], [], []
     for name, part, p in _KEYPOINTS:
         kp_names.append(name)
@@ -343,7 +344,7 @@ def synthesize(config: SynthConfig | None = None) -> SynthCharacter:
     return SynthCharacter(
         config=cfg, part_names=PART_NAMES, parents=tuple((_IDX[p] if p else -1) for _, p in SKELETON),
         hinges=hinges, reference=reference, sprites=rest, part_masks=rest[..., 3] >= 128,
-        frames=frames, alpha=alpha, character=_unpremultiply(char), labels=labels, affines=affines, keypoint_names=tuple(kp_names),
+        frames=frames, alpha=alpha, character=unpremultiply(char), labels=labels, affines=affines, keypoint_names=tuple(kp_names),
         keypoint_parts=kp_parts, keypoints_rest=kp_rest, keypoints=keypoints, keypoint_visible=visible,
         motions=tuple(motions), frame_info=info)
 

@@ -12,6 +12,7 @@ from neuralpuppet.data.synth.design import (ANKLE_L, ARM_W, BOOT, CHEEK, EAR_INN
                                             HEAD_AX, HEAD_C, HIP_L, LEG_W, OUTLINE, SHOULDER_L, SUPERSAMPLE, TAIL,
                                             TAIL_W, TORSO_AX, TORSO_C, WRIST_L, _mirror)
 from neuralpuppet.errors import InputError
+from neuralpuppet.utils.images import unpremultiply
 
 
 
@@ -87,17 +88,7 @@ class _Layer:
         """(S, S, 4) uint8 straight RGBA, area-downsampled."""
         premult = np.concatenate([self.rgb * self.alpha[..., None], self.alpha[..., None]], axis=2)
         small = cv2.resize(premult, (size, size), interpolation=cv2.INTER_AREA)
-        return _unpremultiply(small)
-
-
-def _unpremultiply(premult: np.ndarray) -> np.ndarray:
-    """(..., 4) float32 premultiplied RGBA in [0, 1] -> (..., 4) uint8 straight RGBA."""
-    out = np.empty(premult.shape, np.float32)
-    a = premult[..., 3:4]
-    np.multiply(premult[..., :3], 255.0 / np.maximum(a, 1e-6), out=out[..., :3])  # ~0 where a ~ 0
-    np.multiply(a, 255.0, out=out[..., 3:4])
-    np.clip(out, 0, 255, out=out)
-    return np.rint(out, out=out).astype(np.uint8)
+        return unpremultiply(small)
 
 
 def _mix(c1, c2, t):

@@ -8,27 +8,14 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from neuralpuppet.data.synth.draw import _unpremultiply
 from neuralpuppet.errors import InputError
+from neuralpuppet.utils.images import cv2_affine, premultiply, unpremultiply
 
 
 
 # ---------------------------------------------------------------------------------------------
 # rendering
 # ---------------------------------------------------------------------------------------------
-def _premult(sprite: np.ndarray) -> np.ndarray:
-    f = sprite.astype(np.float32) / 255.0
-    f[..., :3] *= f[..., 3:4]
-    return f
-
-
-def _index_matrix(A: np.ndarray) -> np.ndarray:
-    """A 2x3 map of continuous pixel coordinates, as the cv2 map of pixel indices."""
-    M = A.astype(np.float64).copy()
-    M[:, 2] = A[:, :2] @ np.array([0.5, 0.5]) + A[:, 2] - 0.5
-    return M
-
-
 def _render_one(premult_sprites, A: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
     """Warp K premultiplied sprites by A (K, 2, 3), back to front.
 
@@ -39,7 +26,7 @@ def _render_one(premult_sprites, A: np.ndarray, size: int) -> tuple[np.ndarray, 
     acc = np.zeros((S, S, 4), np.float32)
     labels = np.zeros((S, S), np.uint8)
     for k, spr in enumerate(premult_sprites):
-        w = cv2.warpAffine(spr, _index_matrix(A[k]), (S, S), flags=cv2.INTER_LINEAR,
+        w = cv2.warpAffine(spr, cv2_affine(A[k]), (S, S), flags=cv2.INTER_LINEAR,
                            borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         a = w[..., 3:4]
         acc *= 1.0 - a
@@ -68,10 +55,10 @@ def render_parts(sprites: np.ndarray, affines: np.ndarray) -> tuple[np.ndarray, 
     if A.shape[1:] != (len(sprites), 2, 3):
         raise InputError(f"render_parts: affines must be (N, {len(sprites)}, 2, 3), got {A.shape}")
     S = sprites.shape[1]
-    pm = [_premult(s) for s in sprites]
+    pm = [premultiply(s) for s in sprites]
     rgba = np.empty((len(A), S, S, 4), np.uint8)
     labels = np.empty((len(A), S, S), np.uint8)
     for n in range(len(A)):
         acc, labels[n] = _render_one(pm, A[n], S)
-        rgba[n] = _unpremultiply(acc)
+        rgba[n] = unpremultiply(acc)
     return rgba, labels
