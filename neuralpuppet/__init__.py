@@ -4,7 +4,8 @@ Layers, bottom to top (a module imports only from its own layer or those below i
 ``tests/test_layers.py`` checks this and that no two modules import each other):
 
 - ``errors``    the exception types every message of the tool is raised as
-- ``utils``     atomic writes, image and checkpoint reading with one-line errors, signals
+- ``utils``     atomic writes, image and checkpoint reading with one-line errors, the run folder,
+                pixel conversions and picture colours (``utils.images``), the stage log, signals
 - ``geometry``  polygons, triangulation, mesh quality, point location (no torch models, no I/O)
 - ``puppet``    the layered deformable puppet (paper section 3.1): build, save, load, show
 - ``render``    the differentiable layered-mesh renderer R(V, F, I_uv)
@@ -17,7 +18,7 @@ Layers, bottom to top (a module imports only from its own layer or those below i
 - ``apps``      in-betweening, constrained deformation, correspondence, high resolution, export (section 4)
 - ``eval``      the paper's evaluation: Table 1 and 2, the flow and DAE baselines, reports
 - ``serve``     the local web pages: the start screen (frames in, painted template, training
-                jobs, keypoints) and the posing page over a run
+                jobs, keypoints) and the posing page over a run (through ``pipeline`` and ``apps``)
 - ``cli``       the command line; nothing imports it
 """
 

@@ -9,11 +9,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 
-from neuralpuppet.data.frames import to_tensor
+from neuralpuppet.data.frames import FrameSet, to_tensor
 from neuralpuppet.data.split import read_manifest
-from neuralpuppet.deform.fit import FitSettings, fit_frames
+from neuralpuppet.deform.fit import FitResult, FitSettings, fit_frames
 from neuralpuppet.deform.stage import DeformationModel, load_deformation_model
 from neuralpuppet.utils.run_folder import CHECKPOINT, REFINE_DIR
 
@@ -79,6 +80,20 @@ class PipelineOutput:
     generated: torch.Tensor | None
 
 
+@dataclass
+class RunFrames:
+    """The run's own frames, as its manifest records them.
+
+    frameset: the frames on the run's canvas; images (N, 3, S, S) and masks (N, 1, S, S) float
+    in [0, 1] on the model's device; train: (n,) int64 indices of the training frames.
+    """
+
+    frameset: FrameSet
+    images: torch.Tensor
+    masks: torch.Tensor
+    train: np.ndarray
+
+
 class Pipeline:
     """A trained run: the deformation model and, when trained, the refinement generator."""
 
@@ -90,6 +105,25 @@ class Pipeline:
             from neuralpuppet.refine.train import load_generator
 
             self.generator = load_generator(self.run_dir / REFINE_DIR, device)
+
+    def run_frames(self) -> RunFrames:
+        """Read the run's frames again from its manifest (InputError if they are gone or moved)."""
+        from neuralpuppet.errors import InputError
+
+        manifest = read_manifest(self.run_dir)
+        fs = manifest.load_frames()
+        S = self.model.canvas_size
+        if fs.canvas_size != S:
+            raise InputError(f"the run's frames are on a {fs.canvas_size} canvas, the model on {S}")
+        images, masks = to_tensor(fs, device=self.model.device)
+        return RunFrames(fs, images, masks, np.asarray(manifest.train, np.int64))
+
+    def fit(self, images: torch.Tensor, masks: torch.Tensor | None = None,
+            settings: FitSettings | None = None) -> FitResult:
+        """The puppet fitted to (B, 3, S, S) frames: vertices and latent codes (``settings``:
+        default :data:`~neuralpuppet.deform.fit.DEFAULT_FIT`)."""
+        m = None if masks is None else masks.to(self.model.device)
+        return fit_frames(self.model, images.to(self.model.device), m, settings=settings)
 
     def from_vertices(self, vertices: torch.Tensor) -> PipelineOutput:
         with torch.no_grad():
@@ -104,6 +138,4 @@ class Pipeline:
     def __call__(self, images: torch.Tensor, masks: torch.Tensor | None = None,
                  fit: FitSettings | None = None) -> PipelineOutput:
         """Fit (``fit``: default :data:`~neuralpuppet.deform.fit.DEFAULT_FIT`), render and refine."""
-        m = None if masks is None else masks.to(self.model.device)
-        out = fit_frames(self.model, images.to(self.model.device), m, settings=fit)
-        return self.from_vertices(out.vertices)
+        return self.from_vertices(self.fit(images, masks, fit).vertices)

@@ -10,30 +10,7 @@ import cv2
 import numpy as np
 
 from neuralpuppet.puppet.model import Puppet
-
-_PALETTE = np.array(
-    [
-        (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
-        (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207),
-    ],
-    dtype=np.uint8,
-)  # matplotlib tab10, RGB
-
-
-def part_colours(n: int) -> np.ndarray:
-    """(n, 3) uint8 RGB colour of each part (tab10, repeating with a brightness shift)."""
-    k = np.arange(n)
-    base = _PALETTE[k % len(_PALETTE)].astype(np.float64)
-    shade = 1.0 - 0.25 * ((k // len(_PALETTE)) % 3)
-    return np.clip(base * shade[:, None], 0, 255).astype(np.uint8)
-
-
-def checkerboard(h: int, w: int, cell: int = 8) -> np.ndarray:
-    """(h, w, 3) uint8 light grey checkerboard, to show transparency."""
-    yy, xx = np.mgrid[0:h, 0:w]
-    c = ((yy // cell + xx // cell) % 2).astype(np.uint8)
-    return np.repeat((200 + 40 * c)[..., None], 3, axis=2).astype(np.uint8)
-
+from neuralpuppet.utils.images import checkerboard, part_colours  # noqa: F401 (checkerboard: API)
 
 def _flatten(image: np.ndarray) -> np.ndarray:
     """(H, W, 3|4) uint8 -> (H, W, 3) uint8, RGBA composited over a checkerboard."""

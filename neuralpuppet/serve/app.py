@@ -175,16 +175,8 @@ class Server:
         self.frames_error = None
         self.train = np.zeros(0, np.int64)
         try:
-            from neuralpuppet.data.frames import to_tensor
-            from neuralpuppet.data.split import read_manifest
-
-            manifest = read_manifest(self.run_dir)
-            fs = manifest.load_frames()
-            if fs.canvas_size != self.S:
-                raise InputError(f"the run's frames are on a {fs.canvas_size} canvas, the model on {self.S}")
-            self.frames = fs
-            self.images, self.masks = to_tensor(fs, device=self.model.device)
-            self.train = np.asarray(manifest.train, np.int64)
+            own = self.pipe.run_frames()
+            self.frames, self.images, self.masks, self.train = own.frameset, own.images, own.masks, own.train
         except NeuralPuppetError as exc:  # uploads still work; the page says why there are no frames
             self.frames_error = str(exc)
 
@@ -225,9 +217,7 @@ class Server:
         return to_uint8(self.pipe.from_vertices(vertices).generated)[0]
 
     def new_session(self, name: str, frame: int | None, image: torch.Tensor, mask: torch.Tensor) -> Session:
-        from neuralpuppet.deform.fit import fit_frames
-
-        fit = fit_frames(self.model, image, mask)
+        fit = self.pipe.fit(image, mask)
         sid = uuid.uuid4().hex[:12]
         s = Session(sid, name, frame, image, mask, fit.z, fit.vertices, fit.z.clone(), fit.vertices.clone())
         self.sessions.put(sid, s)
@@ -322,7 +312,7 @@ def _run_routes(app: FastAPI, srv: Server, max_upload_bytes: int, title: str | N
     @app.get("/api/info")
     def info():
         from neuralpuppet.apps.export import ffmpeg_available
-        from neuralpuppet.puppet.show import part_colours
+        from neuralpuppet.utils.images import part_colours
 
         pz = model.puppet
         frames = []

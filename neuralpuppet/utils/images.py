@@ -1,7 +1,11 @@
-"""Pixels between torch and files: float images in [0, 1] to 8-bit arrays, one rounding rule.
+"""Pixels between torch, OpenCV and files: the one home of image conversions.
 
-Every command, preview and export that turns a rendering into an image file goes through
-:func:`to_uint8` (round half up, clamped), so the same rendering gives the same bytes everywhere.
+- :func:`to_uint8`: float images in [0, 1] to 8-bit arrays, one rounding rule (round half up,
+  clamped); every command, preview and export that turns a rendering into an image file goes
+  through it, so the same rendering gives the same bytes everywhere.
+- :func:`premultiply` / :func:`unpremultiply`: straight and premultiplied alpha.
+- :func:`cv2_affine`: a map of continuous pixel coordinates as OpenCV's matrix.
+- :func:`part_colours`, :func:`checkerboard`: the colours pictures give parts and transparency.
 """
 
 from __future__ import annotations
@@ -49,3 +53,27 @@ def cv2_affine(A: np.ndarray) -> np.ndarray:
     M = A.copy()
     M[:, 2] = A[:, :2] @ np.array([0.5, 0.5]) + A[:, 2] - 0.5
     return M
+
+
+_PALETTE = np.array(
+    [
+        (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
+        (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207),
+    ],
+    dtype=np.uint8,
+)  # matplotlib tab10, RGB
+
+
+def part_colours(n: int) -> np.ndarray:
+    """(n, 3) uint8 RGB colour of each part (tab10, repeating with a brightness shift)."""
+    k = np.arange(n)
+    base = _PALETTE[k % len(_PALETTE)].astype(np.float64)
+    shade = 1.0 - 0.25 * ((k // len(_PALETTE)) % 3)
+    return np.clip(base * shade[:, None], 0, 255).astype(np.uint8)
+
+
+def checkerboard(h: int, w: int, cell: int = 8) -> np.ndarray:
+    """(h, w, 3) uint8 light grey checkerboard, to show transparency."""
+    yy, xx = np.mgrid[0:h, 0:w]
+    c = ((yy // cell + xx // cell) % 2).astype(np.uint8)
+    return np.repeat((200 + 40 * c)[..., None], 3, axis=2).astype(np.uint8)
