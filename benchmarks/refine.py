@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from neuralpuppet.data.contact import contact_sheet
+from neuralpuppet.utils.images import contact_sheet
 from neuralpuppet.data.frames import load_frames, to_tensor
 from neuralpuppet.data.split import read_manifest
 from neuralpuppet.data.synth import SynthConfig, parse_effects, synthesize, write_character

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from neuralpuppet.data.contact import contact_sheet
+from neuralpuppet.utils.images import contact_sheet
 from neuralpuppet.data.frames import CanvasTransform, FrameSet, to_tensor
 from neuralpuppet.data.split import read_manifest, split_indices
 from neuralpuppet.data.synth import SynthConfig, synth_frameset, synthesize

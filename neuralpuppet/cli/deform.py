@@ -93,7 +93,7 @@ def run(args) -> int:
                                              vertex_space_deformation)
     from neuralpuppet.apps.export import straight_rgba
     from neuralpuppet.apps.images import load_run_image, upscale_factor
-    from neuralpuppet.data.contact import contact_sheet
+    from neuralpuppet.utils.images import contact_sheet
     from neuralpuppet.utils.images import to_uint8
     from neuralpuppet.errors import InputError
     from neuralpuppet.deform.fit import fit_frames

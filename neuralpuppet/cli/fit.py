@@ -63,7 +63,7 @@ def run(args) -> int:
     import numpy as np
     import torch
 
-    from neuralpuppet.data.contact import contact_sheet
+    from neuralpuppet.utils.images import contact_sheet
     from neuralpuppet.data.frames import FrameWarning, load_frames, to_tensor
     from neuralpuppet.deform.preview import fit_panels
     from neuralpuppet.utils.images import to_uint8
@@ -133,7 +133,7 @@ def _run_wild(args, pipe) -> int:
     import numpy as np
     import torch
 
-    from neuralpuppet.data.contact import contact_sheet
+    from neuralpuppet.utils.images import contact_sheet
     from neuralpuppet.utils.images import to_uint8
     from neuralpuppet.utils.io import write_image, write_json
     from neuralpuppet.wild.crops import composite_into

@@ -61,7 +61,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from neuralpuppet.data.contact import contact_sheet
+    from neuralpuppet.utils.images import contact_sheet
     from neuralpuppet.data.frames import FrameWarning, load_frames
     from neuralpuppet.data.split import split_indices, write_manifest
     from neuralpuppet.utils.io import write_image

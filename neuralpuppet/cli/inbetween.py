@@ -116,7 +116,7 @@ def run(args) -> int:
     from neuralpuppet.apps import export
     from neuralpuppet.apps.images import load_run_image, upscale_factor
     from neuralpuppet.apps.inbetween import inbetween, sequence_rgba
-    from neuralpuppet.data.contact import contact_sheet
+    from neuralpuppet.utils.images import contact_sheet
     from neuralpuppet.data.frames import to_tensor
     from neuralpuppet.data.split import read_manifest
     from neuralpuppet.utils.images import to_uint8

@@ -83,7 +83,7 @@ def run_show(args) -> int:
     import numpy as np
     from PIL import Image, ImageDraw
 
-    from neuralpuppet.data.contact import contact_sheet
+    from neuralpuppet.utils.images import contact_sheet
     from neuralpuppet.errors import InputError
     from neuralpuppet.utils.io import read_image, write_image
 

@@ -100,7 +100,7 @@ def write_pose_sheet(path: Path, frames: torch.Tensor, poses: torch.Tensor) -> N
     Args:
         frames: (B, 3, S, S) training frames in [0, 1]; poses: (B, 3, S, S) their augmented renderings.
     """
-    from neuralpuppet.data.contact import contact_sheet
+    from neuralpuppet.utils.images import contact_sheet
     from neuralpuppet.utils.images import to_uint8
     from neuralpuppet.utils.io import write_image
 

@@ -8,10 +8,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from neuralpuppet.data.contact import contact_sheet
 from neuralpuppet.puppet.show import draw_wireframe
-from neuralpuppet.utils.images import to_uint8
-from neuralpuppet.utils.io import atomic_path, write_image
+from neuralpuppet.utils.images import contact_sheet, figure, save_figure, to_uint8
+from neuralpuppet.utils.io import write_image
 
 if TYPE_CHECKING:
     from neuralpuppet.deform.stage import DeformationModel
@@ -62,13 +61,9 @@ def write_preview(model: DeformationModel, images, masks, train_idx, test_idx, p
 
 def write_loss_plot(history: list[dict], path: Path) -> Path:
     """Loss curves (log scale) of the terms of Eq. 4, one line each, and of the extra terms when present."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     steps = np.asarray([h["step"] for h in history])
-    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
+    fig = figure(6, 3.5)
+    ax = fig.subplots()
     terms = (("total", "L_total (Eq. 4)"), ("rec", "L_rec (Eq. 1)"), ("mask", "mask term"),
              ("reg", "L_reg (Eq. 2, unweighted)"), ("joints", "L_joints (Eq. 3, unweighted)"),
              ("pseudo", "limb-search pseudo-targets"), ("pose", "pose augmentation"))
@@ -91,8 +86,4 @@ def write_loss_plot(history: list[dict], path: Path) -> Path:
     ax.set_xlabel("step")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path)

@@ -38,7 +38,7 @@ def _upscale(img: np.ndarray, min_side: int = 96) -> np.ndarray:
 
 def report_images(ev: Evaluation) -> dict[str, tuple[str, np.ndarray]]:
     """file name -> (caption, (H, W, 3) uint8): the report's pictures."""
-    from neuralpuppet.data.contact import contact_sheet
+    from neuralpuppet.utils.images import contact_sheet
 
     sel = _sheet_indices(len(ev.truth), ev.results["settings"]["sheet_frames"])
     t1 = ev.results["table1"]

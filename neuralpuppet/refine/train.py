@@ -37,8 +37,8 @@ from neuralpuppet.refine.config import RESUMABLE_FIELDS, RefineConfig
 from neuralpuppet.refine.losses import critic_loss, generator_loss, l1_term
 from neuralpuppet.refine.networks import PatchCritic, UNetGenerator
 from neuralpuppet.utils import run_folder
-from neuralpuppet.utils.images import to_uint8
-from neuralpuppet.utils.io import atomic_path, write_image, write_json
+from neuralpuppet.utils.images import figure, save_figure, to_uint8
+from neuralpuppet.utils.io import write_image, write_json
 from neuralpuppet.utils.signals import stop_between_steps
 from neuralpuppet.utils.stage_log import StageLog
 
@@ -191,13 +191,8 @@ def _write_preview(path: Path, generator: UNetGenerator, rendered: Tensor, targe
 
 
 def _write_loss_plot(path: Path, history: list[dict[str, float]], l1_rendered: float) -> None:
-    # Object-oriented matplotlib with the Agg canvas: no pyplot state, no backend switch.
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     steps = [h["step"] for h in history]
-    fig = Figure(figsize=(12, 3.4), dpi=100)
-    FigureCanvasAgg(fig)
+    fig = figure(12, 3.4)
     ax1, ax2, ax3 = fig.subplots(1, 3)
     ax1.plot(steps, [h["l1"] for h in history], lw=1, label="generated (batch)")
     ax1.axhline(l1_rendered, color="k", ls="--", lw=1, label="rendered (all frames)")
@@ -212,9 +207,7 @@ def _write_loss_plot(path: Path, history: list[dict[str, float]], l1_rendered: f
     for ax in (ax1, ax2, ax3):
         ax.set_xlabel("step")
         ax.grid(alpha=0.3)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp)
+    save_figure(fig, path)
 
 
 # ----------------------------------------------------------------------------- training

@@ -555,7 +555,7 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
     @app.get("/api/projects/{name}/frames/sheet.png")
     def frames_sheet(name: str):
         """The contact sheet of the frames on the training canvas, each labelled with its split."""
-        from neuralpuppet.data.contact import contact_sheet
+        from neuralpuppet.utils.images import contact_sheet
 
         p = st.project(name)
         fs, _ = st.frameset(p)

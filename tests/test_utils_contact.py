@@ -1,4 +1,4 @@
-"""neuralpuppet.data.contact and the ``frames`` / ``synth`` commands (parsers and runs)."""
+"""neuralpuppet.utils.images and the ``frames`` / ``synth`` commands (parsers and runs)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from PIL import Image
 
 from neuralpuppet.cli import frames as frames_cli
 from neuralpuppet.cli import synth as synth_cli
-from neuralpuppet.data.contact import contact_sheet
+from neuralpuppet.utils.images import contact_sheet
 from neuralpuppet.data.split import read_manifest
 from neuralpuppet.errors import InputError
 from neuralpuppet.utils.io import read_image
