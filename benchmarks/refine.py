@@ -55,7 +55,7 @@ from neuralpuppet.eval.tables import l2_metrics
 from neuralpuppet.pipeline import render_fits, train_refine_stage
 from neuralpuppet.puppet.build import BuildSettings
 from neuralpuppet.refine.config import RefineConfig
-from neuralpuppet.refine.train import refine_images
+from neuralpuppet.refine.stage import refine_images
 from neuralpuppet.utils.io import write_image
 
 # name -> (character seed, effects, effects follow the pose, description)

@@ -102,7 +102,7 @@ class Pipeline:
         self.model = load_deformation_model(self.run_dir, device)
         self.generator = None
         if (self.run_dir / REFINE_DIR / CHECKPOINT).exists():
-            from neuralpuppet.refine.train import load_generator
+            from neuralpuppet.refine.stage import load_generator
 
             self.generator = load_generator(self.run_dir / REFINE_DIR, device)
 
@@ -130,7 +130,7 @@ class Pipeline:
             rendered = self.model.render(vertices).rgb
             generated = None
             if self.generator is not None:
-                from neuralpuppet.refine.train import refine_images
+                from neuralpuppet.refine.stage import refine_images
 
                 generated = refine_images(self.generator, rendered)
         return PipelineOutput(vertices, rendered, generated)

@@ -106,3 +106,21 @@ def test_using_a_trained_model_does_not_import_the_training_loop():
                  "neuralpuppet.apps.correspond", "neuralpuppet.cli.render", "neuralpuppet.cli.correspond",
                  "neuralpuppet.deform.fit", "neuralpuppet.deform.search", "neuralpuppet.eval.evaluate"):
         assert "neuralpuppet.deform.train" not in graph[user], user
+
+
+def test_loading_and_using_a_trained_run_loads_no_trainer():
+    """At run time too: the modules that use a trained run (and what they import when loaded)
+    leave both training loops unloaded; only training itself loads them."""
+    import subprocess
+    import sys
+
+    users = ["neuralpuppet.pipeline", "neuralpuppet.apps.constrain", "neuralpuppet.apps.inbetween",
+             "neuralpuppet.apps.correspond", "neuralpuppet.apps.highres", "neuralpuppet.eval.evaluate",
+             "neuralpuppet.serve.app", "neuralpuppet.refine.stage", "neuralpuppet.deform.stage"]
+    code = ("import sys\n" + "".join(f"import {u}\n" for u in users)
+            + "print(sorted(m for m in sys.modules if m in ('neuralpuppet.deform.train', 'neuralpuppet.refine.train')))\n"
+            + "from neuralpuppet.refine import train_refinement\n"
+            + "print('neuralpuppet.refine.train' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split("\n")
+    assert out[0] == "[]", out[0]
+    assert out[1] == "True"  # the package still gives the trainer when asked for it

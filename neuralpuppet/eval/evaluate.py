@@ -433,7 +433,7 @@ def evaluate_run(run_dir: str | Path, frames: str | Path | None = None, ground_t
             fit_masks[key] = torch.cat([model.render(v[i:i + 16].to(model.device)).mask[:, 0].cpu()
                                         for i in range(0, len(v), 16)]).numpy()
         if pipe.generator is not None:
-            from neuralpuppet.refine.train import refine_images
+            from neuralpuppet.refine.stage import refine_images
 
             with torch.no_grad():
                 recon["generated" + suffix] = np.concatenate([

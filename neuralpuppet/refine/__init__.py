@@ -4,7 +4,8 @@ the fitted puppet into the final frame.
 - ``config``    :class:`RefineConfig`, the settings (saved beside every checkpoint)
 - ``networks``  :class:`UNetGenerator` (pix2pix U-Net, residual) and :class:`PatchCritic`
 - ``losses``    Eq. 5 and 6 as pure functions, with the gradient penalty on its own
-- ``train``     :func:`train_refinement`, :func:`load_generator`, :func:`refine_images`
+- ``stage``     the trained G of a run: :func:`load_generator`, :func:`refine_images`
+- ``train``     :func:`train_refinement`, the WGAN-GP training loop
 """
 
 from neuralpuppet.refine.config import RefineConfig
@@ -15,12 +16,17 @@ from neuralpuppet.refine.losses import (
     l1_term,
 )
 from neuralpuppet.refine.networks import PatchCritic, UNetGenerator
-from neuralpuppet.refine.train import (
-    RefineResult,
-    load_generator,
-    refine_images,
-    train_refinement,
-)
+from neuralpuppet.refine.stage import load_generator, refine_images
+
+
+def __getattr__(name: str):
+    # the training loop is imported only when asked for, so that using a trained generator
+    # (``neuralpuppet.refine.stage``) does not load it
+    if name in ("RefineResult", "train_refinement"):
+        from neuralpuppet.refine import train
+
+        return getattr(train, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 __all__ = [
     "RefineConfig",

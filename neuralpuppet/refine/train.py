@@ -36,6 +36,7 @@ from neuralpuppet.errors import CheckpointError, InputError, TrainingError
 from neuralpuppet.refine.config import RESUMABLE_FIELDS, RefineConfig
 from neuralpuppet.refine.losses import critic_loss, generator_loss, l1_term
 from neuralpuppet.refine.networks import PatchCritic, UNetGenerator
+from neuralpuppet.refine.stage import CHECKPOINT_VERSION, check_stack, load_checkpoint, load_generator, refine_images  # noqa: F401 (API)
 from neuralpuppet.utils import run_folder
 from neuralpuppet.utils.images import figure, save_figure, to_uint8
 from neuralpuppet.utils.io import write_image, write_json
@@ -43,8 +44,6 @@ from neuralpuppet.utils.signals import stop_between_steps
 from neuralpuppet.utils.stage_log import StageLog
 
 
-CHECKPOINT_VERSION = 1
-OLD_FORMATS = ("neuralpuppet-refine",)  # the format tag of the release before, still read
 CHECKPOINT_NAME = run_folder.CHECKPOINT
 CONFIG_NAME = run_folder.CONFIG
 LOSSES_NAME = run_folder.LOSSES
@@ -52,7 +51,6 @@ PLOT_NAME = "losses.png"
 PREVIEW_NAME = "preview.png"
 PREVIEW_DIR = "previews"
 # Renderers may overshoot [0, 1] by rounding; inputs this close are clamped, not refused.
-RANGE_TOLERANCE = 1e-3
 
 
 @dataclass(frozen=True, eq=False)
@@ -85,27 +83,6 @@ class RefineResult:
 # ----------------------------------------------------------------------------- validation
 
 
-def _check_stack(t: Tensor | None, name: str, channels: int, n: int | None, size: tuple[int, int] | None) -> None:
-    if t is None:
-        return
-    if not isinstance(t, Tensor):
-        raise InputError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")
-    if t.ndim != 4 or t.shape[1] != channels:
-        raise InputError(f"{name}: expected shape (N, {channels}, H, W), got {tuple(t.shape)}")
-    if not t.is_floating_point():
-        raise InputError(f"{name}: expected a float tensor in [0, 1], got {t.dtype}")
-    if n is not None and t.shape[0] != n:
-        raise InputError(f"{name}: has {t.shape[0]} images, expected {n}")
-    if size is not None and tuple(t.shape[-2:]) != size:
-        raise InputError(f"{name}: images are {tuple(t.shape[-2:])}, expected {size} like the renderings")
-    if t.shape[0] == 0:
-        raise InputError(f"{name}: is empty")
-    if not torch.isfinite(t).all():
-        raise InputError(f"{name}: contains NaN or infinite values")
-    if t.min() < -RANGE_TOLERANCE or t.max() > 1 + RANGE_TOLERANCE:
-        raise InputError(f"{name}: values must lie in [0, 1], got [{t.min():.3g}, {t.max():.3g}]")
-
-
 def _fingerprint(*tensors: Tensor | None) -> str:
     h = hashlib.sha1()
     for t in tensors:
@@ -118,10 +95,6 @@ def _fingerprint(*tensors: Tensor | None) -> str:
 
 
 # ----------------------------------------------------------------------------- checkpoints
-
-
-def _load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dict:
-    return run_folder.load_checkpoint(path, "refine", CHECKPOINT_VERSION, map_location, aliases=OLD_FORMATS)
 
 
 def _all_finite(*modules: torch.nn.Module) -> bool:
@@ -228,12 +201,12 @@ def _check_inputs(rendered: Tensor, targets: Tensor, real_pool: Tensor, masks: T
                   real_masks: Tensor | None, config: RefineConfig) -> Tensor | None:
     """Shapes, ranges and sizes of the training tensors (see :func:`train_refinement`);
     returns ``real_masks``, which default to ``masks`` when the critic's pool is the targets."""
-    _check_stack(rendered, "rendered", 3, None, None)
+    check_stack(rendered, "rendered", 3, None, None)
     N, _, H, W = rendered.shape
-    _check_stack(targets, "targets", 3, N, (H, W))
-    _check_stack(real_pool, "real_pool", 3, None, (H, W))
-    _check_stack(masks, "masks", 1, N, (H, W))
-    _check_stack(real_masks, "real_masks", 1, len(real_pool), (H, W))
+    check_stack(targets, "targets", 3, N, (H, W))
+    check_stack(real_pool, "real_pool", 3, None, (H, W))
+    check_stack(masks, "masks", 1, N, (H, W))
+    check_stack(real_masks, "real_masks", 1, len(real_pool), (H, W))
     if real_masks is not None and masks is None:
         raise InputError("real_masks given without masks: pass masks for the rendered frames too")
     if masks is not None and real_masks is None:
@@ -280,7 +253,7 @@ class _RefineRun:
 
     def restore(self, device: torch.device) -> None:
         """Continue from the checkpoint: the same settings and data, or a CheckpointError."""
-        state = _load_checkpoint(self.checkpoint, map_location=device)
+        state = load_checkpoint(self.checkpoint, map_location=device)
         _check_config_compatible(state["config"], self.config, self.checkpoint)
         if state["data"]["fingerprint"] != self.fingerprint:
             raise CheckpointError(f"{self.checkpoint}: cannot resume, the run was trained on other frames or renderings")
@@ -521,48 +494,3 @@ def train_refinement(
         l1_generated=l1_generated,
         seconds=time.perf_counter() - t_start,
     )
-
-
-# ----------------------------------------------------------------------------- inference
-
-
-def load_generator(run_dir: str | Path, device: str | torch.device = "cpu") -> UNetGenerator:
-    """Load the trained G from a run folder (or a checkpoint file), in eval mode.
-
-    Raises:
-        CheckpointError: missing, corrupt or foreign checkpoint.
-    """
-    path = Path(run_dir)
-    if path.is_dir():
-        path = path / CHECKPOINT_NAME
-    state = _load_checkpoint(path, map_location=device)
-    try:
-        config = RefineConfig.from_dict(state["config"])
-        generator = UNetGenerator(config).to(device)
-        generator.load_state_dict(state["generator"])
-    except (InputError, KeyError, RuntimeError) as exc:
-        raise CheckpointError(f"{path}: generator cannot be restored ({exc})") from None
-    return generator.eval()
-
-
-@torch.no_grad()
-def refine_images(generator: UNetGenerator, rendered: Tensor, batch_size: int = 16) -> Tensor:
-    """Apply G to renderings.
-
-    Args:
-        generator: a trained :class:`UNetGenerator` (see :func:`load_generator`).
-        rendered: (B, 3, H, W) float32 in [0, 1] renderings of the fitted puppet, H and W
-            multiples of ``2**depth``.
-        batch_size: frames per forward pass (bounds memory).
-
-    Returns:
-        (B, 3, H, W) float32 in [0, 1], on the device of ``rendered``.
-    """
-    _check_stack(rendered, "rendered", 3, None, None)
-    device = next(generator.parameters()).device
-    was_training = generator.training
-    generator.eval()
-    out = [generator(rendered[i:i + batch_size].to(device).clamp(0, 1)).to(rendered.device)
-           for i in range(0, len(rendered), batch_size)]
-    generator.train(was_training)
-    return torch.cat(out)
