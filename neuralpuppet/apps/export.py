@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from neuralpuppet.errors import InputError
+from neuralpuppet.utils.images import over_background
 from neuralpuppet.utils.io import atomic_path, write_image, write_json
 
 LOOPS = ("repeat", "pingpong", "none")
@@ -32,9 +33,7 @@ def flatten(frames: np.ndarray, background=(255, 255, 255)) -> np.ndarray:
     f = _check(frames)
     if f.shape[-1] == 3:
         return f
-    a = f[..., 3:4].astype(np.float32) / 255.0
-    bg = np.asarray(background, np.float32)
-    return np.clip(np.rint(f[..., :3] * a + bg * (1 - a)), 0, 255).astype(np.uint8)
+    return over_background(f, background)
 
 
 def _check(frames) -> np.ndarray:

@@ -10,7 +10,8 @@ import cv2
 import numpy as np
 
 from neuralpuppet.puppet.model import Puppet
-from neuralpuppet.utils.images import checkerboard, part_colours  # noqa: F401 (checkerboard: API)
+from neuralpuppet.utils.images import checkerboard, part_colours
+
 
 def _flatten(image: np.ndarray) -> np.ndarray:
     """(H, W, 3|4) uint8 -> (H, W, 3) uint8, RGBA composited over a checkerboard."""

@@ -36,7 +36,7 @@ from neuralpuppet.errors import CheckpointError, InputError, TrainingError
 from neuralpuppet.refine.config import RESUMABLE_FIELDS, RefineConfig
 from neuralpuppet.refine.losses import critic_loss, generator_loss, l1_term
 from neuralpuppet.refine.networks import PatchCritic, UNetGenerator
-from neuralpuppet.refine.stage import CHECKPOINT_VERSION, check_stack, load_checkpoint, load_generator, refine_images  # noqa: F401 (API)
+from neuralpuppet.refine.stage import CHECKPOINT_VERSION, check_stack, load_checkpoint
 from neuralpuppet.utils import run_folder
 from neuralpuppet.utils.images import figure, save_figure, to_uint8
 from neuralpuppet.utils.io import write_image, write_json
@@ -304,11 +304,7 @@ class _RefineRun:
                 fake = fake * m
         eps = torch.rand(self.config.batch_size, generator=self.data_rng)
         loss_d, parts_d = critic_loss(self.critic, real, fake, self.config.gamma_2, eps=eps)
-        if not torch.isfinite(loss_d):
-            raise self.fail("critic loss", loss_d, step)
-        self.opt_d.zero_grad(set_to_none=True)
-        loss_d.backward()
-        self.opt_d.step()
+        self._descend(self.opt_d, loss_d, "critic loss", step)
         return loss_d, parts_d
 
     def generator_update(self, step: int) -> tuple[Tensor, dict]:
@@ -316,12 +312,16 @@ class _RefineRun:
         rend, tgt, m = self.sample_pairs()
         fake = self.generator(rend)
         loss_g, parts_g = generator_loss(self.critic, fake, tgt, self.config.gamma_1, mask=m)
-        if not torch.isfinite(loss_g):
-            raise self.fail("generator loss", loss_g, step)
-        self.opt_g.zero_grad(set_to_none=True)
-        loss_g.backward()
-        self.opt_g.step()
+        self._descend(self.opt_g, loss_g, "generator loss", step)
         return loss_g, parts_g
+
+    def _descend(self, optimizer: torch.optim.Optimizer, loss: Tensor, what: str, step: int) -> None:
+        """One optimiser step on ``loss``, or a TrainingError naming ``what`` when it is not finite."""
+        if not torch.isfinite(loss):
+            raise self.fail(what, loss, step)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
 
     # -- checkpoint and report -------------------------------------------------------------------
     def save(self, step: int) -> None:

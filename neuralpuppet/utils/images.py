@@ -5,6 +5,7 @@
   through it, so the same rendering gives the same bytes everywhere.
 - :func:`premultiply` / :func:`unpremultiply`: straight and premultiplied alpha.
 - :func:`cv2_affine`: a map of continuous pixel coordinates as OpenCV's matrix.
+- :func:`over_background`: straight RGBA composited over a colour.
 - :func:`part_colours`, :func:`checkerboard`: the colours pictures give parts and transparency.
 - :func:`contact_sheet`: many small images on one grid, with optional labels (previews).
 - :func:`figure` / :func:`save_figure`: matplotlib plots drawn off-screen (no pyplot state, no
@@ -83,6 +84,13 @@ def part_colours(n: int) -> np.ndarray:
     return np.clip(base * shade[:, None], 0, 255).astype(np.uint8)
 
 
+def over_background(rgba: np.ndarray, background=(255, 255, 255)) -> np.ndarray:
+    """(..., 4) uint8 straight RGBA -> (..., 3) uint8 RGB composited over an RGB ``background``."""
+    a = rgba[..., 3:4].astype(np.float32) / 255.0
+    bg = np.asarray(background, np.float32)
+    return np.clip(np.rint(rgba[..., :3] * a + bg * (1 - a)), 0, 255).astype(np.uint8)
+
+
 def checkerboard(h: int, w: int, cell: int = 8) -> np.ndarray:
     """(h, w, 3) uint8 light grey checkerboard, to show transparency."""
     yy, xx = np.mgrid[0:h, 0:w]
@@ -103,9 +111,7 @@ def _to_rgb(img: np.ndarray, background: tuple[int, int, int]) -> np.ndarray:
         raise InputError(f"contact_sheet: images must be (H, W), (H, W, 3) or (H, W, 4), got {a.shape}")
     if a.shape[2] == 3:
         return a
-    alpha = a[..., 3:4].astype(np.float32) / 255.0
-    bg = np.asarray(background, np.float32)
-    return np.clip(np.rint(a[..., :3] * alpha + bg * (1 - alpha)), 0, 255).astype(np.uint8)
+    return over_background(a, background)
 
 
 def contact_sheet(
