@@ -359,8 +359,14 @@ def rigidify(model: DeformationModel, vertices: torch.Tensor) -> torch.Tensor:
 
 def search_and_refine(model: DeformationModel, vertices: torch.Tensor, images: torch.Tensor, masks: torch.Tensor | None = None,
                       rounds: int = 2, refine_steps: int = 30, angles=DEFAULT_ANGLES,
-                      rigid_start: bool = False) -> torch.Tensor:
-    """``rounds`` times: :func:`limb_search`, then ``refine_steps`` vertex steps.
+                      rigid_start: bool = False, twins: bool = True) -> torch.Tensor:
+    """``rounds`` times: :func:`limb_search`, then ``refine_steps`` vertex steps; then, where
+    the puppet has look-alike parts (``twins``, :func:`~neuralpuppet.deform.twins.look_alike_pairs`),
+    each frame also tries them traded (:func:`~neuralpuppet.deform.twins.twin_pass`,
+    ``2 * refine_steps`` vertex steps, kept where that ends lower).
+
+    The twin pass, measured on gbot's default run (44 honest test frames at 128 px): see the
+    README's gbot table (its legs were fitted the wrong way round on whole stretches).
 
     With ``rigid_start``, the first round also searches from the :func:`rigidify`-ed fit and
     each frame keeps whichever of the two ends with the lower loss. Measured on the 24 test
@@ -389,4 +395,10 @@ def search_and_refine(model: DeformationModel, vertices: torch.Tensor, images: t
                 better = model.frame_losses(alt, images, masks) < model.frame_losses(cand, images, masks)
                 cand = torch.where(better[:, None, None], alt, cand)
             v = cand
+        if twins and refine_steps:
+            from neuralpuppet.deform.twins import look_alike_pairs, twin_pass
+
+            pairs = look_alike_pairs(model.puppet, tree)
+            if pairs:
+                v = twin_pass(model, v, images, masks, pairs, tree, 2 * refine_steps)
     return v
