@@ -144,9 +144,9 @@ def _twins(name: str, run: Path, datasets: Path, images: Path) -> None:
     from neuralpuppet.data.frames import to_tensor
     from neuralpuppet.data.split import read_manifest
     from neuralpuppet.data.truth import load_truth, rig_tracks
-    from neuralpuppet.eval.evaluate import locate_template
+    from neuralpuppet.eval.evaluate import excluded_test_frames, locate_template, reference_on_canvas
     from neuralpuppet.geometry.locate import carry_points
-    from neuralpuppet.pipeline import Pipeline
+    from neuralpuppet.pipeline import Pipeline, render_fits
     from neuralpuppet.utils.images import contact_sheet, to_uint8
     from neuralpuppet.utils.io import write_image
 
@@ -159,10 +159,18 @@ def _twins(name: str, run: Path, datasets: Path, images: Path) -> None:
     if not frames:
         raise SystemExit(f"{name}: none of {TWINS[name][1]} is a test frame of this run")
     fs = man.load_frames()
-    idx = [fs.names.index(f) for f in frames]
     x, m = to_tensor(fs)
     S = model.canvas_size
-    fit = pipe.fit(x[idx], m[idx]).vertices.detach().cpu().numpy() * S  # (n, V, 2) canvas px
+    # the honest test frames fitted in evaluate's batches, as evaluate fits them (a fit's
+    # near-ties can fall the other way in another batch), then the picture's frames picked
+    bg = tuple(int(c) for c in fs.background)
+    excluded = excluded_test_frames(man, fs, reference_on_canvas(puppet, model.transform, model.source_size, bg))
+    every = [int(t) for t in man.test if int(t) not in excluded]
+    fit_all = render_fits(model, x[every], m[every])[1].detach().cpu().numpy() * S  # (T, V, 2) canvas px
+    idx = [fs.names.index(f) for f in frames]
+    if any(i not in every for i in idx):
+        raise SystemExit(f"{name}: a frame of {frames} copies another and is not scored")
+    fit = fit_all[[every.index(i) for i in idx]]
     rig = load_truth(datasets / name).rig
     tracks = rig_tracks(rig, count=300)
     parts = np.asarray([puppet.part_names.index(p) for p in tracks.parts])

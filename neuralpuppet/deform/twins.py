@@ -15,15 +15,18 @@ other is turned from its rest), with what hangs from it moved along; each is the
 its own centre on a fine grid (the pair's rest drawings seldom point the same way: gbot's legs
 differ by 10-34 degrees) and the pose settles with vertex steps. :func:`twin_pass` keeps it
 for a frame only where it ends with a lower loss than the fit it started from after the same
-number of steps, so a frame fitted right stays right (measured on gbot: the traded pose of
-frames fitted right ends 100-300 above their own).
+number of steps, so a frame fitted right stays right (on two gbot frames fitted right, the
+traded pose ends 145-215 above their own after 60 steps; on four fitted the wrong way round,
+the traded legs' centroids lie 0.4-4.0 px from the rig's after 30 steps instead of 9-17 px,
+and three of the four end lower after 60).
 
 Which pairs: :func:`look_alike_pairs`, two parts of about the same size whose rest shapes,
-laid on each other by their centroids, overlap by at least ``min_iou`` and whose drawings
-have about the same colours (mean absolute difference of the per-channel mean and spread
-of the part's reference pixels at most ``max_colour``). Measured: gbot's legs 0.84 / 0.105
-(its arms 0.62: not a pair), brawler's gloves 0.67 / 0.023 (a glove and the big foot 0.70
-/ 0.194: not a pair).
+laid on each other by their centroids (and turned by up to 45 degrees), overlap by at least
+``min_iou`` and whose drawings have about the same colours (mean absolute difference of the
+per-channel mean and spread of the part's reference pixels at most ``max_colour``), neither
+hung below the other. Measured
+(IoU / colour): gbot's legs 0.84 / 0.105 (its arms 0.64 / 0.173: not a pair), brawler's
+gloves 0.68 / 0.023 (a glove and the big foot 0.72 / 0.194: not a pair).
 """
 
 from __future__ import annotations
