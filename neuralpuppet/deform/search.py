@@ -365,8 +365,10 @@ def search_and_refine(model: DeformationModel, vertices: torch.Tensor, images: t
     each frame also tries them traded (:func:`~neuralpuppet.deform.twins.twin_pass`,
     ``2 * refine_steps`` vertex steps, kept where that ends lower).
 
-    The twin pass, measured on gbot's default run (44 honest test frames at 128 px): see the
-    README's gbot table (its legs were fitted the wrong way round on whole stretches).
+    The twin pass, measured on gbot (a default run's 44 honest test frames at 128 px, the
+    same network): PCK@0.05 from the reference 95.2 -> 98.3 %, between test pairs 91.5 ->
+    95.6 %, rendered L2 2220 -> 2073 (its legs were fitted the wrong way round on whole
+    stretches of the side-on animations).
 
     With ``rigid_start``, the first round also searches from the :func:`rigidify`-ed fit and
     each frame keeps whichever of the two ends with the lower loss. Measured on the 24 test

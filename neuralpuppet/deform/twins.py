@@ -183,8 +183,6 @@ def _turn_each(model: DeformationModel, vertices: torch.Tensor, images, masks, p
                angles=TRADE_ANGLES, passes: int = 2) -> torch.Tensor:
     """Each of ``parts`` (with what hangs from it) turned about its own centre by the best of
     ``angles`` per frame (or not), ``passes`` times in turn."""
-    from neuralpuppet.deform.search import part_centres, rotate_about
-
     dev = vertices.device
     vpart = torch.as_tensor(np.asarray(model.puppet.vertex_part), device=dev)
     v = vertices.clone()
@@ -193,9 +191,11 @@ def _turn_each(model: DeformationModel, vertices: torch.Tensor, images, masks, p
         for k in parts:
             moving = torch.as_tensor(tree.moves[k], device=dev)
             start = v.clone()
-            centre = part_centres(start, vpart == k)
+            centre = start[:, vpart == k].mean(1)[:, None]  # (B, 1, 2)
             for ang in angles:
-                cand = rotate_about(start, moving, centre, float(np.deg2rad(ang)))
+                t = float(np.deg2rad(ang))
+                cand = start.clone()  # the search's rotate_about, here without importing the search
+                cand[:, moving] = centre + rotate2d(start[:, moving] - centre, float(np.cos(t)), float(np.sin(t)))
                 cost = model.frame_losses(cand, images, masks)
                 better = cost < best
                 if bool(better.any()):
