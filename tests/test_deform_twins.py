@@ -119,3 +119,21 @@ def test_search_puts_legs_fitted_the_wrong_way_round_right(legs_model):
     assert leg_error(alone) > 4.0, leg_error(alone)  # still the wrong way round
     assert leg_error(traded) < 1.0, leg_error(traded)
     assert float(model.frame_losses(traded, x, m)[0]) < float(model.frame_losses(alone, x, m)[0])
+
+
+def test_a_part_and_the_part_hung_below_it_are_never_a_pair(tiny_model):
+    from neuralpuppet.deform.search import kinematic_tree
+
+    P = tiny_model.puppet
+    tree = kinematic_tree(P)
+
+    def names(pairs):
+        return {frozenset((P.part_names[a], P.part_names[b])) for a, b, _ in pairs}
+
+    alike = names(look_alike_pairs(P))
+    kept = names(look_alike_pairs(P, tree))
+    assert frozenset(("arm_l_upper", "arm_l_lower")) in alike  # drawn alike ...
+    assert frozenset(("arm_l_upper", "arm_l_lower")) not in kept  # ... but one hangs from the other
+    assert frozenset(("leg_l", "leg_r")) in kept
+    for a, b, _ in look_alike_pairs(P, tree):
+        assert not tree.moves[a][P.vertex_part == b].any() and not tree.moves[b][P.vertex_part == a].any()
