@@ -4,7 +4,7 @@ Two parts drawn alike (gbot's two legs, brawler's two gloved hands) can each tak
 place in a frame: the image loss (Eq. 1) pulls a leg onto whichever leg drawing it overlaps,
 so a network that once fitted the legs crossed the other way keeps them so, on whole
 stretches of an animation (gbot's walk and run: each leg where the rig puts the other, 12-18
-px off, every other part within a pixel). The right explanation is a lower loss: on six such
+px off, every other part within a pixel). The right explanation is a lower loss: on four such
 gbot frames the rig's own pose of the puppet, settled by 30 vertex steps, scores 166-217
 against the wrong fit's 229-362. But no gradient and none of the limb search's turns lead from
 one to the other: the legs would have to pass through each other.
