@@ -27,7 +27,8 @@ hinge joint that ties it to its parent, and keeps a rotation where it lowers the
 which settle the rotated parts (the elbow of an arm turned about the shoulder). It is used by
 :func:`~neuralpuppet.deform.fit.fit_frames` (``refine="search"``) at test time and by
 training (``TrainConfig.search_at``) to give the network pseudo-targets for frames it fits
-into such a minimum.
+into such a minimum. After its rounds it also tries each pair of look-alike parts traded
+(:mod:`neuralpuppet.deform.twins`: two legs fitted on each other's drawing).
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ import torch
 from neuralpuppet.deform.arap import rotate2d
 from neuralpuppet.deform.descent import VERTEX_LR, refine_adam
 from neuralpuppet.deform.model import frozen
+from neuralpuppet.deform.twins import look_alike_pairs, twin_pass
 
 if TYPE_CHECKING:
     from neuralpuppet.deform.stage import DeformationModel
@@ -398,8 +400,6 @@ def search_and_refine(model: DeformationModel, vertices: torch.Tensor, images: t
                 cand = torch.where(better[:, None, None], alt, cand)
             v = cand
         if twins and refine_steps:
-            from neuralpuppet.deform.twins import look_alike_pairs, twin_pass
-
             pairs = look_alike_pairs(model.puppet, tree)
             if pairs:
                 v = twin_pass(model, v, images, masks, pairs, tree, 2 * refine_steps)
