@@ -137,3 +137,25 @@ def test_a_part_and_the_part_hung_below_it_are_never_a_pair(tiny_model):
     assert frozenset(("leg_l", "leg_r")) in kept
     for a, b, _ in look_alike_pairs(P, tree):
         assert not tree.moves[a][P.vertex_part == b].any() and not tree.moves[b][P.vertex_part == a].any()
+
+
+def test_the_models_pairs_follow_its_joints(tiny_run):
+    # found once per model, and found again when the frames release a joint: the forearm let go
+    # of the upper arm no longer hangs from it, so the two may trade places
+    from neuralpuppet.deform.stage import load_deformation_model
+
+    model = load_deformation_model(tiny_run["dir"])
+    P = model.puppet
+
+    def names(pairs):
+        return {frozenset((P.part_names[a], P.part_names[b])) for a, b, _ in pairs}
+
+    assert model.look_alike_pairs() == look_alike_pairs(P, model.kinematic_tree())
+    assert model.look_alike_pairs() is model.look_alike_pairs()  # cached
+    elbow = frozenset(("arm_l_upper", "arm_l_lower"))
+    assert elbow not in names(model.look_alike_pairs())
+    joint = next(j for j, (p, q) in enumerate(P.joints)
+                 if frozenset((P.part_names[P.vertex_part[p]], P.part_names[P.vertex_part[q]])) == elbow)
+    model.release((joint,))
+    assert elbow in names(model.look_alike_pairs())
+    assert model.look_alike_pairs() == look_alike_pairs(P, model.kinematic_tree())

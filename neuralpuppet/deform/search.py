@@ -42,7 +42,8 @@ import torch
 from neuralpuppet.deform.arap import rotate2d
 from neuralpuppet.deform.descent import VERTEX_LR, refine_adam
 from neuralpuppet.deform.model import frozen
-from neuralpuppet.deform.twins import look_alike_pairs, twin_pass
+from neuralpuppet.deform.rigid import part_centres, rigid_pose, rotate_about
+from neuralpuppet.deform.twins import twin_pass
 
 if TYPE_CHECKING:
     from neuralpuppet.deform.stage import DeformationModel
@@ -130,11 +131,6 @@ def kinematic_tree(puppet, joints: np.ndarray | None = None) -> KinematicTree:
 
     moves = {k: np.isin(part, below(k)) for k in order}
     return KinematicTree(root, tuple(order), parent, pivot, moves, tuple(roots))
-
-
-def part_centres(vertices: torch.Tensor, part_mask: torch.Tensor) -> torch.Tensor:
-    """(B, 2) centroid of the vertices selected by the (V,) bool ``part_mask`` in each pose."""
-    return vertices[:, part_mask].mean(1)
 
 
 def search_moves(tree: KinematicTree, vertex_part: np.ndarray, angles=DEFAULT_ANGLES, shifts=DEFAULT_SHIFTS,
@@ -269,23 +265,6 @@ def apply_move(vertices: torch.Tensor, move: tuple, tree: KinematicTree, vertex_
     return rotate_about(vertices, moving, pivot, value)
 
 
-def rotate_about(vertices: torch.Tensor, moving: torch.Tensor, pivot: torch.Tensor,
-                 angle: float | torch.Tensor) -> torch.Tensor:
-    """Rotate the ``moving`` vertices of (B, V, 2) by ``angle`` radians about (B, 2) ``pivot``.
-
-    ``angle`` is one float for all frames or a (B,) tensor, one per frame. The rotation is in
-    canvas coordinates (x right, y down): positive angles turn clockwise on screen. Returns a
-    new tensor.
-    """
-    if isinstance(angle, torch.Tensor):
-        c, s = torch.cos(angle)[:, None], torch.sin(angle)[:, None]  # (B, 1): one per frame
-    else:
-        c, s = float(np.cos(angle)), float(np.sin(angle))
-    out = vertices.clone()
-    out[:, moving] = pivot[:, None] + rotate2d(vertices[:, moving] - pivot[:, None], c, s)
-    return out
-
-
 def limb_search(model: DeformationModel, vertices: torch.Tensor, images: torch.Tensor, masks: torch.Tensor | None = None,
                 angles=DEFAULT_ANGLES, tree: KinematicTree | None = None, batch_size: int = 32,
                 shifts=DEFAULT_SHIFTS) -> tuple[torch.Tensor, torch.Tensor]:
@@ -349,13 +328,9 @@ def rigidify(model: DeformationModel, vertices: torch.Tensor) -> torch.Tensor:
         sel = part == k
         if int(sel.sum()) < 2:
             continue
+        th, q0 = rigid_pose(rest[sel], vertices[:, sel])  # (B,), (B, 2)
         a = rest[sel] - rest[sel].mean(0)  # (n, 2)
-        q0 = vertices[:, sel].mean(1, keepdim=True)  # (B, 1, 2)
-        b = vertices[:, sel] - q0  # (B, n, 2)
-        dot = (a[None, :, 0] * b[..., 0] + a[None, :, 1] * b[..., 1]).sum(1)
-        cross = (a[None, :, 0] * b[..., 1] - a[None, :, 1] * b[..., 0]).sum(1)
-        th = torch.atan2(cross, dot)[:, None]  # (B, 1)
-        out[:, sel] = q0 + rotate2d(a[None], torch.cos(th), torch.sin(th))
+        out[:, sel] = q0[:, None] + rotate2d(a[None], torch.cos(th)[:, None], torch.sin(th)[:, None])
     return out
 
 
@@ -400,7 +375,7 @@ def search_and_refine(model: DeformationModel, vertices: torch.Tensor, images: t
                 cand = torch.where(better[:, None, None], alt, cand)
             v = cand
         if twins and refine_steps:
-            pairs = look_alike_pairs(model.puppet, tree)
+            pairs = model.look_alike_pairs()
             if pairs:
                 v = twin_pass(model, v, images, masks, pairs, tree, 2 * refine_steps)
     return v

@@ -142,6 +142,7 @@ class DeformationModel:
     rest_area: float | None = None  # A_init of Eq. 11 (reference-canvas pixels), for masked losses only
     released: tuple[int, ...] = ()  # indices of the puppet's joints the frames released (deform.joints)
     _tree: object = field(default=None, repr=False)
+    _pairs: list | None = field(default=None, repr=False)
 
     @property
     def canvas_size(self) -> int:
@@ -155,6 +156,15 @@ class DeformationModel:
             self._tree = kinematic_tree(self.puppet, self.joints.cpu().numpy())
         return self._tree
 
+    def look_alike_pairs(self) -> list:
+        """The puppet's look-alike parts under the run's tree (:func:`~neuralpuppet.deform.twins.look_alike_pairs`),
+        found once: every search of a training run and every test-time fit asks for them."""
+        if self._pairs is None:
+            from neuralpuppet.deform.twins import look_alike_pairs
+
+            self._pairs = look_alike_pairs(self.puppet, self.kinematic_tree())
+        return self._pairs
+
     def release(self, released) -> None:
         """Drop the puppet's joints with these indices from the joints term and the tree."""
         self.released = tuple(sorted(int(j) for j in released))
@@ -162,6 +172,7 @@ class DeformationModel:
         self.joints = torch.as_tensor(np.asarray(self.puppet.joints, np.int64).reshape(-1, 2)[keep],
                                       dtype=torch.long, device=self.device)
         self._tree = None
+        self._pairs = None  # found under the tree, which changes with the joints
 
     def rest_pose(self, batch: int = 1) -> torch.Tensor:
         """(batch, V, 2) the rest vertices (no deformation), normalised, a new tensor."""

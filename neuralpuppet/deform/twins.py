@@ -38,6 +38,7 @@ import torch
 
 from neuralpuppet.deform.arap import rotate2d
 from neuralpuppet.deform.descent import VERTEX_LR, refine_adam
+from neuralpuppet.deform.rigid import part_centres, rigid_pose, rotate_about
 
 if TYPE_CHECKING:
     from neuralpuppet.deform.search import KinematicTree
@@ -52,20 +53,23 @@ COMPARE_SIDE = 128
 ALIGN_ANGLES = tuple(float(a) for a in np.arange(-45.0, 45.1, 5.0))
 
 
-def _part_masks(puppet, side: int = COMPARE_SIDE) -> tuple[list[np.ndarray], float]:
-    """Each part's rest triangles filled at ``side`` pixels for the reference's longer side."""
+def _fill_part(puppet, face_part: np.ndarray, k: int, scale: float, shape: tuple[int, int]) -> np.ndarray:
+    """(H, W) bool: part ``k``'s rest triangles, scaled by ``scale``, filled (1/4 px precision)."""
     import cv2
 
+    m = np.zeros(shape, np.uint8)
+    tri = np.asarray(puppet.vertices)[np.asarray(puppet.faces)[face_part == k]] * scale  # (T, 3, 2)
+    cv2.fillPoly(m, [np.round(t * 4).astype(np.int32) for t in tri], 1, shift=2)  # 2 fraction bits
+    return m.astype(bool)
+
+
+def _part_masks(puppet, side: int = COMPARE_SIDE) -> list[np.ndarray]:
+    """Each part's rest triangles filled at ``side`` pixels for the reference's longer side."""
     W, H = puppet.image_size
     s = side / max(W, H)
+    shape = (int(np.ceil(H * s)) + 1, int(np.ceil(W * s)) + 1)
     face_part = np.asarray(puppet.face_part)
-    out = []
-    for k in range(len(puppet.part_names)):
-        m = np.zeros((int(np.ceil(H * s)) + 1, int(np.ceil(W * s)) + 1), np.uint8)
-        tri = np.asarray(puppet.vertices)[np.asarray(puppet.faces)[face_part == k]] * s  # (T, 3, 2)
-        cv2.fillPoly(m, [np.round(t * 4).astype(np.int32) for t in tri], 1, shift=2)  # 2 fraction bits
-        out.append(m.astype(bool))
-    return out, s
+    return [_fill_part(puppet, face_part, k, s, shape) for k in range(len(puppet.part_names))]
 
 
 def _aligned_iou(a: np.ndarray, b: np.ndarray, angles=ALIGN_ANGLES) -> tuple[float, float]:
@@ -91,13 +95,8 @@ def _aligned_iou(a: np.ndarray, b: np.ndarray, angles=ALIGN_ANGLES) -> tuple[flo
 
 def _colour_signature(puppet, k: int, face_part: np.ndarray) -> np.ndarray | None:
     """(6,) mean and spread of part ``k``'s opaque reference pixels (RGB in [0, 1])."""
-    import cv2
-
     ref = np.asarray(puppet.reference)
-    m = np.zeros(ref.shape[:2], np.uint8)
-    tri = np.asarray(puppet.vertices)[np.asarray(puppet.faces)[face_part == k]]
-    cv2.fillPoly(m, [np.round(t * 4).astype(np.int32) for t in tri], 1, shift=2)
-    sel = (m > 0) & (ref[..., 3] > 127)
+    sel = _fill_part(puppet, face_part, k, 1.0, ref.shape[:2]) & (ref[..., 3] > 127)
     if not sel.any():
         return None
     px = ref[sel, :3].astype(np.float64) / 255.0
@@ -114,7 +113,7 @@ def look_alike_pairs(puppet, tree: KinematicTree | None = None, min_iou: float =
     Returns:
         ``(a, b, turn)`` with a < b: ``turn`` (radians) lays ``a``'s rest drawing best on ``b``'s.
     """
-    masks, _ = _part_masks(puppet)
+    masks = _part_masks(puppet)
     face_part = np.asarray(puppet.face_part)
     areas = [int(m.sum()) for m in masks]
     colours: dict[int, np.ndarray | None] = {}
@@ -139,17 +138,6 @@ def look_alike_pairs(puppet, tree: KinematicTree | None = None, min_iou: float =
     return pairs
 
 
-def _rigid_pose(rest: torch.Tensor, fitted: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Angle (B,) and centroid (B, 2) of the best rigid map of (n, 2) ``rest`` onto (B, n, 2)
-    ``fitted`` (2D Procrustes about the centroids)."""
-    a = rest - rest.mean(0)
-    q0 = fitted.mean(1)
-    b = fitted - q0[:, None]
-    dot = (a[None, :, 0] * b[..., 0] + a[None, :, 1] * b[..., 1]).sum(1)
-    cross = (a[None, :, 0] * b[..., 1] - a[None, :, 1] * b[..., 0]).sum(1)
-    return torch.atan2(cross, dot), q0
-
-
 def trade_places(model: DeformationModel, vertices: torch.Tensor, a: int, b: int,
                  tree: KinematicTree, turn: float = 0.0) -> torch.Tensor:
     """(B, V, 2) fits with parts ``a`` and ``b`` in each other's place (rigid, rest shapes).
@@ -162,7 +150,7 @@ def trade_places(model: DeformationModel, vertices: torch.Tensor, a: int, b: int
     dev = vertices.device
     vpart = torch.as_tensor(np.asarray(P.vertex_part), device=dev)
     rest = model.rest_pose(1)[0].to(vertices)
-    pose = {k: _rigid_pose(rest[vpart == k], vertices[:, vpart == k]) for k in (a, b)}
+    pose = {k: rigid_pose(rest[vpart == k], vertices[:, vpart == k]) for k in (a, b)}
     out = vertices.clone()
     for k, other, extra in ((a, b, turn), (b, a, -turn)):
         own = vpart == k
@@ -191,11 +179,9 @@ def _turn_each(model: DeformationModel, vertices: torch.Tensor, images, masks, p
         for k in parts:
             moving = torch.as_tensor(tree.moves[k], device=dev)
             start = v.clone()
-            centre = start[:, vpart == k].mean(1)[:, None]  # (B, 1, 2)
+            centre = part_centres(start, vpart == k)
             for ang in angles:
-                t = float(np.deg2rad(ang))
-                cand = start.clone()  # the search's rotate_about, here without importing the search
-                cand[:, moving] = centre + rotate2d(start[:, moving] - centre, float(np.cos(t)), float(np.sin(t)))
+                cand = rotate_about(start, moving, centre, float(np.deg2rad(ang)))
                 cost = model.frame_losses(cand, images, masks)
                 better = cost < best
                 if bool(better.any()):
