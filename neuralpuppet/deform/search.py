@@ -13,7 +13,11 @@ hinge joint that ties it to its parent, and keeps a rotation where it lowers the
    with the most joints (the torso), each other part hangs from the part it was reached from;
    parts that no joint reaches (a floating hand) are roots of their own, free parts;
 2. first the whole character turns about the root's centre (a spin, a body lying on its
-   back), then each free part goes where its drawing matches the frame best
+   back); where some parts float free, the main tree (the root and what hangs from it) then
+   moves on its own, as a free part does: to where the root's drawing matches the frame best
+   (:func:`match_part`, turned), on a grid of shifts, and turned about the root's centre,
+   leaving the free parts where they are (a dancer spinning on planted feet); then each free
+   part goes where its drawing matches the frame best
    (:func:`match_part`: a hand thrown far from the body in an attack), moves on a grid of
    shifts (``shifts``, canvas pixels) and turns about its own centre, then the
    limbs are visited root-outwards; for each move the candidates in ``angles`` (degrees)
@@ -144,6 +148,10 @@ def search_moves(tree: KinematicTree, vertex_part: np.ndarray, angles=DEFAULT_AN
     part = np.asarray(vertex_part)
     every = np.ones(len(part), bool)
     moves = [("centre", tree.root, every, "turn", float(np.deg2rad(a))) for a in angles]
+    main = tree.moves[tree.root]
+    if not main.all():  # free parts too: the main tree also moves without them (a spin with the feet planted)
+        moves += [("centre", tree.root, main, "shift", (dx / canvas, dy / canvas)) for dx, dy in shifts]
+        moves += [("centre", tree.root, main, "turn", float(np.deg2rad(a))) for a in angles]
     for r in tree.free:  # where it is first, then how it is turned
         moves += [("centre", r, tree.moves[r], "shift", (dx / canvas, dy / canvas)) for dx, dy in shifts]
         moves += [("centre", r, tree.moves[r], "turn", float(np.deg2rad(a))) for a in angles]
@@ -292,7 +300,7 @@ def limb_search(model: DeformationModel, vertices: torch.Tensor, images: torch.T
         m = None if masks is None else masks[i:i + batch_size]
         best = model.frame_losses(v, x, m)
         for group in _groups(moves):  # the candidates of one move start from the same pose
-            if group[0][3] == "shift":  # a free part: first where its drawing matches best, anywhere
+            if group[0][3] == "shift":  # a free part (or the main tree): first where its drawing matches best
                 k = group[0][1]
                 for cand in match_part(model, v.clone(), x, k, tree.moves[k]):
                     cost = model.frame_losses(cand, x, m)
