@@ -101,6 +101,72 @@ def test_a_fit_that_holds_the_hinge_open_is_compared_with_the_hinge_closed():
     assert kept.released == () and not kept.apart.any()
 
 
+def _gloves_model():
+    """A 64 px puppet drawn as brawler's is: a dark body, a front glove overlapping it (so
+    hinged to it) and a back glove of the same drawing that floats free."""
+    import warnings
+
+    from neuralpuppet.data.frames import CanvasTransform
+    from neuralpuppet.deform.losses import LossWeights
+    from neuralpuppet.deform.model import DeformConfig
+    from neuralpuppet.deform.stage import build_model
+    from neuralpuppet.puppet.build import BuildSettings, build_puppet_from_masks
+
+    S = 64
+    ref = np.zeros((S, S, 4), np.uint8)
+    parts = []
+    for name, (y0, y1, x0, x1), colour in (("body", (12, 44, 26, 38), (50, 50, 70)),
+                                           ("back_glove", (24, 32, 16, 24), (62, 62, 84)),
+                                           ("front_glove", (24, 32, 34, 42), (62, 62, 84))):
+        m = np.zeros((S, S), bool)
+        m[y0:y1, x0:x1] = True
+        ref[m] = (*colour, 255)  # the gloves nearly as dark as the jacket they may hide on
+        parts.append((name, m))
+    ref[16:20, 28:32, :3] = 255  # some texture inside the body
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        puppet = build_puppet_from_masks(ref, parts, BuildSettings(target_edge_px=4.0))
+    return build_model(puppet, CanvasTransform(1.0, (0.0, 0.0), S), (S, S),
+                       DeformConfig(canvas_size=S, latent_dim=8, encoder_base_channels=8, decoder_hidden=(32,)),
+                       LossWeights(pyramid_levels=0))
+
+
+def test_a_thrown_glove_is_released_and_gloves_at_home_are_not_traded_apart():
+    """brawler's attacks: the front glove (hinged where it overlaps the body in the reference) is
+    thrown, and the fit has the free back glove on the flying fist and the front glove hidden on
+    the body: the frames release the joint. The review also tries the two gloves traded (the
+    front one in the back one's place, far from its hinge): where the gloves are where they
+    belong, that trade draws the same picture and must not pass for a hand thrown away."""
+    from neuralpuppet.deform.joints import review_joints
+    from neuralpuppet.deform.search import kinematic_tree
+    from neuralpuppet.deform.twins import look_alike_pairs, trade_places
+
+    model = _gloves_model()
+    P = model.puppet
+    tree = kinematic_tree(P)
+    front, back, body = (P.part_names.index(n) for n in ("front_glove", "back_glove", "body"))
+    assert tree.parent[front] == body and back in tree.free and len(P.joints) == 1
+    pairs = look_alike_pairs(P, tree)
+    assert [sorted((a, b)) for a, b, _ in pairs] == [sorted((front, back))]
+    vp = torch.as_tensor(P.vertex_part)
+    rest = model.rest_pose(3)
+    throw = torch.tensor([12.0, 20.0]) / 128  # down and to the right, off the body
+    truth = rest.clone()
+    truth[:, vp == front] += throw
+    fit = rest.clone()  # the front glove on the body, the back glove on the flying fist
+    fit[:, vp == back] += (rest[:, vp == front].mean(1) - rest[:, vp == back].mean(1))[:, None] + throw
+    with torch.no_grad():
+        x = model.renderer(truth, 64, background=model.background)
+        home = model.renderer(rest, 64, background=model.background)
+    review = review_joints(model, fit, x.rgb, x.mask)
+    assert review.released == (0,) and review.apart[0].all() and (review.gaps[0] > 10).all()
+    # at home: the traded pose opens the hinge by the gloves' distance and draws the same frame
+    a, b, turn = pairs[0]
+    traded = trade_places(model, rest, a, b, tree, turn)
+    assert float((traded[:, vp == front].mean(1) - rest[:, vp == back].mean(1)).norm(dim=-1).max()) * 64 < 0.5
+    kept = review_joints(model, rest, home.rgb, home.mask)
+    assert kept.released == () and not kept.apart.any() and (kept.gains[0] < 0.25).all(), kept.gains
+
 def test_a_released_joint_frees_its_part(tiny_run):
     from neuralpuppet.deform.stage import load_deformation_model
 

@@ -133,6 +133,27 @@ def test_search_turns_the_whole_character(model):
     assert float(err.max()) < 0.5, float(err.max())
 
 
+def test_the_main_tree_moves_without_the_free_parts(free_hand_model):
+    """A spin on planted feet: body and arm turned by 90 degrees and moved off their place, the
+    free hand left where it was. Turning the whole character moves the hand too, and nothing
+    shifts the body: the main tree is matched, shifted and turned on its own."""
+    model = free_hand_model
+    names = model.puppet.part_names
+    tree = kinematic_tree(model.puppet)
+    body, hand = names.index("body"), names.index("hand")
+    main = torch.as_tensor(tree.moves[body])
+    assert not bool(main[torch.as_tensor(tree.moves[hand])].any())
+    rest = model.rest_pose()
+    part = torch.as_tensor(model.puppet.vertex_part)
+    truth = rotate_about(rest, main, rest[:, part == body].mean(1), np.deg2rad(90.0))
+    truth[:, main] += torch.tensor([-5.0, 4.0]) / 64
+    with torch.no_grad():
+        out = model.renderer(truth, model.canvas_size, background=model.background)
+    v, cost = limb_search(model, rest, out.rgb, out.mask)
+    err = (v - truth).norm(dim=-1)[0] * model.canvas_size
+    assert float(err.max()) < 0.75, float(err.max())
+
+
 def test_free_parts_are_roots_and_the_search_moves_them(free_hand_model):
     model = free_hand_model
     names = model.puppet.part_names
