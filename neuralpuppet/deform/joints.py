@@ -17,23 +17,14 @@ from the network's fit, scoring each candidate by the frame's loss without that 
   turned about it (the limb search's angles) or not;
 * free: left where the fit holds it, placed where its drawing matches the frame best (the
   limb search's template matching, anywhere in the frame), or shifted on a grid (up to 36 px
-  at 128), then turned about its own centre;
-* traded, where the child has a look-alike part (:func:`~neuralpuppet.deform.twins.look_alike_pairs`:
-  brawler's two gloves): the two trade places (:func:`~neuralpuppet.deform.twins.trade_places`),
-  the twin, if it floats free, then goes where its own drawing matches best or is shifted,
-  and both are turned about their centres. Without it a hinged front fist thrown in an attack
-  never looks free: the free back hand already covers the flying fist, so moving the front
-  hand there explains nothing new; only with the back hand given back its own drawing does
-  the frame say the front hand left the body.
+  at 128), then turned about its own centre.
 
 The frame shows the parts apart when the best free move lowers that loss below the best
 hinged one by more than ``gain`` per pixel of the part (a hand put back where it is drawn
 lowers the loss by about 1 to 2 per pixel of the hand, in the loss's 128 px units: its colour
 where the background was expected, and the background where it was drawn; the part's share
 of a frame's loss is what counts, not the frame's, or a small hand would never be worth its
-hinge; traded, brawler's front fist thrown in the attacks gains 0.3 to 0.46 per pixel, only
-what the twin's own drawing adds, while its head on its true hinge stays under 0.07 in nine
-frames of ten, hence 0.25) and leaves the hinge open by more than
+hinge) and leaves the hinge open by more than
 ``gap_px`` pixels of the training canvas and more than the child part's own radius (the RMS
 distance of its vertices from their centre: a gap smaller than the part is a fit's jitter,
 not a hand thrown away). A joint whose parts more than
@@ -128,7 +119,7 @@ def decide(apart: np.ndarray, fraction: float, min_frames: int = MIN_FRAMES_APAR
 
 @torch.no_grad()
 def review_joints(model: DeformationModel, fits: torch.Tensor, images: torch.Tensor, masks: torch.Tensor | None,
-                  gap_px: float = 3.0, fraction: float = 0.1, gain: float = 0.25, batch_size: int = 32,
+                  gap_px: float = 3.0, fraction: float = 0.1, gain: float = 0.5, batch_size: int = 32,
                   angles=None) -> JointReview:
     """Ask the frames about every joint (see the module doc).
 
@@ -147,7 +138,6 @@ def review_joints(model: DeformationModel, fits: torch.Tensor, images: torch.Ten
         part_centres,
         rotate_about,
     )
-    from neuralpuppet.deform.twins import turn_each, look_alike_pairs, trade_places
     from neuralpuppet.geometry.mesh import signed_areas
 
     P = model.puppet
@@ -159,7 +149,6 @@ def review_joints(model: DeformationModel, fits: torch.Tensor, images: torch.Ten
     if J == 0 or N == 0:
         return JointReview((), apart, gaps, gains, gap_px, fraction, gain)
     tree = kinematic_tree(P)  # with every joint: the child of each joint is the part hung from it
-    pairs = look_alike_pairs(P, tree)
     vpart = np.asarray(P.vertex_part)
     dev = fits.device
     vp = torch.as_tensor(vpart, device=dev)
@@ -208,32 +197,6 @@ def review_joints(model: DeformationModel, fits: torch.Tensor, images: torch.Ten
             shifted = best
             for ang in angles:
                 cand = rotate_about(shifted, moving, part_centres(shifted, vp == child), ang)
-                cost = model.frame_losses(cand, x, m, joints=without)
-                better = cost < free
-                free = torch.where(better, cost, free)
-                best = torch.where(better[:, None, None], cand, best)
-            # traded: where a look-alike part already covers the child's drawing (a free back hand
-            # on the flying front fist), the child takes its place and the twin finds its own
-            for a, b, turn in pairs:
-                if child not in (a, b):
-                    continue
-                twin = b if a == child else a
-                traded = trade_places(model, v, a, b, tree, turn)
-                twin_moves = tree.moves[twin]
-                placed = traded
-                placed_cost = model.frame_losses(traded, x, m, joints=without)
-                if tree.parent.get(twin) is None:  # a free twin: where its drawing matches, or shifted
-                    grid = []
-                    for dx, dy in FREE_SHIFTS:
-                        cand = traded.clone()
-                        cand[:, torch.as_tensor(twin_moves, device=dev)] += torch.tensor([dx, dy], dtype=v.dtype, device=dev) / REFERENCE_SIDE
-                        grid.append(cand)
-                    for cand in match_part(model, traded, x, twin, twin_moves) + grid:
-                        cost = model.frame_losses(cand, x, m, joints=without)
-                        better = cost < placed_cost
-                        placed_cost = torch.where(better, cost, placed_cost)
-                        placed = torch.where(better[:, None, None], cand, placed)
-                cand = turn_each(model, placed, x, m, (child, twin), tree, joints=without)
                 cost = model.frame_losses(cand, x, m, joints=without)
                 better = cost < free
                 free = torch.where(better, cost, free)

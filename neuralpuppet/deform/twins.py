@@ -167,15 +167,14 @@ def trade_places(model: DeformationModel, vertices: torch.Tensor, a: int, b: int
 
 
 @torch.no_grad()
-def turn_each(model: DeformationModel, vertices: torch.Tensor, images, masks, parts, tree: KinematicTree,
-               angles=TRADE_ANGLES, passes: int = 2, joints: torch.Tensor | None = None) -> torch.Tensor:
+def _turn_each(model: DeformationModel, vertices: torch.Tensor, images, masks, parts, tree: KinematicTree,
+               angles=TRADE_ANGLES, passes: int = 2) -> torch.Tensor:
     """Each of ``parts`` (with what hangs from it) turned about its own centre by the best of
-    ``angles`` per frame (or not), ``passes`` times in turn (scored with ``joints``, default
-    the run's)."""
+    ``angles`` per frame (or not), ``passes`` times in turn."""
     dev = vertices.device
     vpart = torch.as_tensor(np.asarray(model.puppet.vertex_part), device=dev)
     v = vertices.clone()
-    best = model.frame_losses(v, images, masks, joints=joints)
+    best = model.frame_losses(v, images, masks)
     for _ in range(passes):
         for k in parts:
             moving = torch.as_tensor(tree.moves[k], device=dev)
@@ -183,7 +182,7 @@ def turn_each(model: DeformationModel, vertices: torch.Tensor, images, masks, pa
             centre = part_centres(start, vpart == k)
             for ang in angles:
                 cand = rotate_about(start, moving, centre, float(np.deg2rad(ang)))
-                cost = model.frame_losses(cand, images, masks, joints=joints)
+                cost = model.frame_losses(cand, images, masks)
                 better = cost < best
                 if bool(better.any()):
                     v[better] = cand[better]
@@ -212,7 +211,7 @@ def twin_pass(model: DeformationModel, vertices: torch.Tensor, images: torch.Ten
         with torch.no_grad():
             best = model.frame_losses(best_v, x, m)
         for a, b, turn in pairs:
-            cand = turn_each(model, trade_places(model, v, a, b, tree, turn), x, m, (a, b), tree)
+            cand = _turn_each(model, trade_places(model, v, a, b, tree, turn), x, m, (a, b), tree)
             cand = refine_adam(model, cand, x, m, steps, VERTEX_LR)
             with torch.no_grad():
                 cost = model.frame_losses(cand, x, m)
