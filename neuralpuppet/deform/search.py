@@ -18,9 +18,9 @@ hinge joint that ties it to its parent, and keeps a rotation where it lowers the
    (:func:`match_part`, turned), on a grid of shifts, and turned about the root's centre,
    leaving the free parts where they are (a dancer spinning on planted feet: on brawler, whose
    hands and feet float, the `dance` test frames were fitted with the body turned 20 degrees
-   where it lies at 85, upside down where it is at 136; with these moves, measured on
-   brawler's honest test frames, PCK@0.05 from the reference 89.2 -> 91.7 %, between test
-   pairs 81.3 -> 85.5 %); then each free
+   where it lies at 85, upright where it is turned 136; trained and fitted with these moves,
+   brawler's honest test frames went from PCK@0.05 89.2 to 91.7 % from the reference and
+   81.3 to 85.5 % between test pairs); then each free
    part goes where its drawing matches the frame best
    (:func:`match_part`: a hand thrown far from the body in an attack), moves on a grid of
    shifts (``shifts``, canvas pixels) and turns about its own centre, then the
