@@ -4,9 +4,9 @@
         --labels "before,after" --out docs/images/brawler_spin.png
 
 Each row: the frame, run A's rendered fit, run B's rendered fit (the default test-time fit of
-every command, of the named frames fitted together in one batch; ``evaluate`` fits its test
-frames in batches of 16, so a near-tie may fall the other way there). Both runs must be of the
-same frames.
+every command, :func:`neuralpuppet.pipeline.render_fits`, of the named frames in batches of 16,
+as ``evaluate`` fits its test frames; a frame's batch mates differ from evaluate's, so a
+near-tie may fall the other way there). Both runs must be of the same frames.
 """
 
 from __future__ import annotations
@@ -16,19 +16,15 @@ import sys
 from pathlib import Path
 
 import cv2
-import numpy as np
 
 
 def fitted(run: Path, names: list[str]):
     """(frames, renders) as (n, S, S, 3) uint8 for the named frames of ``run``."""
-    import torch
-
     from neuralpuppet.data.frames import to_tensor
     from neuralpuppet.data.split import read_manifest
-    from neuralpuppet.deform.fit import fit_frames
     from neuralpuppet.errors import InputError
     from neuralpuppet.eval.evaluate import load_run_frames
-    from neuralpuppet.pipeline import Pipeline
+    from neuralpuppet.pipeline import Pipeline, render_fits
     from neuralpuppet.utils.images import to_uint8
 
     model = Pipeline(run, device="cpu").model
@@ -38,10 +34,8 @@ def fitted(run: Path, names: list[str]):
         raise InputError(f"{run}: has no frame named {missing[0]}")
     idx = [fs.names.index(n) for n in names]
     images, masks = to_tensor(fs)
-    fit = fit_frames(model, images[idx], masks[idx])
-    with torch.no_grad():
-        rgb = model.render(fit.vertices).rgba[:, :3]
-    return fs.images[idx], to_uint8(rgb)
+    rendered, _ = render_fits(model, images[idx], masks[idx])
+    return fs.images[idx], to_uint8(rendered)
 
 
 def main(argv=None) -> int:
@@ -56,21 +50,18 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     import torch
 
+    from neuralpuppet.utils.images import contact_sheet
     from neuralpuppet.utils.io import write_image
 
     torch.set_num_threads(args.threads)
     names = [n.strip() for n in args.frames.split(",") if n.strip()]
     frames, a = fitted(args.run_a, names)
     _, b = fitted(args.run_b, names)
-    rows = [np.concatenate([frames[i], a[i], b[i]], 1) for i in range(len(names))]
-    sheet = cv2.resize(np.concatenate(rows, 0), None, fx=args.scale, fy=args.scale, interpolation=cv2.INTER_NEAREST)
-    side = frames.shape[1] * args.scale
-    head = np.full((24, sheet.shape[1], 3), 255, np.uint8)
-    for j, text in enumerate(["frame", *args.labels.split(",")[:2]]):
-        cv2.putText(head, text, (4 + j * side, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    sheet = np.concatenate([head, sheet], 0)
-    for i, n in enumerate(names):
-        cv2.putText(sheet, n, (4, 24 + side * i + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    label_a, label_b = (args.labels.split(",") + ["run A", "run B"])[:2]
+    big = [cv2.resize(im, None, fx=args.scale, fy=args.scale, interpolation=cv2.INTER_NEAREST)
+           for i in range(len(names)) for im in (frames[i], a[i], b[i])]
+    labels = [t for n in names for t in (n, label_a, label_b)]
+    sheet = contact_sheet(big, columns=3, labels=labels)
     write_image(args.out, sheet)
     print(f"wrote {args.out}")
     return 0

@@ -152,11 +152,9 @@ def search_moves(tree: KinematicTree, vertex_part: np.ndarray, angles=DEFAULT_AN
     part = np.asarray(vertex_part)
     every = np.ones(len(part), bool)
     moves = [("centre", tree.root, every, "turn", float(np.deg2rad(a))) for a in angles]
-    main = tree.moves[tree.root]
-    if not main.all():  # free parts too: the main tree also moves without them (a spin with the feet planted)
-        moves += [("centre", tree.root, main, "shift", (dx / canvas, dy / canvas)) for dx, dy in shifts]
-        moves += [("centre", tree.root, main, "turn", float(np.deg2rad(a))) for a in angles]
-    for r in tree.free:  # where it is first, then how it is turned
+    # with free parts, the main tree also moves on its own, as each free part does (a spin with
+    # the feet planted): where it is first, then how it is turned
+    for r in (tree.root, *tree.free) if tree.free else ():
         moves += [("centre", r, tree.moves[r], "shift", (dx / canvas, dy / canvas)) for dx, dy in shifts]
         moves += [("centre", r, tree.moves[r], "turn", float(np.deg2rad(a))) for a in angles]
     for k in tree.limbs:
