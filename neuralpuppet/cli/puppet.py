@@ -52,6 +52,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    "default 0.5")
     b.add_argument("--grow-under", metavar="PX", type=int,
                    help="grow parts under the parts in front so touching parts overlap (default: 3 for label maps, else 0)")
+    b.add_argument("--complete-under", action=argparse.BooleanOptionalAction, default=None,
+                   help="a label-map part continues under the parts in front of it, to its convex hull (a body "
+                   "under a hand has no hand-shaped bite when the hand moves away); default: on for label maps, "
+                   "off for layered files")
+    b.add_argument("--complete-max", metavar="PX", type=float, default=16.0,
+                   help="how far that reaches under a front part, canvas pixels (default 16)")
     b.set_defaults(func=cmd_build)
 
     s = sub.add_parser("show", help="draw the wireframe, joints, draw order and atlas into a PNG")
@@ -94,6 +100,8 @@ def cmd_build(args: argparse.Namespace) -> int:
         triangulator=args.triangulator,
         simplify_px=args.simplify,
         grow_under_px=args.grow_under,
+        complete_under=args.complete_under,
+        complete_max_px=args.complete_max,
     ).validate()
     t0 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:

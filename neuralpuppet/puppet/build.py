@@ -3,7 +3,8 @@
 Pipeline (:func:`build_puppet`):
 
 1. check the parts (size, empty, one piece; specks under ``min_speck_px`` dropped with a
-   warning), optionally grow label-map parts under the parts in front of them;
+   warning); a label-map part continues under the parts in front of it (amodal completion,
+   :func:`complete_under_front`), then optionally grows a few pixels more under them;
 2. hinge joints: for every pair of overlapping masks, one at the centroid of the overlap,
    then the edits of a joints file (add, move, remove by part names);
 3. per part: mask -> simplified polygon with holes -> quality triangulation with the
@@ -74,6 +75,17 @@ class BuildSettings:
         grow_under_px: grow each part this far under the parts in front of it (into their
             masks only), so that touching parts overlap and get a joint; None = 3 for label
             maps (which cannot hold overlaps) and 0 for every other input.
+        complete_under: a label map shows only what is visible, so a body under a hand
+            drawn over it has a hand-shaped bite; when the hand moves away the puppet shows
+            the background there, and the fit keeps the hand over the bite (brawler's front
+            fist: a rigged part that floats free of the body). With this, each label-map
+            part continues under the parts in front of it, to its convex hull and at most
+            ``complete_max_px`` canvas pixels from its visible outline
+            (:func:`complete_under_front`); its texture there is inpainted from its own
+            visible colours like any hidden area. None = on for label maps, off for
+            layered inputs (which hold the hidden areas themselves).
+        complete_max_px: the furthest the completion reaches under a front part, pixels of
+            the training canvas (``canvas_size``).
         min_speck_px: pieces and holes smaller than this are dropped with a warning.
         min_overlap_px: two parts overlapping in fewer pixels get no automatic joint.
         joint_rule: "tree" (default): the joints form a kinematic tree: the part that
@@ -95,6 +107,8 @@ class BuildSettings:
     triangulator: str = "delaunay"
     simplify_px: float = 0.5
     grow_under_px: int | None = None
+    complete_under: bool | None = None
+    complete_max_px: float = 16.0
     min_speck_px: int = 4
     min_overlap_px: int = 2
     atlas_pad_px: int = 4
@@ -115,6 +129,8 @@ class BuildSettings:
             (self.triangulator in BACKENDS, f"--triangulator must be one of {', '.join(BACKENDS)}, got {self.triangulator!r}"),
             (0 <= self.simplify_px <= 1, f"--simplify must lie in [0, 1] pixels, got {self.simplify_px}"),
             (self.grow_under_px is None or 0 <= self.grow_under_px <= 64, f"--grow-under must lie in [0, 64] pixels, got {self.grow_under_px}"),
+            (0 < self.complete_max_px <= 128 and math.isfinite(self.complete_max_px),
+             f"--complete-max must lie in (0, 128] canvas pixels, got {self.complete_max_px}"),
             (self.min_speck_px >= 0, f"min_speck_px must be >= 0, got {self.min_speck_px}"),
             (self.min_overlap_px >= 1, f"min_overlap_px must be >= 1, got {self.min_overlap_px}"),
             (0 <= self.atlas_pad_px <= 64, f"atlas_pad_px must lie in [0, 64], got {self.atlas_pad_px}"),
@@ -305,6 +321,12 @@ def build_puppet(
                          f"({', '.join(str(int(s)) for s in np.sort(sizes)[::-1][:4])} px); they are meshed separately "
                          "and move as one part (tied together by the ARAP term)")
         masks.append(m)
+    complete = settings.complete_under if settings.complete_under is not None else bool(source.modal)
+    completed = {}
+    if complete:  # reported in meta["completed_under_px"], not as a warning: it is the default
+        reach = settings.complete_max_px * canvas_pixel_size(masks, settings.canvas_size)
+        masks, added = complete_under_front(masks, int(round(reach)))
+        completed = {names[k]: n for k, n in enumerate(added) if n}
     grow = settings.grow_under_px if settings.grow_under_px is not None else (3 if source.modal else 0)
     if grow:
         masks = grow_under(masks, grow)
@@ -406,7 +428,7 @@ def build_puppet(
 
     for n in notes:
         warnings.warn(n, PuppetWarning, stacklevel=2)
-    resolved = replace(settings, grow_under_px=grow)
+    resolved = replace(settings, grow_under_px=grow, complete_under=complete)
     meta = {
         "builder": f"neuralpuppet {__version__}",
         "source": {"kind": source.kind, "path": source.path},
@@ -418,6 +440,7 @@ def build_puppet(
         "suggested_joints": [{"parts": [names[a], names[b]], "at": [round(float(p[0]), 2), round(float(p[1]), 2)],
                               "overlap_px": int(n)} for a, b, p, n in suggested],
         "subdivide": settings.subdivide,
+        "completed_under_px": completed,
         "warnings": notes,
         "atlas_tiles": [t.to_json() for t in tiles],
         "quality": {
@@ -457,6 +480,45 @@ def join_under_front(mask: np.ndarray, layers, masks_in: list[np.ndarray], k: in
     cv2.fillPoly(filled, [hull], 1)
     joined = mask | (filled.astype(bool) & front)
     return joined if len(mask_pieces(joined)[1]) == 1 else None
+
+
+def complete_under_front(masks: list[np.ndarray], reach_px: int) -> tuple[list[np.ndarray], list[int]]:
+    """Amodal completion of label-map parts (back to front) under the parts in front of them.
+
+    A part continues where its convex hull lies under the parts in front of it (never over
+    the background), reached from its visible pixels through that region (geodesic, so an
+    island of the hull under a front part that the part does not touch is not added) and
+    at most ``reach_px`` pixels from them. A part in several pieces (two eyes on one layer)
+    is completed piece by piece, so the pieces are not merged.
+
+    Args:
+        masks: (H, W) bool masks, back to front, as the label map shows them.
+        reach_px: the furthest reach, reference pixels.
+
+    Returns:
+        the completed masks and, per part, the pixels added.
+    """
+    import cv2
+
+    out, added = [], []
+    for k, m in enumerate(masks):
+        front = np.zeros_like(m)
+        for f in masks[k + 1 :]:
+            front |= f
+        grown = m.copy()
+        if front.any() and reach_px > 0:
+            labels, sizes = mask_pieces(m)
+            for piece in range(1, len(sizes) + 1):
+                sel = labels == piece
+                ys, xs = np.nonzero(sel)
+                hull = np.zeros(m.shape, np.uint8)
+                cv2.fillPoly(hull, [cv2.convexHull(np.stack([xs, ys], 1).astype(np.int32))], 1)
+                allowed = (hull.astype(bool) & front) | sel
+                grown |= ndimage.binary_dilation(sel, ndimage.generate_binary_structure(2, 1),
+                                                 iterations=reach_px, mask=allowed)
+        out.append(grown)
+        added.append(int(grown.sum() - m.sum()))
+    return out, added
 
 
 def grow_under(masks: list[np.ndarray], px: int) -> list[np.ndarray]:
