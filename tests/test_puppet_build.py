@@ -138,6 +138,90 @@ def test_inpainting_uses_the_parts_own_colours():
     assert masks[0].sum() == back.sum()
 
 
+def _label_map_source(ref, parts):
+    from neuralpuppet.puppet.sources import PartLayer, PartSource
+
+    return PartSource("labelmap", "", ref, [PartLayer(n, m, None, f"label {k + 1}") for k, (n, m) in enumerate(parts)],
+                      modal=True)
+
+
+def _body_and_hand(H=128):
+    """A square body with a disc-shaped hand drawn over its right edge, as a label map shows
+    them: the body's visible mask has a hand-shaped bite."""
+    yy, xx = np.mgrid[:H, :H]
+    square = (yy >= 30) & (yy < 90) & (xx >= 30) & (xx < 90)
+    disc = (yy - 60) ** 2 + (xx - 88) ** 2 <= 14 ** 2
+    ref = np.zeros((H, H, 4), np.uint8)
+    ref[square] = (30, 40, 90, 255)
+    ref[disc] = (220, 30, 30, 255)
+    return ref, square, disc
+
+
+def test_label_map_parts_continue_under_the_parts_in_front():
+    from neuralpuppet.puppet.build import build_puppet
+
+    ref, square, disc = _body_and_hand()
+    src = _label_map_source(ref, [("body", square & ~disc), ("hand", disc)])
+    # the reach is in canvas pixels: this 72 px character fills the 128 px canvas, so 16 canvas px
+    # are 10 of its pixels, less than the 14 px deep bite
+    assert 0 < build_puppet(src).meta["completed_under_px"]["body"] < int((square & disc).sum()) - 20
+    p = build_puppet(src, BuildSettings(complete_max_px=40.0))
+    masks = part_masks(p)
+    # the body's bite is filled where it lies under the hand, and nowhere over the background
+    assert masks[0][square & disc].mean() > 0.97
+    assert not (masks[0] & ~(square | disc)).any()
+    assert not (masks[0] & disc)[:, 93:].any()  # beyond the body's hull only the 3 px grow_under rim
+    assert p.meta["completed_under_px"]["body"] == pytest.approx(int((square & disc).sum()), abs=10)
+    # its texture there is the body's own colour, not the hand's
+    t = p.meta["atlas_tiles"][0]
+    tile = p.atlas[t["ay"]: t["ay"] + t["height"], t["ax"]: t["ax"] + t["width"]].astype(int)
+    hidden = (square & disc)[t["y0"]: t["y0"] + t["height"], t["x0"]: t["x0"] + t["width"]]
+    assert np.abs(tile[hidden][:, :3] - [30, 40, 90]).max() <= 2
+    # so the hinge sits at the centroid of the whole overlap (the bite and the 3 px rim), inside the
+    # body, not on its outline as with the rim alone
+    ys, xs = np.nonzero(masks[0] & disc)
+    (a, b), = np.asarray(p.joints)
+    assert np.allclose(p.vertices[a], [xs.mean() + 0.5, ys.mean() + 0.5], atol=1.0)
+    assert p.vertices[a][0] < 86
+    # the label map as it is, when asked (the paper's masks)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the thin rim's centroid lies outside it: moved, with a warning
+        q = build_puppet(src, BuildSettings(complete_under=False))
+    rim = int(part_masks(q)[0].sum()) - int((square & ~disc).sum())
+    assert 0 < rim < 0.6 * (square & disc).sum()  # the 3 px grow_under rim only
+    assert q.meta["completed_under_px"] == {}
+
+
+def test_completion_reach_islands_and_pieces():
+    from neuralpuppet.puppet.build import complete_under_front
+
+    H = 96
+    yy, xx = np.mgrid[:H, :H]
+    # a C-shaped back part whose hull covers a front part it does not touch, and a bite
+    back = (yy >= 10) & (yy < 80) & (xx >= 10) & (xx < 80) & ~((yy >= 25) & (yy < 65) & (xx >= 25))
+    island = (yy >= 35) & (yy < 55) & (xx >= 40) & (xx < 60)  # inside the C's hull, apart from it
+    bite = (yy >= 0) & (yy < 20) & (xx >= 40) & (xx < 50)  # over the C's top edge
+    front = island | bite
+    out, added = complete_under_front([back & ~front, front], reach_px=50)
+    assert out[0][bite & back].all()  # the bite is filled (inside the hull, reached from the part)
+    assert not out[0][island].any()  # the island is not: the part does not reach it
+    assert not (out[0] & ~(back | front)).any()  # never over the background
+    assert np.array_equal(out[1], front) and added[1] == 0  # the front-most part has nothing in front
+    short, _ = complete_under_front([back & ~front, front], reach_px=3)
+    filled = short[0] & bite & back
+    assert 0 < filled.sum() < (bite & back).sum()  # at most 3 px in
+    from scipy import ndimage
+
+    steps = ndimage.distance_transform_cdt(~(back & ~front), metric="taxicab")  # steps from the visible part
+    assert (steps[filled] <= 3).all() and (steps[bite & back] <= 3).sum() == filled.sum()
+    # a part in two pieces is completed piece by piece: the pieces stay apart
+    left = (yy >= 30) & (yy < 60) & (xx >= 5) & (xx < 25)
+    right = (yy >= 30) & (yy < 60) & (xx >= 70) & (xx < 90)
+    over = (yy >= 35) & (yy < 55) & (xx >= 20) & (xx < 75)
+    two, _ = complete_under_front([(left | right) & ~over, over], reach_px=50)
+    assert not two[0][:, 30:65].any()
+
+
 def test_layered_textures_are_used(toy):
     ref, parts, textures = toy
     p = build_puppet_from_masks(ref, parts, textures=textures)

@@ -24,7 +24,8 @@ def describe(puppet: Puppet) -> dict:
     Keys: ``parts`` (names, back to front), ``vertices``, ``triangles``, ``joints``
     (``[part_a, part_b, x, y]``), ``min_angle_deg``, ``coverage`` (fraction of mask pixels
     covered by the mesh), ``outside`` (fraction of mesh area outside the masks),
-    ``outside_max_px``, ``image_size``, ``atlas_size``, ``per_part`` and the build settings.
+    ``outside_max_px``, ``image_size``, ``atlas_size``, ``per_part``, ``completed_under_px`` (per
+    part, the pixels of its amodal completion under the parts in front) and the build settings.
     """
     masks = part_masks(puppet)
     per_part = []
@@ -73,6 +74,7 @@ def describe(puppet: Puppet) -> dict:
         "canvas_px_per_reference_px": meta.get("canvas_px_per_reference_px"),
         "joint_rule": meta.get("joint_rule", "overlaps"),
         "suggested_joints": meta.get("suggested_joints", []),
+        "completed_under_px": meta.get("completed_under_px", {}),
         "source": meta.get("source"),
         "warnings": meta.get("warnings", []),
         "per_part": per_part,
