@@ -322,12 +322,15 @@ def build_puppet(
                          "and move as one part (tied together by the ARAP term)")
         masks.append(m)
     complete = settings.complete_under if settings.complete_under is not None else bool(source.modal)
+    grow = settings.grow_under_px if settings.grow_under_px is not None else (3 if source.modal else 0)
     completed = {}
     if complete:  # reported in meta["completed_under_px"], not as a warning: it is the default
+        # the parts that hang from each part (the tree of the label map as it is, grown as below)
+        grown = grow_under(masks, grow) if grow else masks
+        under = hung_in_front(kinematic_joints(_find_joints(grown, settings.min_overlap_px), grown)[0], grown)
         reach = settings.complete_max_px * canvas_pixel_size(masks, settings.canvas_size)
-        masks, added = complete_under_front(masks, int(round(reach)))
+        masks, added = complete_under_front(masks, int(round(reach)), under)
         completed = {names[k]: n for k, n in enumerate(added) if n}
-    grow = settings.grow_under_px if settings.grow_under_px is not None else (3 if source.modal else 0)
     if grow:
         masks = grow_under(masks, grow)
 
@@ -482,10 +485,49 @@ def join_under_front(mask: np.ndarray, layers, masks_in: list[np.ndarray], k: in
     return joined if len(mask_pieces(joined)[1]) == 1 else None
 
 
-def complete_under_front(masks: list[np.ndarray], reach_px: int) -> tuple[list[np.ndarray], list[int]]:
+def hung_in_front(joints, masks: list[np.ndarray]) -> list[set[int]]:
+    """Per part, the parts hung from it in the kinematic tree of ``joints`` (from
+    :func:`kinematic_joints`, rooted as there) that are drawn in front of it."""
+    K = len(masks)
+    adj: dict[int, set[int]] = {k: set() for k in range(K)}
+    for a, b, _ in joints:
+        adj[a].add(b)
+        adj[b].add(a)
+    area = [int(m.sum()) for m in masks]
+    parent: dict[int, int] = {}
+    seen: set[int] = set()
+    for root in sorted(range(K), key=lambda k: (-len(adj[k]), -area[k])):
+        if root in seen:
+            continue
+        seen.add(root)
+        frontier = [root]
+        while frontier:
+            nxt = []
+            for u in frontier:
+                for v in sorted(adj[u] - seen):
+                    seen.add(v)
+                    parent[v] = u
+                    nxt.append(v)
+            frontier = nxt
+    out: list[set[int]] = [set() for _ in range(K)]
+    for child, p in parent.items():
+        if child > p:  # drawn in front of its parent (parts are back to front)
+            out[p].add(child)
+    return out
+
+
+def complete_under_front(masks: list[np.ndarray], reach_px: int,
+                         under: list[set[int]] | None = None) -> tuple[list[np.ndarray], list[int]]:
     """Amodal completion of label-map parts (back to front) under the parts in front of them.
 
-    A part continues where its convex hull lies under the parts in front of it (never over
+    ``under[k]``, if given, names the front parts that part ``k`` may continue under (the build
+    passes :func:`hung_in_front`: a part continues under the parts hung from it, a body under
+    its hand and its head, whose moves about their hinges reveal it; a limb drawn behind the
+    torso, or a leg behind the other leg, keeps the outline the label map gives it: on gbot,
+    completing those too moved its fits from 98.3 to 95.7 % PCK@0.05, the legs' look-alike
+    trade no longer putting its side-on legs right). Default: every part in front.
+
+    A part continues where its convex hull lies under those parts (never over
     the background), reached from its visible pixels through that region (geodesic, so an
     island of the hull under a front part that the part does not touch is not added) and
     at most ``reach_px`` pixels from them. A part in several pieces (two eyes on one layer)
@@ -503,8 +545,9 @@ def complete_under_front(masks: list[np.ndarray], reach_px: int) -> tuple[list[n
     out, added = [], []
     for k, m in enumerate(masks):
         front = np.zeros_like(m)
-        for f in masks[k + 1 :]:
-            front |= f
+        for j in range(k + 1, len(masks)):
+            if under is None or j in under[k]:
+                front |= masks[j]
         grown = m.copy()
         if front.any() and reach_px > 0:
             labels, sizes = mask_pieces(m)
