@@ -192,6 +192,23 @@ def test_label_map_parts_continue_under_the_parts_in_front():
     assert q.meta["completed_under_px"] == {}
 
 
+def test_a_part_continues_only_under_the_parts_hung_from_it():
+    from neuralpuppet.puppet.build import build_puppet, hung_in_front
+
+    ref, square, disc = _body_and_hand()
+    yy, xx = np.mgrid[:128, :128]
+    arm = (yy >= 50) & (yy < 66) & (xx >= 8) & (xx < 44)  # drawn behind the body, its end under it
+    ref[arm & ~square] = (200, 200, 200, 255)
+    parts = [("arm", arm & ~square), ("body", square & ~disc), ("hand", disc)]  # back to front
+    under = hung_in_front([(0, 1, None), (1, 2, None)], [m for _, m in parts])
+    assert under == [set(), {2}, set()]  # the body is the root: the hand hangs from it in front
+    p = build_puppet(_label_map_source(ref, parts), BuildSettings(complete_max_px=40.0))
+    assert set(p.meta["completed_under_px"]) == {"body"}  # the arm keeps the label map's outline
+    masks = part_masks(p)
+    assert not masks[0][:, 33:].any()  # at most the 3 px rim under the body
+    assert masks[1][square & disc].mean() > 0.97
+
+
 def test_completion_reach_islands_and_pieces():
     from neuralpuppet.puppet.build import complete_under_front
 

@@ -3,8 +3,9 @@
 Pipeline (:func:`build_puppet`):
 
 1. check the parts (size, empty, one piece; specks under ``min_speck_px`` dropped with a
-   warning); a label-map part continues under the parts in front of it (amodal completion,
-   :func:`complete_under_front`), then optionally grows a few pixels more under them;
+   warning); a label-map part continues under the parts hung from it in front of it (amodal
+   completion, :func:`complete_under_front`), then optionally grows a few pixels more under
+   the parts in front;
 2. hinge joints: for every pair of overlapping masks, one at the centroid of the overlap,
    then the edits of a joints file (add, move, remove by part names);
 3. per part: mask -> simplified polygon with holes -> quality triangulation with the
@@ -79,7 +80,8 @@ class BuildSettings:
             drawn over it has a hand-shaped bite; when the hand moves away the puppet shows
             the background there, and the fit keeps the hand over the bite (brawler's front
             fist: a rigged part that floats free of the body). With this, each label-map
-            part continues under the parts in front of it, to its convex hull and at most
+            part continues under the parts hung from it (in the kinematic tree of the
+            label map's overlaps) that are drawn in front of it, to its convex hull and at most
             ``complete_max_px`` canvas pixels from its visible outline
             (:func:`complete_under_front`); its texture there is inpainted from its own
             visible colours like any hidden area. None = on for label maps, off for
