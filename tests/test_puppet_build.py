@@ -193,15 +193,16 @@ def test_label_map_parts_continue_under_the_parts_in_front():
 
 
 def test_a_part_continues_only_under_the_parts_hung_from_it():
-    from neuralpuppet.puppet.build import build_puppet, hung_in_front
+    from neuralpuppet.puppet.build import build_puppet, hung_in_front, kinematic_parents
 
     ref, square, disc = _body_and_hand()
     yy, xx = np.mgrid[:128, :128]
     arm = (yy >= 50) & (yy < 66) & (xx >= 8) & (xx < 44)  # drawn behind the body, its end under it
     ref[arm & ~square] = (200, 200, 200, 255)
     parts = [("arm", arm & ~square), ("body", square & ~disc), ("hand", disc)]  # back to front
-    under = hung_in_front([(0, 1, None), (1, 2, None)], [m for _, m in parts])
-    assert under == [set(), {2}, set()]  # the body is the root: the hand hangs from it in front
+    tree = kinematic_parents([(0, 1, None, 40), (1, 2, None, 300)], [m for _, m in parts])
+    assert {k: u for k, (u, _) in tree.items()} == {0: 1, 2: 1}  # the body, overlapping both, is the root
+    assert hung_in_front(tree, 3) == [set(), {2}, set()]  # the hand hangs from it in front, the arm behind
     p = build_puppet(_label_map_source(ref, parts), BuildSettings(complete_max_px=40.0))
     assert set(p.meta["completed_under_px"]) == {"body"}  # the arm keeps the label map's outline
     masks = part_masks(p)

@@ -329,7 +329,7 @@ def build_puppet(
     if complete:  # reported in meta["completed_under_px"], not as a warning: it is the default
         # the parts that hang from each part (the tree of the label map as it is, grown as below)
         grown = grow_under(masks, grow) if grow else masks
-        under = hung_in_front(kinematic_joints(_find_joints(grown, settings.min_overlap_px), grown)[0], grown)
+        under = hung_in_front(kinematic_parents(_find_joints(grown, settings.min_overlap_px), grown), len(masks))
         reach = settings.complete_max_px * canvas_pixel_size(masks, settings.canvas_size)
         masks, added = complete_under_front(masks, int(round(reach)), under)
         completed = {names[k]: n for k, n in enumerate(added) if n}
@@ -487,34 +487,13 @@ def join_under_front(mask: np.ndarray, layers, masks_in: list[np.ndarray], k: in
     return joined if len(mask_pieces(joined)[1]) == 1 else None
 
 
-def hung_in_front(joints, masks: list[np.ndarray]) -> list[set[int]]:
-    """Per part, the parts hung from it in the kinematic tree of ``joints`` (from
-    :func:`kinematic_joints`, rooted as there) that are drawn in front of it."""
-    K = len(masks)
-    adj: dict[int, set[int]] = {k: set() for k in range(K)}
-    for a, b, _ in joints:
-        adj[a].add(b)
-        adj[b].add(a)
-    area = [int(m.sum()) for m in masks]
-    parent: dict[int, int] = {}
-    seen: set[int] = set()
-    for root in sorted(range(K), key=lambda k: (-len(adj[k]), -area[k])):
-        if root in seen:
-            continue
-        seen.add(root)
-        frontier = [root]
-        while frontier:
-            nxt = []
-            for u in frontier:
-                for v in sorted(adj[u] - seen):
-                    seen.add(v)
-                    parent[v] = u
-                    nxt.append(v)
-            frontier = nxt
-    out: list[set[int]] = [set() for _ in range(K)]
-    for child, p in parent.items():
-        if child > p:  # drawn in front of its parent (parts are back to front)
-            out[p].add(child)
+def hung_in_front(parents: dict[int, tuple[int, tuple]], n_parts: int) -> list[set[int]]:
+    """Per part, the parts hung from it (``parents``, from :func:`kinematic_parents`) that are
+    drawn in front of it (parts are back to front)."""
+    out: list[set[int]] = [set() for _ in range(n_parts)]
+    for child, (parent, _) in parents.items():
+        if child > parent:
+            out[parent].add(child)
     return out
 
 
@@ -601,43 +580,56 @@ def canvas_pixel_size(masks: list[np.ndarray], canvas_size: int, fill: float = 0
     return float(side) / (fill * canvas_size)
 
 
-def kinematic_joints(overlaps, masks: list[np.ndarray]):
-    """The joints of the kinematic tree among overlapping parts (``BuildSettings.joint_rule``).
+def kinematic_parents(overlaps, masks: list[np.ndarray]) -> dict[int, tuple[int, tuple]]:
+    """The kinematic tree among overlapping parts: per part hung from another, ``(parent,
+    overlap)`` (the overlap it hinges by, as in ``overlaps``); roots are absent.
+
+    One tree per connected group of parts, rooted at its part with the most overlapping
+    neighbours (ties: the larger part); breadth first, so each part hinges to a part one
+    hinge nearer the root (ties in hinge count: the larger overlap).
 
     Args:
         overlaps: (a, b, (2,) centroid, overlap pixels) of each overlapping pair.
         masks: the parts' masks (their areas break ties for the root).
-
-    Returns:
-        joints [(a, b, centroid)] of the tree (a forest where parts do not all connect), and
-        the other overlaps [(a, b, centroid, pixels)] as suggestions.
     """
     K = len(masks)
     adj: dict[int, dict[int, tuple]] = {k: {} for k in range(K)}
     for a, b, p, n in overlaps:
         adj[a][b] = adj[b][a] = (a, b, p, n)
     area = [int(m.sum()) for m in masks]
-    joints, used = [], set()
+    parents: dict[int, tuple[int, tuple]] = {}
     seen: set[int] = set()
-    # one tree per connected group of parts, rooted at its part with the most neighbours
     for root in sorted(range(K), key=lambda k: (-len(adj[k]), -area[k])):
         if root in seen:
             continue
         seen.add(root)
         frontier = [root]
-        while frontier:  # breadth first: each new part hinges to a part one hinge nearer the root
-            nxt = {}
+        while frontier:
+            nxt: dict[int, tuple[int, tuple]] = {}
             for u in frontier:
                 for v, e in adj[u].items():
                     if v in seen:
                         continue
-                    if v not in nxt or e[3] > nxt[v][3]:  # ties in hinge count: the larger overlap
-                        nxt[v] = e
-            for v, e in sorted(nxt.items()):
+                    if v not in nxt or e[3] > nxt[v][1][3]:
+                        nxt[v] = (u, e)
+            for v in sorted(nxt):
                 seen.add(v)
-                joints.append((e[0], e[1], e[2]))
-                used.add((e[0], e[1]))
+                parents[v] = nxt[v]
             frontier = sorted(nxt)
+    return parents
+
+
+def kinematic_joints(overlaps, masks: list[np.ndarray]):
+    """The joints of the kinematic tree among overlapping parts (``BuildSettings.joint_rule``,
+    :func:`kinematic_parents`).
+
+    Returns:
+        joints [(a, b, centroid)] of the tree (a forest where parts do not all connect), and
+        the other overlaps [(a, b, centroid, pixels)] as suggestions.
+    """
+    tree = kinematic_parents(overlaps, masks)
+    used = {(e[0], e[1]) for _, e in tree.values()}
+    joints = [(e[0], e[1], e[2]) for _, e in tree.values()]
     suggested = [o for o in overlaps if (o[0], o[1]) not in used]
     return sorted(joints, key=lambda j: (j[0], j[1])), suggested
 
