@@ -53,9 +53,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     b.add_argument("--grow-under", metavar="PX", type=int,
                    help="grow parts under the parts in front so touching parts overlap (default: 3 for label maps, else 0)")
     b.add_argument("--complete-under", action=argparse.BooleanOptionalAction, default=None,
-                   help="a label-map part continues under the parts in front of it, to its convex hull (a body "
-                   "under a hand has no hand-shaped bite when the hand moves away); default: on for label maps, "
-                   "off for layered files")
+                   help="a label-map part continues under the parts hung from it that are drawn in front of it, "
+                   "to its convex hull (a body under its hand has no hand-shaped bite when the hand moves away); "
+                   "default: on for label maps, off for amodal inputs (mask folders, PSD, ORA)")
     b.add_argument("--complete-max", metavar="PX", type=float, default=16.0,
                    help="how far that reaches under a front part, canvas pixels (default 16)")
     b.set_defaults(func=cmd_build)
