@@ -449,3 +449,9 @@ def test_joints_file_errors(tmp_path, doc, match):
     with pytest.raises(InputError, match=match), warnings.catch_warnings():
         warnings.simplefilter("ignore")
         build_puppet_from_masks(REF, parts, BuildSettings(joint_rule="overlaps"), joints=read_joints_file(f))
+
+
+@pytest.mark.parametrize("reach", [0.0, -4.0, 200.0, float("nan")])
+def test_completion_reach_out_of_range_is_a_clear_error(reach):
+    with pytest.raises(InputError, match="--complete-max must lie in"):
+        BuildSettings(complete_max_px=reach).validate()
