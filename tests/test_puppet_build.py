@@ -211,6 +211,8 @@ def test_a_part_continues_only_under_the_parts_hung_from_it():
 
 
 def test_completion_reach_islands_and_pieces():
+    from scipy import ndimage
+
     from neuralpuppet.puppet.build import complete_under_front
 
     H = 96
@@ -228,8 +230,6 @@ def test_completion_reach_islands_and_pieces():
     short, _ = complete_under_front([back & ~front, front], reach_px=3)
     filled = short[0] & bite & back
     assert 0 < filled.sum() < (bite & back).sum()  # at most 3 px in
-    from scipy import ndimage
-
     steps = ndimage.distance_transform_cdt(~(back & ~front), metric="taxicab")  # steps from the visible part
     assert (steps[filled] <= 3).all() and (steps[bite & back] <= 3).sum() == filled.sum()
     # a part in two pieces is completed piece by piece: the pieces stay apart

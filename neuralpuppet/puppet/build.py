@@ -474,17 +474,21 @@ def join_under_front(mask: np.ndarray, layers, masks_in: list[np.ndarray], k: in
     Adds the part's convex hull where it lies under the parts in front (never over the
     background). Returns the joined mask, or None if that does not make it one piece.
     """
-    import cv2
-
     front = np.zeros_like(mask)
     for m in masks_in[k + 1 :]:
         front |= m
-    ys, xs = np.nonzero(mask)
-    hull = cv2.convexHull(np.stack([xs, ys], 1).astype(np.int32))
-    filled = np.zeros(mask.shape, np.uint8)
-    cv2.fillPoly(filled, [hull], 1)
-    joined = mask | (filled.astype(bool) & front)
+    joined = mask | (convex_hull_mask(mask) & front)
     return joined if len(mask_pieces(joined)[1]) == 1 else None
+
+
+def convex_hull_mask(mask: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the convex hull of a non-empty mask's pixels, filled."""
+    import cv2
+
+    ys, xs = np.nonzero(mask)
+    filled = np.zeros(mask.shape, np.uint8)
+    cv2.fillPoly(filled, [cv2.convexHull(np.stack([xs, ys], 1).astype(np.int32))], 1)
+    return filled.astype(bool)
 
 
 def hung_in_front(parents: dict[int, tuple[int, tuple]], n_parts: int) -> list[set[int]]:
@@ -521,8 +525,7 @@ def complete_under_front(masks: list[np.ndarray], reach_px: int,
     Returns:
         the completed masks and, per part, the pixels added.
     """
-    import cv2
-
+    cross = ndimage.generate_binary_structure(2, 1)
     out, added = [], []
     for k, m in enumerate(masks):
         front = np.zeros_like(m)
@@ -534,12 +537,8 @@ def complete_under_front(masks: list[np.ndarray], reach_px: int,
             labels, sizes = mask_pieces(m)
             for piece in range(1, len(sizes) + 1):
                 sel = labels == piece
-                ys, xs = np.nonzero(sel)
-                hull = np.zeros(m.shape, np.uint8)
-                cv2.fillPoly(hull, [cv2.convexHull(np.stack([xs, ys], 1).astype(np.int32))], 1)
-                allowed = (hull.astype(bool) & front) | sel
-                grown |= ndimage.binary_dilation(sel, ndimage.generate_binary_structure(2, 1),
-                                                 iterations=reach_px, mask=allowed)
+                allowed = (convex_hull_mask(sel) & front) | sel
+                grown |= ndimage.binary_dilation(sel, cross, iterations=reach_px, mask=allowed)
         out.append(grown)
         added.append(int(grown.sum() - m.sum()))
     return out, added
