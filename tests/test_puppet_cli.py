@@ -138,3 +138,37 @@ def test_warning_is_printed(run, tmp_path, capsys):
     Image.fromarray(np.full((32, 32, 3), 200, np.uint8)).save(tmp_path / "ref.png")
     assert run("puppet", "build", "--parts", str(masks), "--image", str(tmp_path / "ref.png"), "--out", str(tmp_path / "p")) == 0
     assert "warning: " in capsys.readouterr().err
+
+
+def test_label_map_completion_on_the_command_line(run, tmp_path, capsys):
+    """A label map with a hand over the body's edge: built by default the body continues under
+    the hand (``puppet info --json`` says how much), with ``--no-complete-under`` it keeps its
+    bite, and a reach out of range is a one-line error that writes nothing."""
+    H = 128
+    yy, xx = np.mgrid[:H, :H]
+    square = (yy >= 30) & (yy < 90) & (xx >= 30) & (xx < 90)
+    disc = (yy - 60) ** 2 + (xx - 88) ** 2 <= 14 ** 2
+    ref = np.zeros((H, H, 4), np.uint8)
+    ref[square] = (30, 40, 90, 255)
+    ref[disc] = (220, 30, 30, 255)
+    labels = np.zeros((H, H), np.uint8)
+    labels[square] = 1
+    labels[disc] = 2
+    Image.fromarray(ref).save(tmp_path / "ref.png")
+    Image.fromarray(labels).save(tmp_path / "labels.png")
+    base = ["puppet", "build", "--image", str(tmp_path / "ref.png"), "--parts", str(tmp_path / "labels.png"),
+            "--order", "body,hand"]
+    assert run(*base, "--out", str(tmp_path / "on")) == 0
+    assert run(*base, "--out", str(tmp_path / "off"), "--no-complete-under") == 0
+    capsys.readouterr()
+    assert run("puppet", "info", str(tmp_path / "on"), "--json") == 0
+    on = json.loads(capsys.readouterr().out)
+    assert run("puppet", "info", str(tmp_path / "off"), "--json") == 0
+    off = json.loads(capsys.readouterr().out)
+    assert on["completed_under_px"]["body"] > 100 and off["completed_under_px"] == {}
+    body = [p for p in on["per_part"] if p["name"] == "body"][0]
+    body_off = [p for p in off["per_part"] if p["name"] == "body"][0]
+    assert body["mask_px"] >= body_off["mask_px"] + 100
+    assert run(*base, "--out", str(tmp_path / "bad"), "--complete-max", "0") == 2
+    _one_line_error(capsys, "--complete-max")
+    assert not (tmp_path / "bad").exists()
