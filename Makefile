@@ -6,7 +6,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 TORCH_PIN := torch==2.13.0
 
-.PHONY: demo test install clean browser
+.PHONY: demo test install clean browser js
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -36,7 +36,17 @@ browser:
 	  else echo "note: no chromium/chromedriver; the browser tests will skip (apt-get install chromium chromium-driver)"; fi; \
 	fi
 
-test: $(VENV)/.installed-test browser
+# the glTF export tests run the Khronos validator and three.js from tests/js (versions pinned in
+# its package-lock.json): npm ci when node_modules is missing or older than the lock file
+# (otherwise those tests say what to run)
+JS := tests/js
+$(JS)/node_modules/.package-lock.json: $(JS)/package-lock.json $(JS)/package.json
+	@if command -v npm >/dev/null; then npm ci --prefix $(JS) --no-audit --no-fund --loglevel=error && touch $@; \
+	else echo "note: no npm; the glTF validator and three.js tests will skip (apt-get install npm)"; fi
+
+js: $(JS)/node_modules/.package-lock.json
+
+test: $(VENV)/.installed-test browser js
 	$(BIN)/python -m pytest
 
 clean:

@@ -86,3 +86,51 @@ def free_hand_model():
                         DeformConfig(canvas_size=S, latent_dim=8, encoder_base_channels=8, decoder_hidden=(32,)),
                         LossWeights(pyramid_levels=0))
     return model
+
+
+SHARED = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "datasets"
+
+
+def _real_run(root, dataset: str, pattern: str, steps: int = 12):
+    """A tiny run of a shared character, made with the command line as a user would: the puppet
+    from ``rest_000`` and its label map (64 px canvas), a few deformation steps on the frames
+    matching ``pattern``. The fits are poor; what uses it needs real
+    puppets (layers, joints, atlas), not good poses."""
+    import json
+    import shutil
+
+    from neuralpuppet.cli import main
+
+    src = SHARED / dataset
+    if not src.is_dir():
+        pytest.skip(f"{src}: the shared datasets are not beside the repository")
+    frames = root / "frames"
+    frames.mkdir(parents=True)
+    for f in sorted(src.glob(f"frames/{pattern}")):
+        shutil.copy(f, frames / f.name)
+    gt = json.loads((src / "ground_truth.json").read_text())
+    order = ",".join(p["name"] for p in sorted(gt["parts"], key=lambda p: int(p["label"])))
+    assert main(["puppet", "build", "--image", str(src / "frames" / "rest_000.png"), "--parts",
+                 str(src / "masks" / "rest_000.png"), "--order", order, "--canvas-size", "64",
+                 "--out", str(root / "puppet")]) == 0
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        assert main(["train", "--puppet", str(root / "puppet"), "--frames", str(frames), "--out", str(root / "run"),
+                     "--size", "64", "--steps", str(steps), "--batch-size", "4", "--search-at", "none",
+                     "--pose-augment", "0", "--keep-joints", "--preview-every", str(steps), "--quiet"]) == 0
+    finally:
+        torch.set_num_threads(threads)
+    return {"dir": root / "run", "frames": frames, "root": root, "puppet": root / "puppet"}
+
+
+@pytest.fixture(scope="session")
+def gbot_run(tmp_path_factory):
+    """A tiny run of gbot (``run_*`` frames), see :func:`_real_run`."""
+    return _real_run(tmp_path_factory.mktemp("gbot_run"), "gbot", "run_*")
+
+
+@pytest.fixture(scope="session")
+def brawler_run(tmp_path_factory):
+    """A tiny run of brawler (``dance_*`` frames: its whole-body turns), see :func:`_real_run`."""
+    return _real_run(tmp_path_factory.mktemp("brawler_run"), "brawler", "dance_*")

@@ -29,6 +29,7 @@ COMMANDS: tuple[str, ...] = (
     "deform",
     "correspond",
     "render",
+    "export",
     "serve",
 )
 
