@@ -25,6 +25,7 @@ plumbing this page shares with the start screen (:mod:`neuralpuppet.serve.studio
 
 from __future__ import annotations
 
+import json
 import math
 import shutil
 import tempfile
@@ -524,6 +525,55 @@ def _session_routes(app: FastAPI, srv: Server, max_upload_bytes: int) -> None:
         return Response(_png(rgba), media_type="image/png",
                         headers={"Content-Disposition": f'attachment; filename="{name}"'})
 
+    @app.get("/api/sessions/{sid}/engine")
+    def session_engine(sid: str, format: str = "gltf", which: str = "current"):
+        """The pose on screen as a one-key glTF (.glb), Spine or Godot export (zip)."""
+        with srv.lock:
+            s = srv.sessions.get_or_404(sid)
+            v = _pose(s, which).detach().cpu().double().numpy().reshape(1, -1, 2)
+        label = _safe_label(s.name).rsplit(".", 1)[0].replace(" ", "_")
+        return _engine_response(srv, v, [f"{label}_{which}"], format, "step", 12.0)
+
+    @app.get("/api/sessions/{sid}/pose.json")
+    def session_pose(sid: str, which: str = "current"):
+        """The pose on screen as JSON (``neuralpuppet export --poses`` reads it)."""
+        with srv.lock:
+            s = srv.sessions.get_or_404(sid)
+            v = _pose(s, which)
+        label = _safe_label(s.name).rsplit(".", 1)[0].replace(" ", "_")
+        doc = {"format": "neuralpuppet.pose", "name": f"{label}_{which}", "canvas_size": S,
+               "vertices_canvas_px": np.round(v.detach().reshape(-1, 2).cpu().numpy().astype(np.float64) * S,
+                                              4).tolist()}
+        return Response(json.dumps(doc), media_type="application/json",
+                        headers={"Content-Disposition": f'attachment; filename="{label}_{which}_pose.json"'})
+
+
+ENGINE_FORMATS = ("gltf", "spine", "godot")
+
+
+def _engine_response(srv: Server, poses: np.ndarray, names: list[str], fmt: str, interpolation: str,
+                     fps: float) -> Response:
+    """Poses (K, V, 2) normalised as a download of ``neuralpuppet export``'s files: a ``.glb``, or
+    a zip of the Spine or Godot folder (:func:`~neuralpuppet.apps.engines.animation.export_archive`)."""
+    import re
+
+    from neuralpuppet.apps.engines.animation import export_archive
+    from neuralpuppet.apps.engines.scene import scene_from_model
+
+    if fmt not in ENGINE_FORMATS:
+        raise HTTPException(422, f"format must be gltf, spine or godot, got {fmt!r}")
+    if not (0 < fps <= 120):
+        raise HTTPException(422, f"fps must lie in (0, 120], got {fps:g}")
+    name = re.sub(r"[^A-Za-z0-9_-]+", "_", srv.run_dir.resolve().name).strip("_")[:64] or "puppet"
+    work = Path(tempfile.mkdtemp(prefix="engine-", dir=srv.tmp))
+    try:
+        with srv.lock:
+            scene = scene_from_model(srv.model, poses, fps=fps, interpolation=interpolation, key_names=names, name=name)
+        data, media, filename = export_archive(scene, fmt, name, work)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return Response(data, media_type=media, headers={"Content-Disposition": f'attachment; filename="{filename}"'})
+
 
 def _inbetween_routes(app: FastAPI, srv: Server) -> None:
     """In-betweens of keyframe sessions (4.1) and their exports."""
@@ -623,6 +673,15 @@ def _inbetween_routes(app: FastAPI, srv: Server) -> None:
         finally:
             shutil.rmtree(work, ignore_errors=True)
         return Response(data, media_type=media, headers={"Content-Disposition": f'attachment; filename="{path.name}"'})
+
+    @app.get("/api/inbetween/{qid}/engine")
+    def inbetween_engine(qid: str, format: str = "gltf", fps: float = 12.0):
+        """The in-between sequence as a glTF (.glb), Spine or Godot export (zip), one key per
+        frame, linear between keys."""
+        with srv.lock:
+            res = srv.sequences.get_or_404(qid)
+            v = res.vertices.detach().cpu().double().numpy()
+        return _engine_response(srv, v, [f"inbetween_{t:04d}" for t in range(len(v))], format, "linear", fps)
 
 
 def _correspond_routes(app: FastAPI, srv: Server) -> None:

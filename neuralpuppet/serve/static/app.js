@@ -305,6 +305,17 @@ $("export-png").onclick = () => {
   download(`api/sessions/${state.pose.id}/export.png?which=current&kind=${kind}&size=${size}`, "pose.png", "exporting…").catch(() => {});
 };
 
+const ENGINE_FILE = {gltf: "glb", spine: "zip", godot: "zip"};
+$("export-engine").onclick = () => {
+  if (!state.pose) { showError("open a frame first"); return; }
+  const fmt = $("engine-format").value;
+  download(`api/sessions/${state.pose.id}/engine?format=${fmt}&which=current`, `pose.${ENGINE_FILE[fmt]}`, "exporting…").catch(() => {});
+};
+$("export-pose").onclick = () => {
+  if (!state.pose) { showError("open a frame first"); return; }
+  download(`api/sessions/${state.pose.id}/pose.json?which=current`, "pose.json", "saving…").catch(() => {});
+};
+
 // ---- in-betweens ----------------------------------------------------------------------------
 $("ib-make").onclick = async () => {
   try {
@@ -317,7 +328,7 @@ $("ib-make").onclick = async () => {
     state.seq = seq;
     const s = $("ib-slider");
     s.max = String(seq.count - 1); s.value = "0"; s.disabled = false;
-    for (const id of ["ib-play", "ib-export", "ib-export-frame"]) $(id).disabled = false;
+    for (const id of ["ib-play", "ib-export", "ib-export-frame", "ib-export-engine"]) $(id).disabled = false;
     showSeqFrame(0);
   } catch (e) { /* shown */ }
 };
@@ -364,6 +375,12 @@ $("ib-export").onclick = () => {
 };
 $("ib-export-frame").onclick = () => {
   download(`api/inbetween/${state.seq.id}/export?format=png&index=${state.seqIndex}&${seqParams()}`, "inbetween.png", "exporting…").catch(() => {});
+};
+
+$("ib-export-engine").onclick = () => {
+  const fmt = $("ib-engine-format").value;
+  download(`api/inbetween/${state.seq.id}/engine?format=${fmt}&fps=${Number($("ib-fps").value) || 12}`,
+           `inbetween.${ENGINE_FILE[fmt]}`, "exporting…").catch(() => {});
 };
 
 // ---- correspondences ------------------------------------------------------------------------
