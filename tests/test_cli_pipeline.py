@@ -44,7 +44,8 @@ def test_demo_runs_the_whole_pipeline(demo_out):
     for rel in ("puppet/puppet.json", "puppet_preview.png", "run/config.json", "run/checkpoint.pt",
                 "run/preview_latest.png", "run/losses.png", "run/refine/checkpoint.pt", "run/refine/preview.png",
                 "fit/sheet.png", "fit/fit.json", "inbetween/inbetween.gif", "inbetween/contact.png",
-                "deform/compare.png", "deform/deform.json"):
+                "deform/compare.png", "deform/deform.json", "export/demo.glb", "export/spine/demo.json",
+                "export/spine/demo.atlas", "export/spine/demo.png", "export/godot/demo.tscn", "export/godot/demo.png"):
         assert (demo_out / rel).exists(), rel
     fit = json.loads((demo_out / "fit" / "fit.json").read_text())
     manifest = json.loads((demo_out / "run" / "manifest.json").read_text())
@@ -102,3 +103,22 @@ def test_stage_all_resume_continues_the_refinement_stage(tiny_run, tmp_path):
     assert (run / "checkpoint.pt").read_bytes() == deform_before
     assert json.loads((run / "refine" / "progress.json").read_text())["state"] == "done"
     assert json.loads((run / "progress.json").read_text())["state"] == "done"  # the finished stage too
+
+
+def test_demo_exports_load_in_their_checkers(demo_out):
+    """The demo character's engine exports (issue 30): the Khronos validator and the project's
+    glTF reader, the Spine and Godot readers, against the in-between poses they were made from."""
+    from test_engines_real import _check
+
+    from neuralpuppet.apps.engines.animation import poses_from_json
+    from neuralpuppet.apps.engines.scene import scene_from_model
+    from neuralpuppet.deform.stage import load_deformation_model
+
+    model = load_deformation_model(demo_out / "run")
+    poses, names = poses_from_json(demo_out / "inbetween" / "inbetween.json", model.canvas_size,
+                                   model.puppet.num_vertices)
+    assert len(poses) == 10  # two keyframes, 8 in-betweens
+    scene = scene_from_model(model, poses, fps=12, interpolation="linear", key_names=names, name="demo")
+    export = demo_out / "export"
+    for fmt, out in (("gltf", export / "demo.glb"), ("spine", export / "spine"), ("godot", export / "godot")):
+        assert _check(fmt, scene, out) == [], fmt

@@ -53,12 +53,12 @@ def run(args) -> int:
         if rc != 0:
             raise NeuralPuppetError(f"demo step failed: neuralpuppet {' '.join(argv)} (exit {rc})")
 
-    _step("1/6 build the layered puppet from the reference frame and its part masks (paper 3.1)")
+    _step("1/7 build the layered puppet from the reference frame and its part masks (paper 3.1)")
     call(["puppet", "build", "--image", str(char / "reference.png"), "--parts", str(char / "parts"),
           "--out", str(out / "puppet")])
     call(["puppet", "show", str(out / "puppet"), "--out", str(out / "puppet_preview.png")])
 
-    _step("2/6 train the deformation network through the differentiable renderer (paper 3.2)")
+    _step("2/7 train the deformation network through the differentiable renderer (paper 3.2)")
     stage = "all" if args.refine_steps > 0 else "deform"
     train = ["train", "--puppet", str(out / "puppet"), "--frames", str(char / "frames"), "--out", str(out / "run"),
              "--stage", stage, "--size", str(args.size), "--steps", str(args.steps),
@@ -69,22 +69,28 @@ def run(args) -> int:
         train += ["--refine-steps", str(args.refine_steps)]
     call(train)
 
-    _step("3/6 fit the held-out test frames")
+    _step("3/7 fit the held-out test frames")
     manifest = read_manifest(out / "run")
     test_files = [str(char / "frames" / manifest.names[i]) for i in manifest.test]
     call(["fit", str(out / "run"), *test_files, "--out", str(out / "fit"), "--device", args.device])
 
-    _step("4/6 in-between two test frames by interpolating their latent codes (paper 4.1)")
+    _step("4/7 in-between two test frames by interpolating their latent codes (paper 4.1)")
     call(["inbetween", str(out / "run"), test_files[0], test_files[-1], "--steps", "8", "--out", str(out / "inbetween"),
           "--format", "png,gif,sheet", "--device", args.device])
 
-    _step("5/6 drag a hand of a test frame to a new place: constrained deformation over z (paper 4.2)")
+    _step("5/7 drag a hand of a test frame to a new place: constrained deformation over z (paper 4.2)")
     src = _drag_point(out / "puppet", out / "fit" / "fit.json")
     dst = (src[0] + 12.0, src[1] - 10.0)
     call(["deform", str(out / "run"), test_files[0], "--drag", f"{src[0]:.1f},{src[1]:.1f}:{dst[0]:.1f},{dst[1]:.1f}",
           "--out", str(out / "deform")])
 
-    _step("6/6 done")
+    _step("6/7 export the puppet with the in-between as glTF 2.0, Spine 4.2 and a Godot 4 scene")
+    for fmt, dst in (("gltf", out / "export" / "demo.glb"), ("spine", out / "export" / "spine"),
+                     ("godot", out / "export" / "godot")):
+        call(["export", str(out / "run"), "--format", fmt, "--out", str(dst), "--name", "demo", "--poses",
+              str(out / "inbetween" / "inbetween.json"), "--interpolation", "linear", "--device", args.device])
+
+    _step("7/7 done")
     print(f"demo finished in {time.perf_counter() - t0:.0f} s. Look at:\n"
           f"  {out / 'puppet_preview.png'}   the puppet: parts, mesh, joints, atlas\n"
           f"  {out / 'run' / 'preview_latest.png'}   training preview: input | rendering | wireframe\n"
@@ -92,7 +98,8 @@ def run(args) -> int:
           + (f"  {out / 'run' / 'refine' / 'preview.png'}   refinement: input | rendered | generated\n" if args.refine_steps > 0 else "")
           + f"  {out / 'fit' / 'sheet.png'}   fits of the test frames\n"
           f"  {out / 'inbetween' / 'inbetween.gif'}   an in-between animation (contact.png: with nearest training frames)\n"
-          f"  {out / 'deform' / 'compare.png'}   a dragged hand: input | latent solve | vertex-space solve",
+          f"  {out / 'deform' / 'compare.png'}   a dragged hand: input | latent solve | vertex-space solve\n"
+          f"  {out / 'export'}   the puppet and the in-between for engines: demo.glb, spine/, godot/",
           file=sys.stderr)
     return 0
 
