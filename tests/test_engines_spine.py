@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from neuralpuppet.apps.engines.scene import Bone, EngineScene, PartMesh, scene_from_model
+from neuralpuppet.apps.engines.scene import Bone, EngineScene, PartMesh
 from neuralpuppet.apps.engines.spine import (
     _apply_offsets,
     draw_order_keys,
@@ -24,11 +24,10 @@ from neuralpuppet.apps.engines.spine import (
     unique_names,
     write_spine,
 )
+from engine_scenes import run_model, scenes  # noqa: F401 (fixtures)
 from neuralpuppet.errors import InputError
 from neuralpuppet.utils.io import read_image
 
-#: the session fixtures of trained runs the scene tests run on (the lead adds gbot_run, brawler_run)
-RUNS = ["tiny_run"]
 SPINE_JS = Path(__file__).parent / "js" / "spine_world.mjs"
 FLIP = np.array([1.0, -1.0])
 
@@ -36,48 +35,6 @@ FLIP = np.array([1.0, -1.0])
 # ---------------------------------------------------------------------------------------------
 # scenes
 # ---------------------------------------------------------------------------------------------
-@pytest.fixture(scope="module", params=RUNS)
-def run_model(request):
-    """(run fixture dict, its deformation model) for each run in RUNS."""
-    from neuralpuppet.deform.stage import load_deformation_model
-
-    run = request.getfixturevalue(request.param)
-    return run, load_deformation_model(run["dir"])
-
-
-def run_keys(run, model, frames: int = 3) -> np.ndarray:
-    """(frames + 2, V, 2) normalised keys: rest, the network on the first frames, rest + a wave."""
-    import torch
-
-    from neuralpuppet.data.frames import load_frames, to_tensor
-
-    fs = load_frames(run["frames"], canvas_size=model.canvas_size, transform=model.transform, max_frames=frames)
-    with torch.no_grad():
-        net = model.network(to_tensor(fs)[0]).double().numpy()
-    rest = model.rest_pose(1).double().numpy()
-    wave = rest + 0.02 * np.sin(np.arange(rest.shape[1]))[None, :, None]
-    return np.concatenate([rest, net, wave])
-
-
-def orders(P: int, K: int) -> np.ndarray:
-    """(K, P): rest, front part sent to the back, reversed, reversed again (no change), rest."""
-    base = list(range(P))
-    seq = [base, [P - 1] + base[:-1], base[::-1], base[::-1], base]
-    return np.asarray([seq[min(k, len(seq) - 1)] for k in range(K)], np.int64)
-
-
-@pytest.fixture(scope="module")
-def scenes(run_model):
-    """{"step": a scene whose draw order changes, "linear": one whose order never changes}."""
-    run, model = run_model
-    keys = run_keys(run, model)
-    K, P = len(keys), len(model.puppet.part_names)
-    names = [f"key_{k}" for k in range(K)]
-    return {"step": scene_from_model(model, keys, fps=12, interpolation="step", key_names=names,
-                                     draw_order=orders(P, K)),
-            "linear": scene_from_model(model, keys, fps=10, interpolation="linear", key_names=names)}
-
-
 def small_scene(part_names=("body", "arm"), K: int = 2, order=None) -> EngineScene:
     """A hand-made scene: one quad (4 hull vertices + a centre) per part, bones chained."""
     parts, bones, rest = [], [Bone("root", None, np.zeros(2), None)], []

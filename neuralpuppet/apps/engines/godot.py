@@ -48,6 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
+from neuralpuppet.apps.engines.scene import export_folder, export_stem
 from neuralpuppet.errors import InputError
 from neuralpuppet.utils.io import atomic_path, write_image
 
@@ -81,11 +82,11 @@ def write_godot(scene, folder, *, name: str | None = None) -> list[Path]:
         InputError: more parts than ``z_index`` can layer, a name that is not a plain file
             name, or a folder that cannot be written.
     """
-    stem = _stem(scene.name if name is None else name)
+    stem = export_stem(scene.name if name is None else name)
     if len(scene.parts) > Z_MAX + 1:
         raise InputError(f"{len(scene.parts)} parts: a Godot scene layers at most {Z_MAX + 1} "
                          f"(z_index 0 .. {Z_MAX})")
-    out = _folder(folder)
+    out = export_folder(folder)
     text = tscn_text(scene, texture=f"{stem}.png", root=node_name(stem))
     paths = (out / f"{stem}.tscn", out / f"{stem}.png")
     try:
@@ -219,23 +220,6 @@ def _vec2s(v: np.ndarray) -> str:
 def _str(s: str) -> str:
     """A Godot string literal."""
     return '"' + str(s).replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
-
-
-def _stem(name: str) -> str:
-    if not isinstance(name, str) or not name.strip() or name in (".", "..") or any(c in name for c in "/\\\0"):
-        raise InputError(f"export name {name!r}: must be a plain file name (no folders)")
-    return name
-
-
-def _folder(folder) -> Path:
-    out = Path(folder)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: exists and is not a folder")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"{out}: cannot create the output folder ({exc.strerror or exc})") from None
-    return out
 
 
 # ---------------------------------------------------------------------------------------------

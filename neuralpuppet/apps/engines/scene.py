@@ -26,6 +26,7 @@ the writers keep the vertices exactly and leave the bones in their rest pose.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -259,3 +260,25 @@ def scene_from_model(model, keys: np.ndarray, *, fps: float, interpolation: str,
         key_names=tuple(str(n) for n in key_names), canvas_origin=origin,
         canvas_extent=S / float(model.transform.scale), fps=float(fps),
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# the writers' files
+# ---------------------------------------------------------------------------------------------
+def export_stem(name: str) -> str:
+    """``name`` as the stem of an export's files (a plain file name), or InputError."""
+    if not isinstance(name, str) or not name.strip() or name in (".", "..") or any(c in name for c in "/\\\0"):
+        raise InputError(f"export name {name!r}: must be a plain file name (no folders)")
+    return name
+
+
+def export_folder(folder) -> Path:
+    """The folder a writer writes into, created if needed, or InputError (a file there, no access)."""
+    out = Path(folder)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"{out}: cannot create the output folder ({exc.strerror or exc})") from None
+    return out

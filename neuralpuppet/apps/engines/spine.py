@@ -49,6 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
+from neuralpuppet.apps.engines.scene import export_folder, export_stem
 from neuralpuppet.errors import InputError
 from neuralpuppet.utils.io import atomic_path, write_image
 
@@ -79,8 +80,8 @@ def write_spine(scene, folder, *, name: str | None = None) -> list[Path]:
     Raises:
         InputError: a name that is not a plain file name, or a folder that cannot be written.
     """
-    stem = _stem(scene.name if name is None else name)
-    out = _folder(folder)
+    stem = export_stem(scene.name if name is None else name)
+    out = export_folder(folder)
     H, W = scene.atlas.shape[:2]
     skeleton = spine_json(scene, region=stem)
     atlas = atlas_text(f"{stem}.png", (W, H), stem)
@@ -239,23 +240,6 @@ def _time(t: float) -> float:
 
 def _floats(a) -> list[float]:
     return [float(x) for x in np.asarray(a, np.float64).reshape(-1)]
-
-
-def _stem(name: str) -> str:
-    if not isinstance(name, str) or not name.strip() or name in (".", "..") or any(c in name for c in "/\\\0"):
-        raise InputError(f"export name {name!r}: must be a plain file name (no folders)")
-    return name
-
-
-def _folder(folder) -> Path:
-    out = Path(folder)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: exists and is not a folder")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"{out}: cannot create the output folder ({exc.strerror or exc})") from None
-    return out
 
 
 # ---------------------------------------------------------------------------------------------
