@@ -26,6 +26,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1",
                    help="address to bind (default 127.0.0.1, this machine only; anything else exposes the run)")
     p.add_argument("--port", type=int, default=8765, help="port (default 8765; 0 picks a free one)")
+    p.add_argument("--allow-host", action="append", default=[], metavar="NAME",
+                   help="a host name (or address) that other machines use to reach the server, answered besides "
+                   "the loopback names and --host's own; repeat it or separate names by commas (the server "
+                   "answers no other Host header, against DNS rebinding, also with --host 0.0.0.0)")
     add_device_option(p)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default torch's choice)")
     p.set_defaults(func=run)
@@ -40,6 +44,29 @@ def is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host.strip("[]")).is_loopback
     except ValueError:
         return False
+
+
+def allowed_host_names(host: str, allow: list[str] | tuple[str, ...] = ()) -> tuple[str, ...]:
+    """The ``Host`` names the server answers: the loopback names, ``host`` itself unless it is
+    a wildcard address (0.0.0.0, ::), and each ``--allow-host`` name (commas separate names).
+
+    Raises:
+        InputError: an ``--allow-host`` name that is empty or not a host name.
+    """
+    from neuralpuppet.errors import InputError
+    from neuralpuppet.serve.http import LOOPBACK_HOSTS, host_name
+
+    names = list(LOOPBACK_HOSTS)
+    if host.strip("[]") not in ("0.0.0.0", "::", ""):
+        names.append(host_name(host))
+    for item in allow:
+        for raw in item.split(","):
+            name = host_name(raw)
+            if not name or any(ch.isspace() or ch in "/@?#*" for ch in name):
+                raise InputError(f"--allow-host {raw.strip()!r}: give a host name or address, e.g. "
+                                 "--allow-host mybox.local")
+            names.append(name)
+    return tuple(dict.fromkeys(names))
 
 
 def _banner(host: str) -> str:
@@ -91,11 +118,10 @@ def run(args) -> int:
     loopback = is_loopback(args.host)
     if not loopback:
         print(_banner(args.host), file=sys.stderr)
-    from neuralpuppet.serve.http import LOOPBACK_HOSTS, host_name
-
-    wildcard = args.host.strip("[]") in ("0.0.0.0", "::", "")
-    # bound to loopback: only loopback names (no DNS rebinding); to a named address: that name too
-    hosts = None if wildcard else tuple(dict.fromkeys(LOOPBACK_HOSTS + (host_name(args.host),)))
+    # only these Host names are answered, whatever the address bound (no DNS rebinding)
+    hosts = allowed_host_names(args.host, getattr(args, "allow_host", ()) or ())
+    if not loopback:
+        print(f"!! answering the host names {', '.join(hosts)} only (--allow-host NAME adds one)", file=sys.stderr)
     app = make_app(args, hosts, loopback)
     family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
     # proto IPPROTO_TCP, not 0: asyncio sets TCP_NODELAY only on sockets that say they are TCP,

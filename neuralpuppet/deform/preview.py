@@ -41,8 +41,17 @@ def fit_panels(model: DeformationModel, images: torch.Tensor, vertices: torch.Te
     return rows
 
 
-def write_preview(model: DeformationModel, images, masks, train_idx, test_idx, path: Path, step: int, per_split: int = 3) -> Path:
-    """Preview of a few training and test frames: input | rendering | wireframe, one row each."""
+#: numbered previews (``preview_STEP.png``) kept in a run folder: the latest ones
+PREVIEW_HISTORY = 20
+
+
+def write_preview(model: DeformationModel, images, masks, train_idx, test_idx, path: Path, step: int, per_split: int = 3,
+                  numbered: bool = True) -> Path:
+    """Preview of a few training and test frames: input | rendering | wireframe, one row each.
+
+    Written to ``path`` (the latest) and, when ``numbered`` (the previews every
+    ``preview_every`` steps, not the live ones by time), also as ``preview_STEP.png`` beside
+    it, of which the latest :data:`PREVIEW_HISTORY` are kept."""
     picks = [("train", int(i)) for i in np.asarray(train_idx)[:per_split]] + [("test", int(i)) for i in np.asarray(test_idx)[:per_split]]
     idx = torch.as_tensor([i for _, i in picks], dtype=torch.long)
     x = images[idx]
@@ -55,7 +64,11 @@ def write_preview(model: DeformationModel, images, masks, train_idx, test_idx, p
         labels += [f"{split} {i} input", "rendering", "wireframe"]
     sheet = contact_sheet(tiles, columns=3, labels=labels)
     write_image(path, sheet)
-    write_image(Path(path).with_name(f"preview_{step:06d}.png"), sheet)
+    if numbered:
+        write_image(Path(path).with_name(f"preview_{step:06d}.png"), sheet)
+        kept = sorted(Path(path).parent.glob("preview_[0-9]*.png"))
+        for old in kept[:max(0, len(kept) - PREVIEW_HISTORY)]:
+            old.unlink(missing_ok=True)
     return Path(path)
 
 

@@ -1,5 +1,5 @@
 """What the server's pages share below their routes: the ``Host`` check against DNS rebinding,
-body limits that hold while a body streams in, uploads decoded by Pillow only, file names
+the refusal of state-changing requests from pages of another origin, body limits that hold while a body streams in, uploads decoded by Pillow only, file names
 sent in headers, errors as ``{"error": message}`` and plain JSON and PNG responses.
 """
 
@@ -62,6 +62,59 @@ def host_name(header: str) -> str:
     if h.startswith("["):
         return h[1:h.find("]")] if "]" in h else h
     return h.rsplit(":", 1)[0] if h.count(":") == 1 else h
+
+
+#: methods that change nothing: the other-origin check lets them through
+SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+_DEFAULT_PORTS = {"http": 80, "https": 443, "ws": 80, "wss": 443}
+
+
+def _authority(host: str, port: int | None, scheme: str) -> tuple[str, int | None]:
+    return host.strip("[]").lower(), port if port is not None else _DEFAULT_PORTS.get(scheme.lower())
+
+
+def host_authority(header: str, scheme: str) -> tuple[str, int | None]:
+    """(name, port) of a ``Host`` header, the port defaulting to the scheme's: ``[::1]:8765`` -> ``("::1", 8765)``."""
+    h = header.strip()
+    name = host_name(h)
+    rest = h[h.find("]") + 1:] if h.startswith("[") else (h.rsplit(":", 1)[1] if h.count(":") == 1 else "")
+    port = rest.lstrip(":")
+    return _authority(name, int(port) if port.isdigit() else None, scheme)
+
+
+def foreign_origin(method: str, headers, scheme: str = "http") -> str | None:
+    """Why a state-changing request comes from a page of another origin, or None.
+
+    Any method but GET, HEAD and OPTIONS is refused when the browser says the request is not
+    same-origin (``Sec-Fetch-Site`` other than ``same-origin`` or ``none``, ``same-site``
+    included: another port of this machine is another origin), or when its ``Origin``
+    names another scheme/host/port than its ``Host`` (``Origin: null`` included). A request
+    with neither header (curl, scripts, the tests' client) passes: only browsers send them,
+    and a browser always sends them with a cross-origin POST. This does not rest on any
+    framework default (e.g. FastAPI's strict JSON content type since 0.132): a ``text/plain``
+    POST, which a page may send anywhere without a CORS preflight, is refused here too.
+    """
+    from urllib.parse import urlsplit
+
+    if method.upper() in SAFE_METHODS:
+        return None
+    site = (headers.get("sec-fetch-site") or "").strip().lower()
+    if site and site not in ("same-origin", "none"):
+        return (f"refused: a {site} request (sent by a page of another site) may not change anything here; "
+                "use this server's own page")
+    origin = headers.get("origin")
+    if origin is None:
+        return None
+    try:
+        u = urlsplit(origin.strip())
+        theirs = _authority(u.hostname or "", u.port, u.scheme) if u.scheme and u.hostname else None
+    except ValueError:
+        theirs = None
+    ours = host_authority(headers.get("host", ""), scheme)
+    if theirs is None or theirs != ours or (u.scheme.lower() not in ("http", "https")):
+        return (f"refused: a request from {origin.strip()[:80]!r}, another origin than this server's, may not "
+                "change anything here; use this server's own page")
+    return None
 
 
 class BodyTooLarge(StarletteHTTPException):
@@ -182,8 +235,9 @@ def safe_label(text: str | None) -> str:
 
 def install_common(app: FastAPI, allowed_hosts: tuple[str, ...] | None, body_limit) -> None:
     """What every page of the server shares: errors as ``{"error": message}``, the ``Host``
-    check against DNS rebinding (``allowed_hosts``; None: any) and body limits
-    (``body_limit(path) -> bytes``), streamed bodies included."""
+    check against DNS rebinding (``allowed_hosts``; None: any), the refusal (403) of
+    state-changing requests from pages of another origin (:func:`foreign_origin`) and body
+    limits (``body_limit(path) -> bytes``), streamed bodies included."""
     # -- errors as {"error": message} ---------------------------------------------------------
     @app.exception_handler(NeuralPuppetError)
     async def _nperror(_req, exc):
@@ -213,7 +267,11 @@ def install_common(app: FastAPI, allowed_hosts: tuple[str, ...] | None, body_lim
     async def _limit_json(request: Request, call_next):
         if allowed_hosts is not None and host_name(request.headers.get("host", "")) not in allowed_hosts:
             return error(400, f"host {request.headers.get('host', '')!r} is not served here (this server answers "
-                               f"{', '.join(allowed_hosts)} only; start it with --host to serve another name)")
+                               f"{', '.join(allowed_hosts)} only; start it with --allow-host NAME to serve "
+                               "another name)")
+        refused = foreign_origin(request.method, request.headers, request.url.scheme)
+        if refused is not None:
+            return error(403, refused)
         n = request.headers.get("content-length")
         limit = body_limit(request.url.path)
         if n is not None and n.isdigit() and int(n) > limit:

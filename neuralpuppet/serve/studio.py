@@ -30,10 +30,12 @@ otherwise frames and templates come in as uploads.
 from __future__ import annotations
 
 import base64
+import os
 import re
 import shutil
 import tempfile
 import threading
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -43,15 +45,15 @@ from fastapi.responses import FileResponse, RedirectResponse, Response
 from pydantic import BaseModel, Field
 
 from neuralpuppet.data.canvas import _as_rgba
-from neuralpuppet.errors import InputError
+from neuralpuppet.errors import InputError, NeuralPuppetError
 from neuralpuppet.serve.app import STATIC_DIR
 from neuralpuppet.serve.http import (LOOPBACK_HOSTS, MAX_JSON_BYTES, decode_upload, header_name, install_common,
                                      read_limited)
 from neuralpuppet.serve.http import json_response as _json
 from neuralpuppet.serve.http import png as _png
 from neuralpuppet.serve.http import safe_label as _safe_label
-from neuralpuppet.serve.jobs import (JobBusy, JobRunner, TrainingJob, preview_path, read_progress, resume_command,
-                                     train_command)
+from neuralpuppet.serve.jobs import (JobBusy, JobRunner, TrainingJob, lock_holder, locked_message,
+                                     preview_path, read_progress, resume_command, train_command)
 from neuralpuppet.utils import run_folder
 from neuralpuppet.utils.io import atomic_dir, atomic_path, read_json, write_json
 
@@ -204,6 +206,24 @@ class Studio:
         self.lock = threading.Lock()
         self._frames: dict[str, tuple[tuple, object, list]] = {}
         self.run_apps: dict[str, tuple[float, FastAPI]] = {}
+        self._project_locks: dict[str, threading.Lock] = {}
+        self.attach_orphans()
+
+    def attach_orphans(self) -> list[str]:
+        """Follow the trainers that a server killed while training left running (their runs'
+        locks name them), so that the page shows them and can stop them; stale locks go.
+        Returns the projects re-attached."""
+        found = []
+        for lock in sorted(self.workspace.glob(f"*/{RUN_DIR}.lock")):
+            name = lock.parent.name
+            if PROJECT_NAME.match(name) and self.jobs.attach(name, lock.parent / RUN_DIR, lock.parent / LOG_FILE):
+                found.append(name)
+        return found
+
+    def project_lock(self, name: str) -> threading.Lock:
+        """The lock that serialises the changes of one project's frames."""
+        with self.lock:
+            return self._project_locks.setdefault(name, threading.Lock())
 
     # -- projects ------------------------------------------------------------------------------
     def project(self, name: str) -> Project:
@@ -260,9 +280,7 @@ class Studio:
             raise HTTPException(409, "this project has no frames yet: choose a folder, video, GIF or sprite "
                                      "sheet, or upload frames")
         grid = p.doc["frames"].get("sheet_grid")
-        stamp = tuple(sorted((f.name, f.stat().st_mtime_ns) for f in src.iterdir())) if src.is_dir() else (
-            src.stat().st_mtime_ns if src.exists() else None)
-        key = (str(src), grid, p.canvas_size, stamp)
+        key = self._frames_key(p)
         cached = self._frames.get(p.name)
         if cached is not None and cached[0] == key:
             return cached[1], cached[2]
@@ -271,6 +289,54 @@ class Studio:
         raw = [frame for _, frame, _ in frames_of()]
         self._frames[p.name] = (key, fs, raw)
         return fs, raw
+
+    @staticmethod
+    def _frames_key(p: Project) -> tuple:
+        """What the cached frames of ``p`` were read from: the source, grid, canvas and file times."""
+        src = p.source
+
+        def mtime(f: Path):
+            try:
+                return f.stat().st_mtime_ns
+            except OSError:  # gone while listed
+                return None
+
+        stamp = tuple(sorted((f.name, mtime(f)) for f in src.iterdir() if not f.name.startswith("."))) \
+            if src.is_dir() else mtime(src)
+        return (str(src), p.doc["frames"].get("sheet_grid"), p.canvas_size, stamp)
+
+    def replace_frames(self, p: Project, staged: Path, staging: Path, grid: str | None) -> None:
+        """Make the frames read from ``staged`` (a file or folder in the staging folder
+        ``staging``) the project's frames: read and checked first, then the staging folder
+        takes the place of ``frames/`` by renames, and the old frames are deleted last.
+
+        Raises:
+            InputError: the new frames do not load (the project keeps its frames).
+        """
+        folder = p.folder / FRAMES_DIR
+        final = folder / staged.relative_to(staging)
+        trial = Project(p.name, p.folder, {**p.doc, "frames": {"source": str(staged), "sheet_grid": grid}})
+        try:
+            self.frameset(trial)  # the trainer's reader and the raw frames: what frames_doc will read
+        except NeuralPuppetError as exc:
+            # named as the user sent it, not by the staging folder's path
+            shown = str(folder) if staged == staging else staged.name
+            raise InputError(str(exc).replace(str(staged), shown).replace(str(staging), str(folder))) from None
+        except HTTPException:
+            raise
+        except Exception as exc:  # noqa: BLE001 (a reader's own error: still a 400 that keeps the frames)
+            raise InputError(f"{staged.name}: cannot read these frames ({exc.__class__.__name__}: {exc})") from None
+        cached = self._frames.get(p.name)
+        old = folder.with_name(f".{FRAMES_DIR}-old-{uuid.uuid4().hex[:8]}") if folder.exists() else None
+        if old is not None:
+            os.replace(folder, old)
+        os.replace(staging, folder)
+        p.doc["frames"] = {"source": str(final.relative_to(p.folder)), "sheet_grid": grid}
+        p.save()
+        if cached is not None and cached[0][0] == str(staged):  # the same files, renamed: not read again
+            self._frames[p.name] = (self._frames_key(p), cached[1], cached[2])
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
 
     def split(self, p: Project, fs) -> list[str]:
         """"train" / "test" per frame, as ``train`` will split them (seed 0, the reference trains)."""
@@ -490,21 +556,23 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
         from neuralpuppet.data.frames import parse_sheet_grid
 
         need_local()
-        p = st.project(name)
+        st.project(name)
         src = Path(body.path).expanduser()
         if not src.exists():
             raise InputError(f"{src}: no such file or folder on this machine")
         parse_sheet_grid(body.sheet_grid)  # a bad grid: one line now, not at training
-        old = dict(p.doc["frames"])
-        p.doc["frames"] = {"source": str(src.resolve()), "sheet_grid": body.sheet_grid}
-        try:
-            doc = st.frames_doc(p)
-        except BaseException:
-            p.doc["frames"] = old
-            raise
-        p.doc["reference"] = None
-        p.save()
-        return doc
+        with st.project_lock(name):
+            p = st.project(name)
+            old = dict(p.doc["frames"])
+            p.doc["frames"] = {"source": str(src.resolve()), "sheet_grid": body.sheet_grid}
+            try:
+                doc = st.frames_doc(p)
+            except BaseException:
+                p.doc["frames"] = old
+                raise
+            p.doc["reference"] = None
+            p.save()
+            return doc
 
     @app.post("/api/projects/{name}/frames/upload")
     async def frames_upload(name: str, request: Request, kind: str = "image", sheet_grid: str | None = None):
@@ -512,12 +580,11 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
         kind=video (or GIF) and kind=sheet (with sheet_grid) make the file the project's frames."""
         from neuralpuppet.data.frames import VIDEO_SUFFIXES, parse_sheet_grid
 
-        p = st.project(name)
+        st.project(name)  # 404 before the body is read
         if kind not in ("image", "video", "sheet"):
             raise HTTPException(422, f"kind must be image, video or sheet, got {kind!r}")
         data = await read_limited(request, MAX_STUDIO_UPLOAD)
         label = _safe_label(header_name(request.headers.get("x-filename")))
-        folder = p.folder / FRAMES_DIR
 
         def work():
             if kind == "video":
@@ -526,25 +593,42 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
                     raise HTTPException(415, f"{label}: not a video or GIF (accepted: {', '.join(VIDEO_SUFFIXES)})")
                 if not data:
                     raise HTTPException(400, "empty upload")
-                dest = _fresh(folder, Path(label).stem, suffix, replace_all=True)
-                dest.write_bytes(data)
-                source = dest
-                grid = None
+                content, grid = data, None
             else:
-                pixels = decode_upload(data)  # a non-image: 415 with a clear message
+                suffix = ".png"
+                content = _png(decode_upload(data))  # a non-image: 415 with a clear message
                 grid = None
                 if kind == "sheet":
                     parse_sheet_grid(sheet_grid)
                     grid = sheet_grid
-                was_folder = p.source is not None and p.source == folder
-                dest = _fresh(folder, Path(label).stem, ".png", replace_all=kind == "sheet" or not was_folder)
-                with atomic_path(dest) as t:
-                    t.write_bytes(_png(pixels))
-                source = dest if kind == "sheet" else folder
-            p.doc["frames"] = {"source": str(source.relative_to(p.folder)), "sheet_grid": grid}
-            p.doc["reference"] = p.doc.get("reference") if kind == "image" else None
-            p.save()
-            return {"saved": dest.name, **st.frames_doc(p)}
+            # one change of a project's frames at a time: parallel uploads each get their own name
+            with st.project_lock(name):
+                q = st.project(name)  # as the upload before this one left it
+                folder = q.folder / FRAMES_DIR
+                staging = Path(tempfile.mkdtemp(prefix=f".{FRAMES_DIR}-new-", dir=q.folder))
+                try:
+                    if kind == "image" and q.source is not None and q.source == folder and folder.is_dir():
+                        # one more frame: in place under a new name, taken back if the frames no longer load
+                        dest = _fresh(folder, Path(label).stem, suffix)
+                        (staging / dest.name).write_bytes(content)
+                        os.replace(staging / dest.name, dest)
+                        try:
+                            doc = st.frames_doc(q)
+                        except BaseException:
+                            dest.unlink(missing_ok=True)
+                            raise
+                        q.save()
+                        return {"saved": dest.name, **doc}
+                    # new frames: written and read in the staging folder, then swapped in
+                    dest = _fresh(staging, Path(label).stem, suffix)
+                    dest.write_bytes(content)
+                    st.replace_frames(q, dest if kind != "image" else staging, staging, grid)
+                    if kind != "image":
+                        q.doc["reference"] = None
+                        q.save()
+                    return {"saved": dest.name, **st.frames_doc(q)}
+                finally:
+                    shutil.rmtree(staging, ignore_errors=True)
 
         return await run_in_threadpool(work)
 
@@ -718,6 +802,9 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
             st.jobs.check_free()  # before anything is deleted
         except JobBusy as exc:
             raise HTTPException(409, str(exc)) from None
+        holder = lock_holder(p.run_dir)  # a trainer this server did not start writes the run
+        if holder is not None:
+            raise HTTPException(409, locked_message(p.run_dir, holder))
         if p.run_dir.exists():
             if not body.replace:
                 raise HTTPException(409, f"{p.name} already has a run: resume it, or start over (replace)")
@@ -733,6 +820,13 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
     @app.post("/api/projects/{name}/train/resume")
     def resume_training(name: str):
         p = st.project(name)
+        try:
+            st.jobs.check_free()  # a job running (or one left running by a killed server) comes first
+        except JobBusy as exc:
+            raise HTTPException(409, str(exc)) from None
+        holder = lock_holder(p.run_dir)
+        if holder is not None:
+            raise HTTPException(409, locked_message(p.run_dir, holder))
         if not is_run(p.run_dir):
             raise HTTPException(409, "no stopped run to resume: start training first")
         asked = p.doc.get("train", {})
@@ -823,10 +917,9 @@ def _write_label_map(template: Path, names: list[str], masks: list[np.ndarray]) 
         t.write_text("\n".join(names) + "\n")
 
 
-def _fresh(folder: Path, stem: str, suffix: str, replace_all: bool = False) -> Path:
-    """A new file name in ``folder`` (``stem.png``, ``stem-2.png``...); ``replace_all`` empties it first."""
-    if replace_all and folder.exists():
-        shutil.rmtree(folder)
+def _fresh(folder: Path, stem: str, suffix: str) -> Path:
+    """A new file name in ``folder`` (``stem.png``, ``stem-2.png``...); call it with the
+    project's lock held (:meth:`Studio.project_lock`), so that no other upload takes the name."""
     folder.mkdir(parents=True, exist_ok=True)
     stem = stem.replace(" ", "_") or "frame"
     dest, k = folder / f"{stem}{suffix}", 2
