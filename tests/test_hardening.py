@@ -224,7 +224,8 @@ def test_fit_refuses_an_existing_output_folder(tiny_run, tmp_path, capsys):
     assert not (out / "old.txt").exists() and (out / "fit.json").exists()  # replaced, not merged
     doc = json.loads(capsys.readouterr().out)  # --json: what was written, on stdout
     assert doc["command"] == "fit" and doc["frames"] == 1 and "fit.json" in doc["files"]
-    assert sorted(doc["files"]) == sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file())
+    assert sorted(doc["files"]) == sorted(str(p.relative_to(out)) for p in out.rglob("*")
+                                          if p.is_file() and not p.name.startswith("."))  # not the marker
 
 
 @pytest.mark.parametrize("flag,value,match", [("--size", "33", "--size must be a power of two"),

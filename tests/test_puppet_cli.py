@@ -85,9 +85,10 @@ def _one_line_error(capsys, *names):
 
 def test_existing_output_needs_force(run, inputs, tmp_path, capsys):
     out = tmp_path / "pup"
-    out.mkdir()
+    out.mkdir()  # an empty folder may be used
     args = ["puppet", "build", "--parts", str(inputs / "masks"), "--image", str(inputs / "ref.png"), "--out", str(out)]
-    assert run(*args) == 2
+    assert run(*args) == 0
+    assert run(*args) == 2  # now it holds a puppet
     _one_line_error(capsys, "pup", "--force")
     assert run(*args, "--force") == 0
     assert (out / "puppet.json").exists()

@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from neuralpuppet.cli.options import add_device_option, add_out_folder, add_run_argument, claim_out_folder
+from neuralpuppet.cli.options import add_device_option, add_out_folder, add_run_argument, claim_out_folder, run_inputs
 from neuralpuppet.deform.fit_settings import add_fit_options, fit_settings
 
 
@@ -44,7 +44,7 @@ def run(args) -> int:
 
     pts = np.array([parse_point(t, "--points") for t in args.points])
     fit = fit_settings(args)
-    claim_out_folder(args)
+    claim_out_folder(args, "correspond", [*run_inputs(args.run), args.a, args.b])
     model = load_deformation_model(args.run, args.device)
     S = model.canvas_size
     ia, ib = load_run_image(model, args.a), load_run_image(model, args.b)

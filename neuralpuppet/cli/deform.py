@@ -14,6 +14,7 @@ from neuralpuppet.cli.options import (
     add_run_argument,
     claim_out_folder,
     emit_json,
+    run_inputs,
     written_files,
 )
 
@@ -105,7 +106,7 @@ def run(args) -> int:
         raise InputError(f"--steps must be >= 0, got {args.steps}")
     if args.size is not None and not 32 <= args.size <= 2048:
         raise InputError(f"--size must lie in 32..2048, got {args.size}")
-    claim_out_folder(args)
+    claim_out_folder(args, "deform", [*run_inputs(args.run), args.image])
     pipe = Pipeline(args.run, device=args.device)
     model = pipe.model
     S = model.canvas_size

@@ -19,7 +19,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="run the whole pipeline on the shipped demo character",
                        description="Build the shipped character's puppet, train the deformation and refinement "
                        "networks briefly, fit the test frames and in-between two of them; pictures go to --out.")
-    p.add_argument("--out", type=Path, default=Path("demo-output"), help="output folder (default demo-output)")
+    p.add_argument("--out", type=Path, default=Path("demo-output"),
+                   help="output folder, new, empty or an earlier demo's (replaced) (default demo-output)")
     p.add_argument("--steps", type=int, default=2000, help="deformation training steps (default 2000)")
     p.add_argument("--refine-steps", type=int, default=100, help="refinement training steps (default 100; 0 skips the stage)")
     p.add_argument("--size", type=int, default=128, help="training canvas (default 128)")
@@ -38,12 +39,14 @@ def run(args) -> int:
     from neuralpuppet.data.assets import demo_character_dir
     from neuralpuppet.data.split import read_manifest
     from neuralpuppet.errors import NeuralPuppetError
+    from neuralpuppet.utils.io import check_output_folder, write_output_marker
 
     char = demo_character_dir()
     out: Path = args.out
-    if out.exists():
+    if check_output_folder(out, "demo", force=True, inputs=[char]):  # an earlier demo's output is replaced
         shutil.rmtree(out)
-    out.mkdir(parents=True)
+    out.mkdir(parents=True, exist_ok=True)
+    write_output_marker(out, "demo")
     t0 = time.perf_counter()
     quiet = ["--quiet"] if args.quiet else []
 

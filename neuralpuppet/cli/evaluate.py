@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from neuralpuppet.cli.options import add_device_option, add_out_folder, add_run_argument, claim_out_folder
+from neuralpuppet.cli.options import add_device_option, add_out_folder, add_run_argument, claim_out_folder, run_inputs
 
 from neuralpuppet.deform.fit_settings import add_fit_options
 
@@ -57,7 +57,7 @@ def run(args) -> int:
                         ("--template-points", args.template_points), ("--dae-seconds", args.dae_seconds)):
         if value is not None and not value > 0:  # NaN fails too
             raise InputError(f"{flag} must be positive, got {value}")
-    claim_out_folder(args)
+    claim_out_folder(args, "report", [*run_inputs(args.run), args.frames, args.ground_truth])
     flows = tuple(m.strip() for m in args.flow.split(",") if m.strip())
     settings = EvalSettings(flow_methods=flows, dae=not args.no_dae, dae_steps=args.dae_steps,
                             dae_seconds=args.dae_seconds, pair_limit=args.pair_limit, pair_seed=args.seed,

@@ -10,7 +10,7 @@ import argparse
 import re
 from pathlib import Path
 
-from neuralpuppet.cli.options import add_device_option, add_json_option, add_run_argument, emit_json, say
+from neuralpuppet.cli.options import add_device_option, add_json_option, add_run_argument, emit_json, run_inputs, say
 from neuralpuppet.deform.fit_settings import add_fit_options, fit_settings
 
 FORMAT_NAMES = ("gltf", "spine", "godot")
@@ -129,7 +129,7 @@ def run(args) -> int:
         raise InputError("--inbetween needs at least two keyframes")
     fit = fit_settings(args)
     name = _name(args)
-    protected = [args.run]
+    protected = run_inputs(args.run)
     if args.frames:
         protected += list(args.frames)
     claim_output(args.format, args.out, name, args.force, protected)

@@ -15,6 +15,7 @@ from neuralpuppet.cli.options import (
     add_run_argument,
     claim_out_folder,
     emit_json,
+    run_inputs,
     written_files,
 )
 
@@ -72,7 +73,7 @@ def run(args) -> int:
     from neuralpuppet.wild.data import is_wild_run
 
     fit = fit_settings(args)
-    claim_out_folder(args)
+    claim_out_folder(args, "fit", [*run_inputs(args.run), *args.images, args.boxes])
     pipe = Pipeline(args.run, device=args.device)
     if is_wild_run(args.run):
         return _run_wild(args, pipe)

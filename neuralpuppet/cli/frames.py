@@ -60,12 +60,30 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
+def _check_outputs(args: argparse.Namespace) -> None:
+    """--out is a file outside the frames (an image written among them would become a frame),
+    and --run never rewrites the manifest of a trained run."""
+    from neuralpuppet.utils.io import output_kind, refuse_inputs
+
+    out, source = Path(args.out), Path(args.source)
+    if out.is_dir():
+        raise InputError(f"{out}: --out is a folder; give the contact sheet's file name (PNG)")
+    if not source.is_dir():
+        refuse_inputs(out, [source], "frames")
+    elif source.resolve() in out.resolve().parents:
+        raise InputError(f"{out}: inside the frames folder {source} (it would be read as a frame); choose another --out")
+    if args.run and output_kind(args.run) == "run" and (Path(args.run) / "config.json").exists():
+        raise InputError(f"{args.run}: --run is a training run; its manifest (its split) is not rewritten: "
+                         "choose another --run")
+
+
 def run(args: argparse.Namespace) -> int:
     from neuralpuppet.utils.images import contact_sheet
     from neuralpuppet.data.frames import FrameWarning, load_frames
     from neuralpuppet.data.split import split_indices, write_manifest
     from neuralpuppet.utils.io import write_image
 
+    _check_outputs(args)
     sheet_grid = args.grid if args.grid else (f"cell:{args.cell}" if args.cell else None)
     load = {"canvas_size": args.size, "background": list(args.background), "sheet_grid": sheet_grid,
             "margin": args.margin, "fit": args.fit, "max_frames": args.max_frames}

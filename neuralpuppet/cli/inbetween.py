@@ -15,6 +15,7 @@ from neuralpuppet.cli.options import (
     add_out_folder,
     claim_out_folder,
     emit_json,
+    run_inputs,
     written_files,
 )
 from neuralpuppet.deform.fit_settings import add_fit_options, fit_settings
@@ -140,7 +141,7 @@ def run(args) -> int:
         formats.remove("mp4")
         print("warning: ffmpeg not available (pip install imageio-ffmpeg): no MP4 written", file=sys.stderr)
     fit = fit_settings(args)
-    claim_out_folder(args)
+    claim_out_folder(args, "inbetween", [*run_inputs(args.run), *args.keyframes, args.boxes])
     pipe = Pipeline(args.run, device=args.device)
     model = pipe.model
     S = model.canvas_size

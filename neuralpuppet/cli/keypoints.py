@@ -27,7 +27,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="rigs: about this many template points on a grid over the reference frame (default 300)")
     c.add_argument("--reference", default=None,
                    help="rigs: the frame the template points are placed on (default: the rig's rest frame)")
-    c.add_argument("--force", action="store_true", help="replace --out if it exists")
+    c.add_argument("--force", action="store_true", help="replace an earlier point-tracks file of this command at --out")
     c.set_defaults(func=run_convert)
     w = s.add_parser("show", help="draw the points over frames (a contact sheet)")
     w.add_argument("truth", type=Path, help="ground-truth file, or a folder holding ground_truth.json")
@@ -55,12 +55,43 @@ def _tracks(path: Path, points: int, reference: str | None = None):
     return truth, rig_tracks(rig, count=points)
 
 
+def _written_by_convert(path: Path) -> bool:
+    """A point-tracks file that `keypoints convert` wrote (it records what it was converted from)."""
+    import json
+
+    from neuralpuppet.data.truth import TRACKS_FORMAT
+
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and doc.get("format") == TRACKS_FORMAT and "converted_from" in doc
+
+
+def _check_tracks_out(args) -> None:
+    """``--out``: a new file, or with ``--force`` an earlier point-tracks file of this command;
+    never a folder, the ground truth itself or anything else."""
+    from neuralpuppet.errors import InputError
+    from neuralpuppet.utils.io import refuse_inputs
+
+    out: Path = args.out
+    if out.is_dir():
+        raise InputError(f"{out}: --out is a folder; give the point-tracks JSON file to write")
+    truth = args.truth / "ground_truth.json" if args.truth.is_dir() else args.truth
+    refuse_inputs(out, [truth], "keypoints convert")
+    if out.exists():
+        if not args.force:
+            raise InputError(f"{out}: exists (use --force to replace an earlier point-tracks file)")
+        if not _written_by_convert(out):
+            raise InputError(f"{out}: exists and was not written by `neuralpuppet keypoints convert`; --force "
+                             "replaces only an earlier point-tracks file: choose another --out")
+
+
 def run_convert(args) -> int:
     from neuralpuppet.errors import InputError
     from neuralpuppet.utils.io import write_json
 
-    if args.out.exists() and not args.force:
-        raise InputError(f"{args.out}: exists (use --force to replace it)")
+    _check_tracks_out(args)
     if args.points < 1:
         raise InputError(f"--points must be at least 1, got {args.points}")
     truth, tr = _tracks(args.truth, args.points, args.reference)
@@ -85,12 +116,15 @@ def run_show(args) -> int:
 
     from neuralpuppet.utils.images import contact_sheet
     from neuralpuppet.errors import InputError
-    from neuralpuppet.utils.io import read_image, write_image
+    from neuralpuppet.utils.io import read_image, refuse_inputs, write_image
 
     if args.count < 1 or args.size < 16:
         raise InputError("--count must be at least 1 and --size at least 16")
+    if args.out.is_dir():
+        raise InputError(f"{args.out}: --out is a folder; give the contact sheet's file name (PNG)")
     truth, tr = _tracks(args.truth, args.points)
     folder = _frame_folder(truth, args.frames)
+    refuse_inputs(args.out, [truth.path, *(folder / f for f in tr.frames)], "keypoints show")
     annotated = [i for i in range(len(tr.frames)) if np.isfinite(tr.xy[i]).any()]
     if not annotated:
         raise InputError(f"{truth.path}: no frame has an annotated point")

@@ -25,29 +25,53 @@ def add_device_option(p: argparse.ArgumentParser) -> None:
 
 
 def add_out_folder(p: argparse.ArgumentParser, what: str = "output folder") -> None:
-    """``--out DIR`` and ``--force``: a folder that exists is refused unless ``--force`` replaces it."""
-    p.add_argument("--out", type=Path, required=True, help=f"{what} (must not exist unless --force)")
-    p.add_argument("--force", action="store_true", help="replace --out if it exists")
+    """``--out DIR`` and ``--force``: a folder that holds something is refused unless ``--force``
+    replaces it, and ``--force`` replaces only an earlier output of the same command."""
+    p.add_argument("--out", type=Path, required=True, help=f"{what} (must be new or empty unless --force)")
+    p.add_argument("--force", action="store_true",
+                   help="replace an earlier output of this command at --out (never another folder, nor an input's)")
 
 
-def claim_out_folder(args) -> Path:
-    """Check ``args.out`` before any work: refuse an existing folder (or replace it with
-    ``--force``), so old and new outputs never mix. Returns the (new, empty) folder.
+#: the kind of output folder (:data:`neuralpuppet.utils.io.OUTPUT_KINDS`) each command writes
+COMMAND_KINDS = {"fit": "fit", "render": "render", "inbetween": "inbetween", "deform": "deform",
+                 "correspond": "correspond", "evaluate": "report"}
+
+
+def run_inputs(run: Path) -> list[Path]:
+    """A run folder and the frames folder its config records: inputs no ``--out`` may replace."""
+    import json
+
+    paths = [Path(run)]
+    try:
+        source = json.loads((Path(run) / "config.json").read_text()).get("frames_source")
+    except (OSError, ValueError, AttributeError):
+        source = None
+    if isinstance(source, str) and source:
+        paths.append(Path(source))
+    return paths
+
+
+def claim_out_folder(args, kind: str | None = None, inputs=()) -> Path:
+    """Check ``args.out`` before any work (:func:`~neuralpuppet.utils.io.check_output_folder`):
+    a new or empty folder is used; an earlier output of this command is replaced with
+    ``--force``; anything else, or a folder that holds one of ``inputs``, is refused. So old
+    and new outputs never mix. Returns the (new, empty, marked) folder.
+
+    Args:
+        kind: the kind of output (default: the one ``args.command`` writes, :data:`COMMAND_KINDS`).
+        inputs: the files and folders the command reads (the run, the images, ...).
 
     Raises:
-        InputError: ``--out`` exists (and no ``--force``), or is a file.
+        InputError: in one line naming what is at ``--out``.
     """
-    from neuralpuppet.errors import InputError
+    from neuralpuppet.utils.io import check_output_folder, write_output_marker
 
-    out: Path = args.out
-    if out.exists():
-        if not out.is_dir():
-            raise InputError(f"{out}: --out is a file, expected a folder")
-        if any(out.iterdir()):
-            if not getattr(args, "force", False):
-                raise InputError(f"{out}: output folder exists (use --force to replace it)")
-            shutil.rmtree(out)
+    kind = kind or COMMAND_KINDS[args.command]
+    out: Path = Path(args.out)
+    if check_output_folder(out, kind, getattr(args, "force", False), inputs):
+        shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
+    write_output_marker(out, kind)
     return out
 
 

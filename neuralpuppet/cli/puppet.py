@@ -28,7 +28,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     b.add_argument("--order", metavar="NAME,NAME,...",
                    help="part names back to front; label i is the i-th name; for colour label maps name=#rrggbb")
     b.add_argument("--out", metavar="DIR", required=True, help="puppet folder to write")
-    b.add_argument("--force", action="store_true", help="overwrite the output folder if it exists")
+    b.add_argument("--force", action="store_true", help="replace an earlier puppet at --out (never another folder, nor an input's)")
     b.add_argument("--joints", metavar="FILE", help="JSON file adding, moving or removing joints by part names")
     size = b.add_mutually_exclusive_group()
     size.add_argument("--edge-length", metavar="PX", type=float, default=None,
@@ -82,13 +82,10 @@ def cmd_build(args: argparse.Namespace) -> int:
     from neuralpuppet.puppet.build import BuildSettings, build_puppet, read_joints_file
     from neuralpuppet.puppet.model import save_puppet
     from neuralpuppet.puppet.sources import parse_order, read_parts
-    from neuralpuppet.utils.io import atomic_dir
+    from neuralpuppet.utils.io import atomic_dir, check_output_folder
 
     out = Path(args.out)
-    if out.exists() and not args.force:
-        raise InputError(f"{out}: output folder exists (use --force to overwrite)")
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: exists and is not a folder")
+    check_output_folder(out, "puppet", args.force, [args.image, args.parts, args.joints])
     settings = BuildSettings(
         target_edge_px=args.edge_length,
         canvas_edge_px=args.canvas_edge,
@@ -112,7 +109,7 @@ def cmd_build(args: argparse.Namespace) -> int:
             puppet = build_puppet(source, settings, joints)
         finally:
             _print_warnings(caught)
-    with atomic_dir(out, force=args.force) as tmp:
+    with atomic_dir(out, force=True, kind="puppet") as tmp:  # checked above: new, empty or an earlier puppet
         save_puppet(puppet, tmp)
     say(
         f"wrote {out}: {len(puppet.part_names)} parts, {puppet.num_vertices} vertices, {puppet.num_faces} triangles, "
@@ -128,12 +125,15 @@ def cmd_build(args: argparse.Namespace) -> int:
 def cmd_show(args: argparse.Namespace) -> int:
     from neuralpuppet.puppet.model import load_puppet
     from neuralpuppet.puppet.show import preview
-    from neuralpuppet.utils.io import write_image
+    from neuralpuppet.utils.io import refuse_inputs, write_image
 
     if args.scale is not None and not 0 < args.scale <= 16:
         raise InputError(f"--scale must lie in (0, 16], got {args.scale}")
-    puppet = load_puppet(args.dir)
-    out = Path(args.out)
+    out, folder = Path(args.out), Path(args.dir)
+    if out.is_dir():
+        raise InputError(f"{out}: --out is a folder; give the preview's file name (PNG)")
+    refuse_inputs(out, [folder / name for name in ("puppet.json", "atlas.png", "reference.png")], "puppet show")
+    puppet = load_puppet(folder)
     if out.suffix.lower() != ".png":
         raise InputError(f"{out}: the preview is written as PNG; give a .png file name")
     write_image(out, preview(puppet, args.scale))

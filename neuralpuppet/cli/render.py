@@ -13,6 +13,7 @@ from neuralpuppet.cli.options import (
     add_out_folder,
     claim_out_folder,
     emit_json,
+    run_inputs,
     written_files,
 )
 from neuralpuppet.deform.fit_settings import add_fit_options, fit_settings
@@ -50,7 +51,7 @@ def run(args) -> int:
     if not MIN_SIZE <= args.size <= MAX_SIZE:
         raise InputError(f"--size must lie in {MIN_SIZE}..{MAX_SIZE}, got {args.size}")
     fit = fit_settings(args)
-    claim_out_folder(args)
+    claim_out_folder(args, "render", [*run_inputs(args.run), *args.images])
     model = load_deformation_model(args.run, args.device)
     bg = None if args.background == "none" else model.background
     Wa, Ha = model.puppet.atlas.shape[1], model.puppet.atlas.shape[0]

@@ -18,7 +18,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "(the input of `puppet build`), and per-frame ground truth: part label maps, keypoints and the "
         "affine map of every part. Deterministic from --seed.",
     )
-    p.add_argument("--out", required=True, help="output folder (must not exist unless --force)")
+    p.add_argument("--out", required=True, help="output folder (must be new or empty unless --force)")
     p.add_argument("--frames", type=int, default=64, help="number of posed frames (default 64)")
     p.add_argument("--size", type=int, default=128, help="side of the square frames in pixels (default 128)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
@@ -31,21 +31,23 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--random-phases", action="store_true",
                    help="each frame of the walk and the wave at a random phase, so that no pose repeats (the "
                    "regular cycles repeat every 12 frames)")
-    p.add_argument("--force", action="store_true", help="replace --out if it exists")
+    p.add_argument("--force", action="store_true", help="replace an earlier synth character at --out (never another folder)")
     p.set_defaults(func=run)
     return p
 
 
 def run(args: argparse.Namespace) -> int:
     from neuralpuppet.data.synth import SynthConfig, parse_effects, synthesize, write_character
+    from neuralpuppet.utils.io import check_output_folder
 
     cfg = SynthConfig(frames=args.frames, size=args.size, seed=args.seed, effects=parse_effects(args.effects),
                       background=args.background, global_motion=not args.no_global_motion,
                       random_phases=args.random_phases)
+    check_output_folder(args.out, "character", args.force)
     t0 = time.perf_counter()
     char = synthesize(cfg)
     t1 = time.perf_counter()
-    write_character(char, args.out, force=args.force)
+    write_character(char, args.out, force=True)  # checked above: new, empty or an earlier character
     t2 = time.perf_counter()
     motions = {m: char.motions.count(m) for m in ("walk", "wave", "random")}
     say(f"character: {len(char.part_names)} parts ({', '.join(char.part_names)}), "

@@ -32,7 +32,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                        "network (3.3) of an existing run, --stage all does both in order.")
     p.add_argument("--puppet", type=Path, help="puppet folder (from `neuralpuppet puppet build`); not needed with --resume or --stage refine")
     p.add_argument("--frames", type=Path, help="frames: a folder of images, a video / GIF, or a sprite sheet (with --sheet-grid)")
-    p.add_argument("--out", type=Path, required=True, help="run folder")
+    p.add_argument("--out", type=Path, required=True, help="run folder (new or empty; an existing run with --resume or --stage refine)")
     p.add_argument("--stage", choices=("deform", "refine", "all"), default="deform",
                    help="which network to train: deform (default), refine, or all (both in order)")
     p.add_argument("--size", type=int, default=128, help="square training canvas S (power of two, default 128)")
@@ -55,7 +55,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--checkpoint-every", type=int, default=250, help="steps between checkpoints (default 250)")
     p.add_argument("--sheet-grid", default=None, help="cut FRAMES as a sprite sheet: ROWSxCOLS or cell:WxH")
     add_device_option(p)
-    p.add_argument("--resume", action="store_true", help="continue a run from its last checkpoint")
+    p.add_argument("--resume", action="store_true", help="continue the run at --out from its last checkpoint (--out must be a run)")
     p.add_argument("--tensorboard", action="store_true", help="also log to RUN/tensorboard")
     p.add_argument("--search-at", default="0.3,0.5,0.7", metavar="F,F,...",
                    help="fractions of training at which the limb search (rotations of each part about its hinge) "
@@ -306,9 +306,33 @@ def run_refine_stage(args):
     return result
 
 
+def _check_run_folder(args) -> None:
+    """``--out`` before anything is loaded: a new or empty folder starts a run; one that holds
+    something must be a training run (``--resume`` continues it, ``--stage refine`` adds to
+    it); a folder of anything else, or one that holds this command's inputs, is refused."""
+    from neuralpuppet.errors import InputError
+    from neuralpuppet.utils import run_folder
+    from neuralpuppet.utils.io import OUTPUT_MARKER, output_kind, refuse_inputs, what_is_in
+
+    out: Path = args.out
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise InputError(f"{out}: --out is a file, expected a run folder")
+    if not any(p.name != OUTPUT_MARKER for p in out.iterdir()):
+        return
+    if output_kind(out) != "run":
+        flag = "--resume: " if args.resume else ""
+        raise InputError(f"{out}: {flag}not a training run (it holds {what_is_in(out)}); choose another --out")
+    if args.resume and not (out / run_folder.CHECKPOINT).exists():
+        # a run stopped before its first checkpoint starts again, emptied: never with its inputs in it
+        refuse_inputs(out, [args.puppet, args.frames, args.boxes], "train")
+
+
 def run(args) -> int:
     _check_device(args.device)
     _check_options(args)
+    _check_run_folder(args)
     doc = {"command": "train", "run": str(args.out)}
     if args.stage in ("deform", "all"):
         res = run_deform_stage(args)

@@ -6,7 +6,7 @@ A run folder holds everything a later command needs::
     RUN/manifest.json     the frames and the 70/30 train/test split (data layer)
     RUN/puppet/           a copy of the puppet
     RUN/checkpoint.pt     weights, optimiser, schedule, RNG states, loss history (atomic)
-    RUN/losses.png        loss curves;  RUN/preview_*.png  input | rendering | wireframe
+    RUN/losses.png        loss curves;  RUN/preview_*.png  input | rendering | wireframe (the latest 20)
     RUN/pose_augment.png  training frames above the new poses the pose augmentation made from them
 
 ``train_deformation`` resumes a killed run from its last checkpoint and then gives the same
@@ -48,7 +48,7 @@ from neuralpuppet.errors import InputError, TrainingError
 from neuralpuppet.puppet.model import Puppet, save_puppet
 from neuralpuppet.utils import run_folder
 from neuralpuppet.utils.run_folder import write_progress
-from neuralpuppet.utils.io import sweep_temporaries, write_json
+from neuralpuppet.utils.io import output_kind, sweep_temporaries, what_is_in, write_json, write_output_marker
 from neuralpuppet.utils.signals import stop_between_steps
 from neuralpuppet.utils.stage_log import StageLog
 
@@ -187,6 +187,9 @@ def _resolve_settings(run_dir: Path, resume: bool, model_config, train_config, l
         hint = "continue it" if has_ckpt else "start it again (it holds no checkpoint yet)"
         raise TrainingError(f"{run_dir}: run folder exists; pass --resume to {hint} or choose another --out")
     restart = resume and not has_ckpt and run_dir.exists() and any(run_dir.iterdir())
+    if restart and output_kind(run_dir) != "run":  # never empty a folder of anything else
+        raise InputError(f"{run_dir}: not a training run (it holds {what_is_in(run_dir)}); --resume continues "
+                         "only a run: choose another --out")
     if restart:  # stopped before its first checkpoint: start again, with its settings if they were written
         print(f"note: {run_dir} holds no checkpoint yet (stopped before its first one): starting it again",
               file=sys.stderr)
@@ -242,6 +245,7 @@ def _create_run_folder(run_dir: Path, puppet: Puppet, frames: FrameSet, split, c
     """RUN/puppet, RUN/manifest.json and RUN/config.json of a new run."""
     model_config, train_config, loss_weights = configs
     run_dir.mkdir(parents=True, exist_ok=True)
+    write_output_marker(run_dir, "run")  # first: a run stopped at once is still known as one
     save_puppet(puppet, run_dir / run_folder.PUPPET_DIR)
     write_manifest(run_dir, frames, split, frames_source, seed=train_config.seed,
                    train_fraction=None if split.method == "chosen" else 0.7, load=frames_load)
@@ -475,7 +479,7 @@ def train_deformation(
             if by_steps or by_time:
                 net.eval()
                 write_preview(model, images, masks, run.train_idx, run.test_idx, run_dir / "preview_latest.png",
-                              step=done)
+                              step=done, numbered=by_steps)
                 if by_steps:
                     write_loss_plot(history, run_dir / "losses.png")
                 write_progress(run_dir, "deform", "done" if done == train_config.steps else "running", done,

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import shutil
 import tempfile
 import warnings
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
@@ -197,8 +198,11 @@ def read_json(path: str | os.PathLike) -> Any:
 
 
 @contextlib.contextmanager
-def atomic_dir(path: str | os.PathLike, force: bool = False) -> Iterator[Path]:
+def atomic_dir(path: str | os.PathLike, force: bool = False, kind: str | None = None) -> Iterator[Path]:
     """Build a folder in a temporary sibling and move it into place only on success.
+
+    ``force`` replaces whatever is at ``path``: check it first (:func:`check_output_folder`).
+    ``kind``: also mark the folder as an output of that kind (:func:`write_output_marker`).
 
     Raises:
         InputError: ``path`` exists and ``force`` is false.
@@ -210,6 +214,8 @@ def atomic_dir(path: str | os.PathLike, force: bool = False) -> Iterator[Path]:
     tmp = Path(tempfile.mkdtemp(prefix=f".{dst.name}.", dir=dst.parent))
     try:
         yield tmp
+        if kind is not None:
+            write_output_marker(tmp, kind)
         os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp creates 0700 folders
         if dst.exists():
             shutil.rmtree(dst)
@@ -217,3 +223,155 @@ def atomic_dir(path: str | os.PathLike, force: bool = False) -> Iterator[Path]:
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# output folders: what --out may name and what --force may replace
+# ---------------------------------------------------------------------------------------------
+#: the file the project writes into every output folder: ``{"kind", "command", "version"}`` (JSON).
+#: ``--force`` replaces a folder only when it holds an earlier output of the same kind.
+OUTPUT_MARKER = ".neuralpuppet"
+OUTPUT_MARKER_VERSION = 1
+
+
+def _has(*names: str):
+    return lambda d: all((d / n).exists() for n in names)
+
+
+def _synth_character(d: Path) -> bool:
+    try:
+        with open(d / "ground_truth.json", "rb") as f:
+            head = f.read(4096)
+    except OSError:
+        return False
+    return b'"generator": "neuralpuppet synth"' in head and (d / "parts").is_dir()
+
+
+def _render_output(d: Path) -> bool:
+    import re
+
+    entries = list(d.iterdir())
+    return bool(entries) and all(p.is_file() and re.fullmatch(r"\d{4}_[A-Za-z0-9._-]*_\d+\.png", p.name)
+                                 for p in entries)
+
+
+@dataclasses.dataclass(frozen=True)
+class OutputKind:
+    """A kind of output folder: the command that writes it, what to call it, how to recognise
+    one written before :data:`OUTPUT_MARKER` existed, and its marker file's name."""
+
+    command: str
+    noun: str
+    signature: Callable[[Path], bool]
+    marker: str = OUTPUT_MARKER
+
+
+#: every kind of output folder, by the ``kind`` its marker records
+OUTPUT_KINDS: dict[str, OutputKind] = {
+    "run": OutputKind("train", "training run", _has("config.json", "manifest.json")),
+    "puppet": OutputKind("puppet build", "puppet", _has("puppet.json", "atlas.png")),
+    "character": OutputKind("synth", "synth character", _synth_character),
+    "fit": OutputKind("fit", "fit output", _has("fit.json", "sheet.png")),
+    "render": OutputKind("render", "render output", _render_output),
+    "inbetween": OutputKind("inbetween", "in-between output", _has("inbetween.json", "contact.png")),
+    "deform": OutputKind("deform", "deformation output", _has("deform.json", "compare.png")),
+    "correspond": OutputKind("correspond", "correspondence output", _has("correspond.json", "correspond.png")),
+    "report": OutputKind("evaluate", "evaluation report", _has("results.json", "report.md")),
+    "demo": OutputKind("demo", "demo output", _has("puppet_preview.png", "puppet", "run")),
+    # exports keep the marker name they always had (engines' users have folders with it)
+    "export": OutputKind("export", "export", _has(".neuralpuppet-export"), marker=".neuralpuppet-export"),
+}
+
+
+def _a(noun: str) -> str:
+    return ("an " if noun[0] in "aeiou" else "a ") + noun
+
+
+def write_output_marker(folder: str | os.PathLike, kind: str, **extra: Any) -> Path:
+    """Mark ``folder`` as an output of ``kind`` (a key of :data:`OUTPUT_KINDS`)."""
+    spec = OUTPUT_KINDS[kind]
+    doc = {"kind": kind, "command": f"neuralpuppet {spec.command}", "version": OUTPUT_MARKER_VERSION, **extra}
+    return write_json(Path(folder) / spec.marker, doc)
+
+
+def output_kind(folder: str | os.PathLike) -> str | None:
+    """The kind of output ``folder`` holds (its marker's, or for a folder written before markers
+    existed, the kind whose files it holds), or None: not a folder this project wrote."""
+    d = Path(folder)
+    if not d.is_dir():
+        return None
+    try:
+        kind = json.loads((d / OUTPUT_MARKER).read_text()).get("kind")
+        if isinstance(kind, str):
+            return kind
+    except (OSError, ValueError, AttributeError):
+        pass
+    for kind, spec in OUTPUT_KINDS.items():
+        if spec.marker != OUTPUT_MARKER and (d / spec.marker).is_file():
+            return kind
+    for kind, spec in OUTPUT_KINDS.items():
+        try:
+            if spec.signature(d):
+                return kind
+        except OSError:
+            continue
+    return None
+
+
+def describe_folder(folder: str | os.PathLike, shown: int = 3) -> str:
+    """What ``folder`` holds, in a few words: ``a.txt, frames/ and 46 more``."""
+    names = sorted(p.name + ("/" if p.is_dir() else "") for p in Path(folder).iterdir() if p.name != OUTPUT_MARKER)
+    text = ", ".join(names[:shown])
+    return text + (f" and {len(names) - shown} more" if len(names) > shown else "")
+
+
+def what_is_in(folder: str | os.PathLike) -> str:
+    """``a training run``, ``a puppet``, ... for an output of this project, else :func:`describe_folder`."""
+    kind = output_kind(folder)
+    return _a(OUTPUT_KINDS[kind].noun) if kind in OUTPUT_KINDS else describe_folder(folder)
+
+
+def refuse_inputs(out: str | os.PathLike, inputs, what: str, flag: str = "--out") -> None:
+    """Raise when ``out`` is one of ``inputs`` or a folder above one (an input's own folder
+    included): writing there would replace what the command reads.
+
+    Raises:
+        InputError: naming the input.
+    """
+    o = Path(out).resolve()
+    for p in inputs:
+        if p is None:
+            continue
+        q = Path(p).resolve()
+        if q == o or o in q.parents:
+            raise InputError(f"{out}: would replace {p}, an input of this {what}; choose another {flag}")
+
+
+def check_output_folder(out: str | os.PathLike, kind: str, force: bool, inputs=(), flag: str = "--out") -> bool:
+    """The one rule for every ``--out`` folder, checked before any work.
+
+    A folder that does not exist or is empty may be used. One that holds something is used
+    only with ``force`` and only when it holds an earlier output of ``kind`` (see
+    :func:`output_kind`), and never when it is, or lies above, one of ``inputs``.
+
+    Returns:
+        True when ``out`` holds an earlier output that the command replaces.
+
+    Raises:
+        InputError: in one line naming what is there.
+    """
+    out = Path(out)
+    spec = OUTPUT_KINDS[kind]
+    if not out.exists():
+        return False
+    if not out.is_dir():
+        raise InputError(f"{out}: {flag} is a file, expected a folder")
+    refuse_inputs(out, inputs, spec.command, flag)
+    if not any(p.name not in (OUTPUT_MARKER, spec.marker) for p in out.iterdir()):
+        return False
+    if output_kind(out) == kind:
+        if not force:
+            raise InputError(f"{out}: output folder exists (use --force to replace this earlier {spec.noun})")
+        return True
+    raise InputError(f"{out}: exists and was not written by `neuralpuppet {spec.command}` (it holds {what_is_in(out)}); "
+                     f"only an earlier {spec.noun} is replaced: choose another {flag}")

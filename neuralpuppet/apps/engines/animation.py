@@ -26,11 +26,13 @@ import numpy as np
 import torch
 
 from neuralpuppet.errors import InputError
+from neuralpuppet.utils.io import OUTPUT_KINDS, write_output_marker
 
 #: export formats and what ``--out`` names for each
 FORMATS = {"gltf": "a .glb or .gltf file, or a folder", "spine": "a folder", "godot": "a folder"}
-#: the file that marks a folder as written by an export (``--force`` replaces only those)
-MARKER = ".neuralpuppet-export"
+#: the file that marks a folder as written by an export (``--force`` replaces only those): the
+#: export kind's marker of :data:`neuralpuppet.utils.io.OUTPUT_KINDS`, under the name it always had
+MARKER = OUTPUT_KINDS["export"].marker
 
 
 def fitted_poses(pipe, images: torch.Tensor, masks: torch.Tensor | None, fit=None, batch_size: int = 16,
@@ -152,28 +154,27 @@ def _written_by_export(path: Path) -> bool:
 def claim_output(fmt: str, out: Path, name: str, force: bool, protected: list[Path] = ()) -> tuple[Path, Path]:
     """Check where an export goes before any work (see :func:`output_target`).
 
-    An existing output is refused unless ``force``, and even then replaced only when an
-    export wrote it (a folder with :data:`MARKER`, a glTF file whose generator is
-    neuralpuppet), never a folder that holds anything else, nor one of ``protected`` (the
-    run, its frames) or a folder above them.
+    A folder follows the rule of every output folder
+    (:func:`~neuralpuppet.utils.io.check_output_folder`): new or empty, or with ``force`` an
+    earlier export (a folder with :data:`MARKER`), never one that holds anything else, nor
+    one of ``protected`` (the run, its frames) or a folder above them. A ``.glb`` / ``.gltf``
+    file is replaced only with ``force`` and only when its generator is neuralpuppet.
     """
+    from neuralpuppet.utils.io import check_output_folder, refuse_inputs
+
     folder, main = output_target(fmt, Path(out), name)
     single_file = folder != Path(out)
-    target = main if single_file else folder
-    resolved = target.resolve()
-    for p in protected:
-        p = Path(p).resolve()
-        if p == resolved or p.is_relative_to(resolved):
-            raise InputError(f"{out}: would replace {p}, an input of this export; choose another --out")
-    if target.is_dir() and single_file:
-        raise InputError(f"{target}: is a folder; --out for a .glb / .gltf file names the file")
-    if target.is_file() and not single_file:
-        raise InputError(f"{target}: is a file, expected a folder for {fmt}")
-    if target.exists() and (target.is_file() or any(target.iterdir())):
+    if not single_file:
+        check_output_folder(folder, "export", force, protected)
+        return folder, main
+    refuse_inputs(main, protected, "export")
+    if main.is_dir():
+        raise InputError(f"{main}: is a folder; --out for a .glb / .gltf file names the file")
+    if main.exists():
         if not force:
-            raise InputError(f"{target}: exists (use --force to replace an earlier export)")
-        if not _written_by_export(target):
-            raise InputError(f"{target}: exists and was not written by `neuralpuppet export`; "
+            raise InputError(f"{main}: exists (use --force to replace an earlier export)")
+        if not _written_by_export(main):
+            raise InputError(f"{main}: exists and was not written by `neuralpuppet export`; "
                              "--force replaces only an earlier export: choose another --out")
     return folder, main
 
@@ -198,7 +199,7 @@ def export_scene(scene, fmt: str, out: Path, name: str, force: bool = False) -> 
                 os.replace(p, dst)
                 written.append(dst)
             return written
-        (stage / MARKER).write_text(json.dumps({"format": fmt, "name": name}) + "\n")
+        write_output_marker(stage, "export", format=fmt, name=name)  # MARKER, with the format and name
         os.chmod(stage, 0o777 & ~_umask())
         if folder.exists():
             shutil.rmtree(folder)

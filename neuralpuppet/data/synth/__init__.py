@@ -369,7 +369,7 @@ def write_character(char: SynthCharacter, out_dir, force: bool = False) -> Path:
     out_dir = Path(out_dir)
     N = len(char.frames)
     rgba = char.config.background == "plain"
-    with atomic_dir(out_dir, force=force) as tmp:
+    with atomic_dir(out_dir, force=force, kind="character") as tmp:
         write_image(tmp / "reference.png", char.reference)
         for k, name in enumerate(char.part_names):
             write_image(tmp / "parts" / f"{k:02d}_{name}.png", char.part_masks[k].astype(np.uint8) * 255)
