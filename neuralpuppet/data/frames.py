@@ -34,9 +34,14 @@ import numpy as np
 from neuralpuppet.data.canvas import (ALPHA_THRESHOLD, ESTIMATE_THRESHOLD, CanvasTransform,  # noqa: F401
                                       _alpha_of, _foreground_box, _parse_background, _warp_premultiplied,
                                       fit_transform, normalize_frame, reference_on_canvas)
-from neuralpuppet.data.readers import (VIDEO_SUFFIXES, FrameWarning, RawFrame, SheetGrid,  # noqa: F401
-                                       _make_source, iter_source_frames, parse_sheet_grid)
+from neuralpuppet.data.readers import (MAX_FRAMES, MAX_SOURCE_PIXELS, VIDEO_SUFFIXES, FrameWarning,  # noqa: F401
+                                       RawFrame, SheetGrid, SourceTooLarge, _make_source, iter_source_frames,
+                                       parse_sheet_grid)
 from neuralpuppet.errors import InputError
+
+#: the most canvas pixels a frame set holds, frames x S x S: 2048 frames of 256 x 256, 512 of
+#: 512 x 512. The images and masks take 4 bytes a pixel (512 MB here), their float32 tensors 16.
+MAX_CANVAS_PIXELS = 2 ** 27
 
 
 # ---------------------------------------------------------------------------------------------
@@ -152,6 +157,10 @@ def load_frames(
         InputError: missing source, empty folder, no readable image, a video without frames,
             a grid that does not divide the sheet, bad arguments. Non-image files in a folder
             are skipped with a :class:`FrameWarning` naming each one.
+        SourceTooLarge: more than :data:`MAX_FRAMES` frames, :data:`MAX_SOURCE_PIXELS`
+            decoded pixels (refused from the headers before decoding where they tell: image
+            sizes, a sheet's grid, a video's size and duration) or :data:`MAX_CANVAS_PIXELS`
+            canvas pixels; ``max_frames`` counts, only the frames read are.
     """
     source = Path(source)
     if int(canvas_size) < 8:
@@ -162,17 +171,21 @@ def load_frames(
         raise InputError(f"max_frames must be >= 1, got {max_frames}")
     bg = _parse_background(background)
     grid = parse_sheet_grid(sheet_grid)
-    frames_of, kind = _make_source(source, grid)
+    S = int(canvas_size)
 
-    def stream():
-        for i, item in enumerate(frames_of()):
-            if max_frames is not None and i >= max_frames:
-                return
-            yield item
+    def check_canvas(n: int) -> None:
+        if n * S * S > MAX_CANVAS_PIXELS:
+            raise SourceTooLarge(f"{source}: {n} frame(s) on a {S} x {S} canvas take {n * S * S * 4 / 1e6:.0f} MB, "
+                                 f"more than the {MAX_CANVAS_PIXELS * 4 / 1e6:.0f} MB this tool holds; use a smaller "
+                                 "canvas or fewer frames (--max-frames)")
+
+    check_canvas(1)
+    stream, kind = _make_source(source, grid, max_frames)
 
     # pass 1: sizes and foreground boxes
     names, sizes, origins, mask_sources, boxes = [], [], [], [], []
     for name, frame, origin in stream():
+        check_canvas(len(names) + 1)
         alpha, how = _alpha_of(frame, bg)
         names.append(name)
         sizes.append((int(frame.shape[1]), int(frame.shape[0])))

@@ -15,15 +15,51 @@ from typing import Callable, Iterator
 import numpy as np
 
 from neuralpuppet.errors import InputError
-from neuralpuppet.utils.io import UNREADABLE_IMAGE, ImageTooLarge, open_image
+from neuralpuppet.utils.io import UNREADABLE_IMAGE, ImageTooLarge, check_image_size, open_image
 
 #: a pixel counts as foreground when alpha >= this (0..255)
 ALPHA_THRESHOLD = 128
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".gif")
 
+#: the most frames read from one source. A 12 KB video or a 200 KB sprite sheet cut into 2 x 2
+#: cells can hold tens of thousands; 2048 is over a minute of footage at 30 frames per second.
+MAX_FRAMES = 2048
+#: the most pixels decoded from one source, summed over the frames read: 256 frames of
+#: 1024 x 1024, 1024 of 512 x 512. Frames are streamed, but a caller that keeps the decoded
+#: frames (3 or 4 bytes a pixel) then holds at most about 1 GB.
+MAX_SOURCE_PIXELS = 2 ** 28
+
 
 class FrameWarning(UserWarning):
-    """A file was skipped while loading frames (the message names it)."""
+    """A file was skipped while loading frames (the message, one line, starts with its path)."""
+
+
+class SourceTooLarge(InputError):
+    """A frames source over :data:`MAX_FRAMES` frames or :data:`MAX_SOURCE_PIXELS` decoded pixels."""
+
+
+def check_source_budget(source, count: int, pixels: int, frame: str = "") -> None:
+    """Refuse a source of ``count`` frames holding ``pixels`` decoded pixels in all, before
+    (from its header) or while it is decoded.
+
+    Raises:
+        SourceTooLarge: over :data:`MAX_FRAMES` or :data:`MAX_SOURCE_PIXELS`.
+    """
+    if count > MAX_FRAMES:
+        raise SourceTooLarge(f"{source}: {count} frames{frame}, more than the {MAX_FRAMES} frames this tool reads "
+                             "from one source; keep fewer (--max-frames) or split the footage")
+    if pixels > MAX_SOURCE_PIXELS:
+        raise SourceTooLarge(f"{source}: {count} frames{frame} decode to {pixels / 1e6:.0f} megapixels, more than "
+                             f"the {MAX_SOURCE_PIXELS / 1e6:.0f} megapixels this tool decodes from one source; "
+                             "keep fewer frames (--max-frames) or scale them down")
+
+
+def _skip_warning(path: Path, reason: str) -> None:
+    """Warn (:class:`FrameWarning`) that ``path`` was skipped, in one line that starts with the path."""
+    reason = " ".join(str(reason).split())
+    if reason.startswith(f"{path}: "):
+        reason = reason[len(f"{path}: "):]
+    warnings.warn(f"{path}: skipped, {reason}", FrameWarning, stacklevel=4)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -120,21 +156,24 @@ def _folder_files(folder: Path) -> list[Path]:
     return sorted(files, key=lambda p: _natural_key(p.name))
 
 
-def _scan_folder(folder: Path) -> list[Path]:
-    """The readable image files of a folder, warning (FrameWarning) about each other file."""
-    good = []
+def _scan_folder(folder: Path) -> tuple[list[Path], list[int]]:
+    """The readable image files of a folder and their sizes in pixels (from their headers),
+    warning (FrameWarning) about each other file."""
+    good, pixels = [], []
     for p in _folder_files(folder):
         try:
             with open_image(p) as im:
+                size = im.size
                 im.verify()
             good.append(p)
+            pixels.append(int(size[0]) * int(size[1]))
         except ImageTooLarge as exc:
-            warnings.warn(f"skipped {exc}", FrameWarning, stacklevel=3)
+            _skip_warning(p, str(exc))
         except (InputError, *UNREADABLE_IMAGE) as exc:
-            warnings.warn(f"{p}: skipped, not a readable image ({exc.__class__.__name__})", FrameWarning, stacklevel=3)
+            _skip_warning(p, f"not a readable image ({exc.__class__.__name__})")
     if not good:
         raise InputError(f"{folder}: no readable image among its {len(_folder_files(folder))} file(s)")
-    return good
+    return good, pixels
 
 
 def _iter_folder(files: list[Path]) -> Iterator[RawFrame]:
@@ -198,20 +237,94 @@ def iter_source_frames(source: str | Path) -> Iterator[RawFrame]:
     yield from frames_of()
 
 
-def _make_source(source: Path, grid: SheetGrid | None) -> tuple[Callable[[], Iterator[RawFrame]], str]:
-    """A re-iterable frame source (frames are streamed twice: bounding boxes, then warping)."""
+def _video_header(path: Path) -> tuple[int, int, int] | None:
+    """(frames, width, height) of a video or GIF as its header tells (frames estimated from the
+    duration and frame rate for a video), or None where it does not; nothing is decoded."""
+    try:
+        if path.suffix.lower() == ".gif":
+            with open_image(path) as im:
+                W, H = im.size
+                return int(getattr(im, "n_frames", 1)), int(W), int(H)
+        import imageio.v3 as iio
+
+        meta = iio.immeta(path, plugin="FFMPEG")
+        W, H = (int(v) for v in meta["size"])
+        n = float(meta.get("fps") or 0) * float(meta.get("duration") or 0)
+        return (int(round(n)) if np.isfinite(n) and n > 0 else 1), W, H
+    except ImageTooLarge:
+        raise
+    except Exception:  # a damaged file: the reader says so when it gets there
+        return None
+
+
+def _budgeted(source: Path, frames_of: Callable[[], Iterator[RawFrame]],
+              max_frames: int | None) -> Callable[[], Iterator[RawFrame]]:
+    """``frames_of`` cut at ``max_frames`` and refused (:func:`check_source_budget`) as soon as
+    the frames decoded pass the budget, for sources whose header did not tell."""
+    def frames() -> Iterator[RawFrame]:
+        count = pixels = 0
+        it = frames_of()
+        try:
+            for name, frame, origin in it:
+                if max_frames is not None and count >= max_frames:
+                    return
+                count += 1
+                pixels += int(frame.shape[0]) * int(frame.shape[1])
+                check_source_budget(source, count, pixels)
+                yield name, frame, origin
+        finally:
+            close = getattr(it, "close", None)  # a generator: let it close its file now
+            if close is not None:
+                close()
+    return frames
+
+
+def _make_source(source: Path, grid: SheetGrid | None,
+                 max_frames: int | None = None) -> tuple[Callable[[], Iterator[RawFrame]], str]:
+    """A re-iterable frame source (frames are streamed twice: bounding boxes, then warping),
+    of at most ``max_frames`` frames.
+
+    Raises:
+        SourceTooLarge: more than :data:`MAX_FRAMES` frames or :data:`MAX_SOURCE_PIXELS`
+            decoded pixels: refused from the header before anything is decoded where the
+            header tells (image sizes, a sheet's cells, a video's size and duration), else as
+            soon as the frames decoded pass the limit.
+    """
     if not source.exists():
         raise InputError(f"{source}: no such file or folder")
+
+    def first(n: int) -> int:  # the frames that will be read
+        return n if max_frames is None else min(n, int(max_frames))
+
     if source.is_dir():
         if grid is not None:
             raise InputError(f"{source}: a sprite-sheet grid needs one image file, got a folder")
-        files = _scan_folder(source)
-        return (lambda: _iter_folder(files)), "folder"
+        files, pixels = _scan_folder(source)
+        n = first(len(files))
+        files = files[:n]
+        check_source_budget(source, n, sum(pixels[:n]))
+        return _budgeted(source, lambda: _iter_folder(files), max_frames), "folder"
     suffix = source.suffix.lower()
     if grid is not None:
-        return (lambda: _iter_sheet(source, grid)), "sprite sheet"
+        try:
+            with open_image(source) as im:
+                W, H = im.size
+        except ImageTooLarge:
+            raise
+        except (InputError, *UNREADABLE_IMAGE) as exc:
+            raise InputError(f"{source}: not a readable image ({exc.__class__.__name__})") from None
+        rows, cols, cw, ch = grid.cells(W, H, str(source))
+        n = first(rows * cols)
+        check_source_budget(source, n, n * cw * ch, f" (a {rows} x {cols} grid of {cw} x {ch} cells)")
+        return _budgeted(source, lambda: _iter_sheet(source, grid), max_frames), "sprite sheet"
     if suffix in VIDEO_SUFFIXES:
-        return (lambda: _iter_video(source)), "video"
+        head = _video_header(source)
+        if head is not None:
+            n, W, H = head
+            check_image_size(f"{source}: frame", W, H)
+            n = first(n)
+            check_source_budget(source, n, n * W * H, f" of {W} x {H}")
+        return _budgeted(source, lambda: _iter_video(source), max_frames), "video"
     try:
         with open_image(source) as im:
             im.verify()

@@ -61,19 +61,57 @@ def split_indices(n: int, seed: int = 0, train_fraction: float = 0.7) -> tuple[n
     return train, test
 
 
-def _rms_matrix(images: np.ndarray, others: np.ndarray | None = None) -> np.ndarray:
-    """(N, M) RMS difference between (N, S, S, C) and (M, S, S, C) uint8 images (0..255)."""
-    a = np.asarray(images, np.float64).reshape(len(images), -1)
-    b = a if others is None else np.asarray(others, np.float64).reshape(len(others), -1)
-    d2 = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * a @ b.T
-    return np.sqrt(np.maximum(d2, 0.0) / a.shape[1])
+#: elements of the largest temporary array the duplicate check builds at once (2 MB of float64)
+_CHUNK_ELEMENTS = 2 ** 18
+
+
+def _sq_distances(images: np.ndarray, rows, image: np.ndarray) -> np.ndarray:
+    """(M,) int64 exact sums of squared differences between ``image`` and ``images[rows]``,
+    computed in chunks (never more than :data:`_CHUNK_ELEMENTS` values at once)."""
+    D = int(np.asarray(image).size)
+    a = np.asarray(image, np.int32).reshape(-1)
+    rows = np.arange(len(images)) if rows is None else np.asarray(rows, np.int64)
+    out = np.empty(len(rows), np.int64)
+    step = max(1, _CHUNK_ELEMENTS // max(1, D))
+    for k in range(0, len(rows), step):
+        diff = np.asarray(images[rows[k:k + step]], np.int32).reshape(-1, D) - a
+        out[k:k + step] = np.einsum("md,md->m", diff, diff, dtype=np.int64)
+    return out
+
+
+def _within(d2: np.ndarray, D: int, threshold: float) -> np.ndarray:
+    """RMS <= threshold, the test the pairwise matrix made (the integer d2 is exact in float64)."""
+    return np.sqrt(np.maximum(d2, 0) / D) <= threshold
+
+
+def _signatures(images: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, float]:
+    """(M, K) float64 block sums of the frames ``images[rows]``, and the pixels per block, b * b.
+
+    Blocks are b x b pixels of one channel, b = S // 8. For two frames, the squared distance
+    of their block sums divided by b * b never exceeds the squared distance of the frames
+    (Cauchy-Schwarz in each block; pixels outside the whole blocks only add to the frames'
+    distance), so it is a lower bound that screens out pairs that cannot be duplicates.
+    """
+    H, W = images.shape[1:3]
+    C = int(np.prod(images.shape[3:], dtype=np.int64))
+    b = max(1, min(H, W) // 8)
+    h, w = H // b * b, W // b * b
+    out = np.empty((len(rows), (h // b) * (w // b) * C), np.float64)
+    step = max(1, _CHUNK_ELEMENTS // max(1, H * W * C))
+    for k in range(0, len(rows), step):
+        part = np.asarray(images[rows[k:k + step]][:, :h, :w], np.int64).reshape(-1, h // b, b, w // b, b, C)
+        out[k:k + step] = part.sum((2, 4)).reshape(len(part), -1)
+    return out, float(b * b)
 
 
 def duplicate_groups(images: np.ndarray, threshold: float = DUPLICATE_RMS) -> np.ndarray:
     """Groups of (nearly) identical frames.
 
     Two frames are linked when their RMS difference is at most ``threshold``; a group is a
-    connected set of links.
+    connected set of links. Memory is linear in N, never an N x N matrix: identical frames are
+    bucketed by hash, the other pairs are screened, a chunk of rows at a time, by a lower bound
+    of their distance (:func:`_signatures`), and the pairs it lets through are compared pixel
+    by pixel, exactly (the groups are those of the full pairwise comparison).
 
     Args:
         images: (N, S, S, C) uint8 frames on the canvas.
@@ -81,25 +119,60 @@ def duplicate_groups(images: np.ndarray, threshold: float = DUPLICATE_RMS) -> np
     Returns:
         (N,) int64: each frame's group, the index of the group's first frame.
     """
-    from scipy.sparse import csr_matrix
-    from scipy.sparse.csgraph import connected_components
-
+    images = np.asarray(images)
     n = len(images)
     if n == 0:
         return np.zeros(0, np.int64)
-    d = _rms_matrix(images)
-    _, comp = connected_components(csr_matrix(d <= threshold), directed=False)
-    first = {}
-    for i, c in enumerate(comp):
-        first.setdefault(int(c), i)
-    return np.asarray([first[int(c)] for c in comp], np.int64)
+    D = int(images[0].size)
+    label = np.arange(n, dtype=np.int64)  # each frame's group so far: its smallest index
+    # identical frames: one representative per content (a frame is at distance 0 from its copy)
+    reps: list[int] = []
+    by_hash: dict[bytes, list[int]] = {}
+    for i in range(n):
+        frame = np.ascontiguousarray(images[i])
+        bucket = by_hash.setdefault(hashlib.blake2b(frame.tobytes(), digest_size=16).digest(), [])
+        same = next((r for r in bucket if np.array_equal(images[r], frame)), None)
+        if same is not None and threshold >= 0:
+            label[i] = same
+        else:
+            bucket.append(i)
+            reps.append(i)
+    rep = np.asarray(reps, np.int64)
+    U = len(rep)
+    if U > 1 and threshold >= 0:
+        sig, block = _signatures(images, rep)
+        sq = (sig * sig).sum(1)
+        limit = block * D * float(threshold) ** 2 * (1 + 1e-9) + 1e-6  # slack: a screen, never a verdict
+        step = max(1, _CHUNK_ELEMENTS // U)
+        for r0 in range(0, U, step):
+            r1 = min(U, r0 + step)
+            bound = sig[r0:r1] @ sig.T  # (rows, U), in place: block * (lower bound of the squared distance)
+            bound *= -2.0
+            bound += sq[r0:r1, None]
+            bound += sq[None, :]
+            for r in range(r0, r1):
+                cand = rep[r + 1 + np.nonzero(bound[r - r0, r + 1:] <= limit)[0]]
+                i = int(rep[r])
+                cand = cand[label[cand] != label[i]]  # already in i's group: nothing to learn
+                if not len(cand):
+                    continue
+                hit = cand[_within(_sq_distances(images, cand, images[i]), D, threshold)]
+                if len(hit):
+                    merged = np.unique(np.concatenate([label[hit], label[i:i + 1]]))
+                    label[np.isin(label, merged)] = merged[0]
+    return label[label]  # copies of a representative follow its final group
 
 
 def matching_frames(images: np.ndarray, image: np.ndarray, threshold: float = DUPLICATE_RMS) -> np.ndarray:
     """Indices of the frames (N, S, S, C) that show ``image`` (S, S, C), RMS <= threshold."""
+    images = np.asarray(images)
     if len(images) == 0:
         return np.zeros(0, np.int64)
-    return np.nonzero(_rms_matrix(images, np.asarray(image)[None])[:, 0] <= threshold)[0].astype(np.int64)
+    image = np.asarray(image)
+    if image.size != images[0].size:
+        raise InputError(f"matching_frames: the image has {image.size} values, each frame {images[0].size}")
+    d2 = _sq_distances(images, None, image)
+    return np.nonzero(_within(d2, image.size, threshold))[0].astype(np.int64)
 
 
 @dataclass(frozen=True)

@@ -155,10 +155,13 @@ def _parse_tracks(doc: dict, path: Path) -> PointTracks:
             names.append(p)
             parts.append(None)
         elif isinstance(p, dict) and isinstance(p.get("name"), str):
+            if p.get("part") is not None and not isinstance(p["part"], str):
+                raise InputError(f"{path}: point {p['name']!r}: 'part' must be a part name, got {_short(p['part'])}")
             names.append(p["name"])
-            parts.append(p.get("part") if isinstance(p.get("part"), str) else None)
+            parts.append(p.get("part"))
         else:
-            raise InputError(f"{path}: each entry of 'points' is a name or {{\"name\": ..., \"part\": ...}}, got {p!r}")
+            raise InputError(f"{path}: each entry of 'points' is a name or {{\"name\": ..., \"part\": ...}}, "
+                             f"got {_short(p)}")
     col = {n: j for j, n in enumerate(names)}
     fnames = list(frames)
     xy = np.full((len(fnames), len(names), 2), np.nan)
@@ -175,25 +178,56 @@ def _parse_tracks(doc: dict, path: Path) -> PointTracks:
             if v is None:
                 continue
             if not _is_point(v):
-                raise InputError(f"{path}: frame {f!r}, point {n!r}: expected [x, y] or [x, y, visible], got {v!r}")
+                raise InputError(f"{path}: frame {f!r}, point {n!r}: expected [x, y] or [x, y, visible] "
+                                 f"(finite numbers, visible 0 or 1), got {_short(v)}")
             xy[i, col[n]] = v[:2]
             vis[i, col[n]] = bool(v[2]) if len(v) == 3 else True
     template = None
-    if isinstance(doc.get("template"), dict):
+    if doc.get("template") is not None:
+        if not isinstance(doc["template"], dict):
+            raise InputError(f"{path}: 'template' must map point names to [x, y]")
         template = np.full((len(names), 2), np.nan)
         for n, v in doc["template"].items():
-            if n in col and isinstance(v, (list, tuple)) and len(v) >= 2:
-                template[col[n]] = v[:2]
+            if n not in col:
+                raise InputError(f"{path}: 'template' names point {n!r}, which is not in 'points'")
+            if not _is_point(v) or len(v) != 2:
+                raise InputError(f"{path}: template point {n!r}: expected [x, y] (finite numbers), got {_short(v)}")
+            template[col[n]] = v[:2]
     kind = doc.get("converted_from") or "tracks"
+    if not isinstance(kind, str):
+        raise InputError(f"{path}: 'converted_from' must be a string, got {_short(kind)}")
     return PointTracks(tuple(names), tuple(fnames), xy, vis, tuple(parts), kind, str(path), template)
+
+
+def _is_number(c) -> bool:
+    """A finite JSON number (not a boolean; an integer too large for a float is not finite)."""
+    if isinstance(c, bool) or not isinstance(c, (int, float)):
+        return False
+    try:
+        return bool(np.isfinite(float(c)))
+    except OverflowError:
+        return False
 
 
 def _is_point(v) -> bool:
     """``[x, y]`` or ``[x, y, visible]`` with finite numbers and a 0/1 or boolean flag."""
     if not isinstance(v, (list, tuple)) or len(v) not in (2, 3):
         return False
-    num = all(isinstance(c, (int, float)) and not isinstance(c, bool) and np.isfinite(c) for c in v[:2])
-    return num and (len(v) == 2 or v[2] in (0, 1))
+    flag_ok = len(v) == 2 or ((isinstance(v[2], bool) or _is_number(v[2])) and v[2] in (0, 1))
+    return flag_ok and all(_is_number(c) for c in v[:2])
+
+
+def _short(v, n: int = 60) -> str:
+    """``repr(v)`` cut to ``n`` characters, on one line (for messages about a bad value)."""
+    r = " ".join(repr(v).split())
+    return r if len(r) <= n else r[: n - 3] + "..."
+
+
+def _far_outside(x: float, y: float, W: float, H: float) -> bool:
+    """More than one frame size outside the W x H frame: a corrupt file or another frame's
+    coordinates, not a point the annotator placed just past the edge (the puppet's rule for
+    its vertices)."""
+    return not (-W <= x <= 2 * W and -H <= y <= 2 * H)
 
 
 def _parse_coco(doc: dict, path: Path) -> PointTracks:
@@ -208,14 +242,20 @@ def _parse_coco(doc: dict, path: Path) -> PointTracks:
     if len(cats) > 1:
         raise InputError(f"{path}: COCO file has {len(cats)} categories with keypoints; expected one character")
     cat = cats[0]
-    names = tuple(str(n) for n in cat["keypoints"])
+    kps = cat["keypoints"]
+    if not isinstance(kps, list) or not all(isinstance(n, str) and n for n in kps):
+        raise InputError(f"{path}: the category's 'keypoints' must be a list of point names, got {_short(kps)}")
+    names = tuple(kps)
     P = len(names)
-    images = {}
+    images, sizes = {}, {}
     for im in doc.get("images", []):
         try:
             images[im["id"]] = Path(str(im["file_name"])).name
         except (KeyError, TypeError):
-            raise InputError(f"{path}: COCO image entry without id / file_name: {im!r}") from None
+            raise InputError(f"{path}: COCO image entry without id / file_name: {_short(im)}") from None
+        w, h = im.get("width"), im.get("height")
+        if _is_number(w) and _is_number(h) and w > 0 and h > 0:
+            sizes[im["id"]] = (float(w), float(h))
     rows: dict[str, np.ndarray] = {}
     for ann in doc.get("annotations", []):
         if not isinstance(ann, dict) or ann.get("category_id", cat.get("id")) != cat.get("id"):
@@ -229,6 +269,17 @@ def _parse_coco(doc: dict, path: Path) -> PointTracks:
         name = images[ann["image_id"]]
         if name in rows:
             raise InputError(f"{path}: image {name} has more than one annotated character")
+        for j in range(P):
+            x, y, v = kp[3 * j:3 * j + 3]
+            where = f"{path}: annotation {_short(ann.get('id'))} ({name}), point {names[j]!r}"
+            if not (_is_number(x) and _is_number(y)):
+                raise InputError(f"{where}: x and y must be finite numbers, got {_short([x, y])}")
+            if isinstance(v, bool) or v not in (0, 1, 2):
+                raise InputError(f"{where}: visibility must be 0 (not labelled), 1 (hidden) or 2 (visible), "
+                                 f"got {_short(v)}")
+            if v > 0 and ann["image_id"] in sizes and _far_outside(x, y, *sizes[ann["image_id"]]):
+                W, H = sizes[ann["image_id"]]
+                raise InputError(f"{where}: ({x:g}, {y:g}) lies far outside the {W:g} x {H:g} image")
         rows[name] = np.asarray(kp, np.float64).reshape(P, 3)
     if not rows:
         raise InputError(f"{path}: COCO file has no keypoint annotations")
@@ -627,6 +678,42 @@ def rig_tracks(rig: Rig, points: np.ndarray | None = None, parts: np.ndarray | N
         names.append(f"{rig.part_names[k]}#{counters[k]}")
     return PointTracks(tuple(names), rig.frame_names, xy, vis, tuple(rig.part_names[k] for k in parts),
                        rig.kind, str(rig.folder / GROUND_TRUTH_NAME), template=points.copy())
+
+
+def check_tracks(tracks: PointTracks, part_names=None, frame_sizes=None) -> None:
+    """Check point tracks against the puppet and the frames they are used with.
+
+    Args:
+        tracks: the point tracks.
+        part_names: the puppet's part names; every part a point names must be one of them.
+        frame_sizes: frame file name -> ``(W, H)`` of that frame; an annotated point more than
+            one frame size outside its frame is refused (frames not listed are not checked).
+
+    Raises:
+        InputError: a point of a part the puppet lacks, or far outside its frame (one line:
+            the file, the point, the frame).
+    """
+    where = tracks.source or "point tracks"
+    if part_names is not None:
+        have = list(part_names)
+        for n, part in zip(tracks.names, tracks.parts):
+            if part is not None and part not in have:
+                raise InputError(f"{where}: point {n!r} belongs to part {part!r}, which the puppet does not have "
+                                 f"(its parts: {', '.join(have)})")
+    if frame_sizes:
+        sizes = {Path(str(k)).name: v for k, v in dict(frame_sizes).items()}
+        for i, f in enumerate(tracks.frames):
+            if Path(f).name not in sizes:
+                continue
+            W, H = (float(v) for v in sizes[Path(f).name])
+            xy = tracks.xy[i]
+            known = np.isfinite(xy).all(1)
+            far = known & ((xy[:, 0] < -W) | (xy[:, 0] > 2 * W) | (xy[:, 1] < -H) | (xy[:, 1] > 2 * H))
+            if far.any():
+                j = int(np.nonzero(far)[0][0])
+                more = f" (and {int(far.sum()) - 1} more)" if far.sum() > 1 else ""
+                raise InputError(f"{where}: frame {Path(f).name}: point {tracks.names[j]!r} at ({xy[j, 0]:g}, "
+                                 f"{xy[j, 1]:g}) lies far outside the {W:g} x {H:g} frame{more}")
 
 
 def match_parts(truth_parts, puppet_parts, source: str = "ground truth") -> dict[str, int]:

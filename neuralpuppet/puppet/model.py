@@ -31,7 +31,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, FiniteFloat, NonNegativeInt, PositiveInt, ValidationError
 
 from neuralpuppet.errors import PuppetError
-from neuralpuppet.utils.io import read_image, write_image, write_json
+from neuralpuppet.utils.io import MAX_IMAGE_PIXELS, read_image, write_image, write_json
 
 PUPPET_FORMAT_VERSION = 1
 
@@ -78,6 +78,8 @@ class Puppet:
         W, H = self.image_size
         checks += [
             (W > 0 and H > 0, f"image_size must be positive, got {W} x {H}"),
+            (W * H <= MAX_IMAGE_PIXELS, f"image_size {W} x {H} is larger than the {MAX_IMAGE_PIXELS / 1e6:.0f} "
+                                        "megapixels this tool reads"),
             (len(self.part_names) > 0, "a puppet needs at least one part"),
             (len(set(self.part_names)) == len(self.part_names), f"part names must be unique, got {list(self.part_names)}"),
             (bool(np.isfinite(self.vertices).all()), "vertices must be finite numbers (found NaN or infinity)"),
@@ -86,6 +88,10 @@ class Puppet:
         for ok, msg in checks:
             if not ok:
                 raise PuppetError(msg)
+        if V and ((self.uvs < 0).any() or (self.uvs > 1).any()):  # outside the atlas: nothing to sample
+            lo, hi = self.uvs.min(0), self.uvs.max(0)
+            raise PuppetError(f"uvs must lie in [0, 1] over the atlas: u in [{lo[0]:.4g}, {hi[0]:.4g}], "
+                              f"v in [{lo[1]:.4g}, {hi[1]:.4g}]")
         if V:  # a vertex far outside the frame is a corrupt file, not a drawing
             lo, hi = self.vertices.min(0), self.vertices.max(0)
             size = np.array([W, H], np.float64)
@@ -175,7 +181,7 @@ class PuppetFile(BaseModel):
     """The schema of ``puppet.json`` (checked before any array is built).
 
     Strict JSON types: a vertex is two finite numbers, a face three vertex indices, sizes
-    are positive; ranges between arrays (indices < V, a face per part) are checked by
+    are positive; ranges (indices < V, a face per part, UVs in [0, 1]) are checked by
     :class:`Puppet` itself.
     """
 
@@ -232,13 +238,17 @@ def load_puppet(folder: str | Path) -> Puppet:
     except ValidationError as exc:
         raise _schema_error(meta_path, exc) from None
     try:
+        arrays = {"vertices": np.asarray(f.vertices, dtype=np.float64).reshape(-1, 2),
+                  "faces": np.asarray(f.faces, dtype=np.int64).reshape(-1, 3),
+                  "uvs": np.asarray(f.uvs, dtype=np.float64).reshape(-1, 2),
+                  "vertex_part": np.asarray(f.vertex_part, dtype=np.int64).reshape(-1),
+                  "joints": np.asarray(f.joints, dtype=np.int64).reshape(-1, 2)}
+    except OverflowError as exc:  # an index past int64 (the schema bounds no integer)
+        raise PuppetError(f"{meta_path}: invalid puppet file: a number is out of range ({exc})") from None
+    try:
         return Puppet(
             part_names=tuple(f.parts),
-            vertices=np.asarray(f.vertices, dtype=np.float64).reshape(-1, 2),
-            faces=np.asarray(f.faces, dtype=np.int64).reshape(-1, 3),
-            uvs=np.asarray(f.uvs, dtype=np.float64).reshape(-1, 2),
-            vertex_part=np.asarray(f.vertex_part, dtype=np.int64).reshape(-1),
-            joints=np.asarray(f.joints, dtype=np.int64).reshape(-1, 2),
+            **arrays,
             atlas=read_image(folder / "atlas.png", "RGBA"),
             reference=read_image(folder / "reference.png", "RGBA"),
             image_size=(int(f.image_size[0]), int(f.image_size[1])),

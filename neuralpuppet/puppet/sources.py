@@ -43,6 +43,17 @@ from neuralpuppet.utils.io import (IMAGE_SUFFIXES, UNREADABLE_IMAGE, atomic_path
 LAYERED_SUFFIXES = (".psd", ".psb", ".ora")
 DEFAULT_BACKGROUND_COLOURS = ((0, 0, 0), (255, 255, 255))
 
+#: the largest member of an OpenRaster zip read, uncompressed (its ZipInfo.file_size, checked
+#: before it is read; zipfile never inflates past it). A layer PNG of the largest image this
+#: tool reads (8192 x 8192) is far smaller unless it is noise; a 400 KB file can declare 400 MB.
+MAX_ZIP_MEMBER_BYTES = 128 * 2 ** 20
+#: the largest stack.xml read (a thousand layers take about 150 KB)
+MAX_STACK_XML_BYTES = 4 * 2 ** 20
+#: the most layer pixels a layered file may unpack, layers x W x H: every visible layer becomes
+#: a full-canvas texture and mask (5 bytes a pixel, 1.3 GB here): 16 layers of 4096 x 4096,
+#: 64 of 2048 x 2048. Checked before any layer is decoded.
+MAX_LAYER_PIXELS = 2 ** 28
+
 
 @dataclass
 class PartLayer:
@@ -386,13 +397,19 @@ def read_psd(path: Path) -> PartSource:
         raise InputError(f"{path}: not a readable PSD file ({exc.__class__.__name__}: {exc})") from None
     H, W = psd.height, psd.width
     check_image_size(str(path), W, H)
+    try:
+        pixel_layers = [la for la in psd.descendants() if not la.is_group() and la.has_pixels()]
+        _check_layer_budget(path, sum(1 for la in pixel_layers if la.is_visible()), W, H)
+    except InputError:
+        raise
+    except Exception as exc:
+        raise InputError(f"{path}: not a readable PSD file ({exc.__class__.__name__}: {exc})") from None
     layers, hidden = [], []
-    for layer in psd.descendants():  # bottom to top
-        if layer.is_group() or not layer.has_pixels():
-            continue
+    for layer in pixel_layers:  # bottom to top
         if not layer.is_visible():
             hidden.append(layer.name)
             continue
+        check_image_size(f"{path}: layer {layer.name!r}", max(int(layer.width), 0), max(int(layer.height), 0))
         try:
             im = layer.topil()
         except Exception as exc:
@@ -414,15 +431,46 @@ def read_psd(path: Path) -> PartSource:
     return PartSource("psd", str(path), ref, parts, warnings=src_warn)
 
 
+def _check_layer_budget(path: Path, count: int, W: int, H: int) -> None:
+    """Refuse a layered file whose ``count`` visible layers of ``W`` x ``H`` pass :data:`MAX_LAYER_PIXELS`."""
+    if count * W * H > MAX_LAYER_PIXELS:
+        raise InputError(f"{path}: {count} visible layers of {W} x {H} pixels would unpack to "
+                         f"{count * W * H * 5 / 1e9:.1f} GB, more than the {MAX_LAYER_PIXELS * 5 / 1e9:.1f} GB this tool "
+                         "unpacks from one layered file; merge or hide layers, or scale the image down")
+
+
+def _read_member(zf: zipfile.ZipFile, path: Path, name: str, limit: int = MAX_ZIP_MEMBER_BYTES) -> bytes:
+    """One member of a zip, refused from its header (``ZipInfo.file_size``) before it is read
+    when it is larger than ``limit`` uncompressed.
+
+    Raises:
+        KeyError: no such member.
+        InputError: too large, or damaged (a bad CRC, a truncated stream).
+    """
+    info = zf.getinfo(name)
+    if info.file_size > limit:
+        raise InputError(f"{path}: {name} inside is {info.file_size / 2 ** 20:.0f} MB uncompressed, more than the "
+                         f"{limit / 2 ** 20:.0f} MB this tool reads from an OpenRaster file")
+    try:
+        return zf.read(info)
+    except (zipfile.BadZipFile, OSError, EOFError, NotImplementedError, RuntimeError, ValueError) as exc:
+        raise InputError(f"{path}: {name} inside cannot be read ({exc.__class__.__name__}: {exc})") from None
+
+
 def read_ora(path: Path) -> PartSource:
-    """Read an OpenRaster file: a zip with ``stack.xml`` (top layer first) and PNG layers."""
+    """Read an OpenRaster file: a zip with ``stack.xml`` (top layer first) and PNG layers.
+
+    Members larger than :data:`MAX_ZIP_MEMBER_BYTES` (stack.xml: :data:`MAX_STACK_XML_BYTES`)
+    are refused before they are read, and so is an image over the pixel limits or with more
+    layers than :data:`MAX_LAYER_PIXELS` allows, before any layer is decoded.
+    """
     try:
         zf = zipfile.ZipFile(path)
     except (zipfile.BadZipFile, OSError) as exc:
         raise InputError(f"{path}: not a readable OpenRaster file ({exc})") from None
     with zf:
         try:
-            root = ET.fromstring(zf.read("stack.xml"))
+            root = ET.fromstring(_read_member(zf, path, "stack.xml", MAX_STACK_XML_BYTES))
         except KeyError:
             raise InputError(f"{path}: not an OpenRaster file (no stack.xml inside)") from None
         except ET.ParseError as exc:
@@ -431,15 +479,39 @@ def read_ora(path: Path) -> PartSource:
             W, H = int(root.get("w")), int(root.get("h"))
         except (TypeError, ValueError):
             raise InputError(f"{path}: stack.xml has no valid image w/h") from None
+        if W < 1 or H < 1:
+            raise InputError(f"{path}: stack.xml gives an image of {W} x {H} pixels")
+        check_image_size(str(path), W, H)
 
         def png(name: str) -> np.ndarray:
             try:
-                with open_image(io.BytesIO(zf.read(name)), name=f"{path}: layer image {name}") as im:
-                    return np.array(im.convert("RGBA"))
+                data = _read_member(zf, path, name)  # too large or damaged: its own one-line error
             except KeyError:
                 raise InputError(f"{path}: layer image {name} is missing from the archive") from None
+            try:
+                with open_image(io.BytesIO(data), name=f"{path}: layer image {name}") as im:
+                    return np.array(im.convert("RGBA"))
             except UNREADABLE_IMAGE as exc:
                 raise InputError(f"{path}: layer image {name} is not readable ({exc})") from None
+
+        def count_visible(stack, visible: bool) -> int:
+            n = 0
+            for el in stack:
+                vis = visible and el.get("visibility", "visible") != "hidden"
+                if el.tag == "stack":
+                    n += count_visible(el, vis)
+                elif el.tag == "layer" and el.get("src") and vis:
+                    n += 1
+            return n
+
+        def offset(el, key: str) -> int:
+            try:
+                v = float(el.get(key, 0))
+                if abs(v) <= 2 ** 31:
+                    return int(v)
+            except ValueError:
+                pass
+            raise InputError(f"{path}: layer {el.get('name')!r}: bad {key} offset {el.get(key)!r} in stack.xml")
 
         top_first, hidden = [], []
 
@@ -453,11 +525,16 @@ def read_ora(path: Path) -> PartSource:
                     if not vis:
                         hidden.append(name)
                         continue
+                    x, y = offset(el, "x"), offset(el, "y")
                     tile = png(el.get("src"))
-                    top_first.append((name, _place((H, W), tile, int(float(el.get("x", 0))), int(float(el.get("y", 0))))))
+                    top_first.append((name, _place((H, W), tile, x, y)))
 
         stack = root.find("stack")
-        walk(stack if stack is not None else [], True)
+        try:
+            _check_layer_budget(path, count_visible(stack if stack is not None else [], True), W, H)
+            walk(stack if stack is not None else [], True)
+        except RecursionError:
+            raise InputError(f"{path}: stack.xml nests its stacks too deeply") from None
         layers = top_first[::-1]
         parts = _layers_to_parts(path, layers)
         ref = None
