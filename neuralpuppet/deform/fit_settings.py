@@ -48,7 +48,7 @@ class FitSettings:
 
 
 #: the default test-time fit, chosen from benchmarks/test_time_fit.py on gbot and brawler
-#: (see the README): the search adds 1-2 points of PCK where a limb or the whole character is
+#: (docs/results.md): the search adds 1-2 points of PCK where a limb or the whole character is
 #: turned far from the network's fit, the vertex steps cut the rendered L2 by a third.
 DEFAULT_FIT = FitSettings()
 

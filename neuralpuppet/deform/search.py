@@ -3,7 +3,7 @@
 The image loss (Eq. 1) only pulls a part towards the drawing where the rendered part and the
 drawn one overlap. A limb that is drawn raised above the head while the fit holds it down by
 the side (behind the body, where it renders nothing) gets no gradient towards the right pose:
-on the procedural benchmark character this was the largest error of the trained network (the
+on the procedural benchmark character (``benchmarks/deform_synth.py``) this was the largest error of the trained network (the
 front arm wrong in 35 of 80 frames, 36 px off on average there; every other part within 1 px).
 
 The search tries discrete rotations of each part, with everything hung below it, about the
@@ -20,7 +20,7 @@ hinge joint that ties it to its parent, and keeps a rotation where it lowers the
    hands and feet float, the `dance` test frames were fitted with the body turned 20 degrees
    where it lies at 85, upright where it is turned 136; trained and fitted with these moves,
    brawler's honest test frames went from PCK@0.05 89.2 to 91.7 % from the reference and
-   81.3 to 85.5 % between test pairs); then each free
+   81.3 to 85.5 % between test pairs, ``benchmarks/real.py``, docs/results.md); then each free
    part goes where its drawing matches the frame best
    (:func:`match_part`: a hand thrown far from the body in an attack), moves on a grid of
    shifts (``shifts``, canvas pixels) and turns about its own centre, then the
@@ -353,14 +353,14 @@ def search_and_refine(model: DeformationModel, vertices: torch.Tensor, images: t
     each frame also tries them traded (:func:`~neuralpuppet.deform.twins.twin_pass`,
     ``2 * refine_steps`` vertex steps, kept where that ends lower).
 
-    The twin pass, measured on gbot (a default run's 44 honest test frames at 128 px, the
-    same network): PCK@0.05 from the reference 95.2 -> 98.3 %, between test pairs 91.5 ->
+    The twin pass, measured on gbot by ``benchmarks/real.py`` (a default run's 44 honest test
+    frames at 128 px, the same network): PCK@0.05 from the reference 95.2 -> 98.3 %, between test pairs 91.5 ->
     95.6 %, rendered L2 2220 -> 2073 (its legs were fitted the wrong way round on whole
     stretches of the side-on animations).
 
     With ``rigid_start``, the first round also searches from the :func:`rigidify`-ed fit and
     each frame keeps whichever of the two ends with the lower loss. Measured on the 24 test
-    frames of the procedural benchmark: from a network trained without the search it takes
+    frames of the procedural benchmark (``benchmarks/deform_synth.py``): from a network trained without the search it takes
     the error from 1.20 % to 0.71 % (0.56 to 0.89 s a frame on one core); from a network trained
     with it (the default) it does not help (0.94 % without, 1.11 % with), so it is off by default.
 
