@@ -73,3 +73,23 @@ def test_link_parser():
     text = ("see [a](docs/a.md#x) and ![p](images/p.png) and [w](https://x.org) and [s](#top)\n"
             "`[not](code.md)`\n```\n[no](fenced.md)\n```\n")
     assert relative_links(text) == [(1, "docs/a.md#x"), (1, "images/p.png")]
+
+
+def test_one_version_everywhere(tiny_run):
+    """The package's version: pyproject.toml, ``neuralpuppet --version``, each run's config.json
+    and the changelog's first heading."""
+    import json
+    import re
+    import subprocess
+    import sys
+
+    import neuralpuppet
+
+    root = Path(__file__).resolve().parents[1]
+    toml = re.search(r'^version = "([^"]+)"', (root / "pyproject.toml").read_text(), re.M).group(1)
+    assert neuralpuppet.__version__ == toml
+    out = subprocess.run([sys.executable, "-m", "neuralpuppet", "--version"], capture_output=True, text=True)
+    assert out.stdout.strip() == f"neuralpuppet {toml}"
+    assert json.loads((tiny_run["dir"] / "config.json").read_text())["neuralpuppet"] == toml
+    first = next(line for line in (root / "CHANGELOG.md").read_text().splitlines() if line.startswith("## "))
+    assert first.startswith(f"## {toml}"), first

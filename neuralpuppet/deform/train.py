@@ -27,6 +27,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from neuralpuppet import __version__
 from neuralpuppet.data.frames import FrameSet, to_tensor
 from neuralpuppet.data.split import split_frames, write_manifest
 from neuralpuppet.deform.augment import random_poses, write_pose_sheet
@@ -252,6 +253,7 @@ def _create_run_folder(run_dir: Path, puppet: Puppet, frames: FrameSet, split, c
     write_json(run_dir / CONFIG, {
         "format": "neuralpuppet.run",
         "version": 1,
+        "neuralpuppet": __version__,  # the package that trained it
         "stage": "deform",
         "puppet_hash": puppet.content_hash(),
         "frames_source": str(frames_source),
