@@ -1,9 +1,12 @@
-"""The real characters end to end, as a new user runs them (issues 15 and 16).
+"""The real characters end to end, as a new user runs them (issues 15, 16 and 29).
 
-For each character of ``--datasets`` (``gbot``, ``brawler``: frames/, masks/, ground_truth.json):
+For each character of ``--datasets``: ``gbot`` and ``brawler`` (frames/, masks/, a rig's
+ground_truth.json), ``grant`` (frames/, one label map in masks/, parts.json, hand-placed
+keypoints.json):
 
-1. ``neuralpuppet puppet build`` from ``frames/rest_000.png`` and ``masks/rest_000.png``, the
-   part names in label order from ground_truth.json, every other setting the default;
+1. ``neuralpuppet puppet build`` from the frame that has a label map (``rest_000``, grant's
+   ``run_000``), the part names in label order (ground_truth.json or parts.json), every
+   other setting the default;
 2. ``neuralpuppet train`` with the defaults (``--stage deform``, then ``--stage refine``
    unless ``--no-refine``), timed per stage; the limb searches' share comes from the run's
    history;
@@ -13,7 +16,11 @@ For each character of ``--datasets`` (``gbot``, ``brawler``: frames/, masks/, gr
 
 Prints one table per character with ours beside the baselines, and with ``--json`` the
 figures under the keys of issue 15 (``vertex_error_pct``, ``pck_01`` ... ``train_seconds``;
-``net_`` for the network alone). ``--test-frames 'run_*,jump_*'`` holds out whole animations.
+``net_`` for the network alone). ``--test-frames 'run_*,jump_*'`` holds out whole animations;
+grant's default test frames are :data:`GRANT_TEST_FRAMES` (the protocol of issue 29: 9 distinct
+drawings, each held two frames). ``--train-frames N --seed S`` trains on N of the training
+frames drawn at random with seed S (the test frames stay the same): the frames are copied into
+``WORK/NAME/frames`` and the others left out; the reference frame is always one of the N.
 
     .venv/bin/python benchmarks/real.py [--characters gbot,brawler] [--work DIR] [--json]
 
@@ -31,6 +38,52 @@ import time
 from pathlib import Path
 
 DATASETS = Path(__file__).resolve().parents[1].parent / "shared" / "datasets"
+#: grant's held-out frames (issue 29): both frames of 9 drawings the keypoints annotate
+GRANT_TEST_FRAMES = ("run_004,run_005,run_008,run_009,run_012,run_013,run_018,run_019,jump_004,jump_005,"
+                     "jump_012,jump_013,jump_020,jump_021,jump_028,jump_029,jump_036,jump_037")
+
+
+def character_files(folder: Path) -> dict:
+    """What a character folder gives the protocol: the reference frame and its label map, the
+    part names in label order, the ground truth for ``evaluate`` and the default test frames."""
+    if (folder / "ground_truth.json").is_file():  # a rig: gbot, brawler
+        gt = json.loads((folder / "ground_truth.json").read_text())
+        order = [p["name"] for p in sorted(gt["parts"], key=lambda p: int(p["label"]))]
+        return {"reference": "rest_000.png", "order": order, "truth": folder / "ground_truth.json", "test": None}
+    if (folder / "parts.json").is_file() and (folder / "keypoints.json").is_file():  # drawn: grant
+        maps = sorted((folder / "masks").glob("*.png"))
+        if len(maps) != 1:
+            raise SystemExit(f"{folder / 'masks'}: expected one label map, found {len(maps)}")
+        order = json.loads((folder / "parts.json").read_text())["order"]
+        test = GRANT_TEST_FRAMES if folder.name == "grant" else None
+        return {"reference": maps[0].name, "order": order, "truth": folder / "keypoints.json", "test": test}
+    raise SystemExit(f"{folder}: not a character folder (frames/, masks/ and ground_truth.json, or parts.json "
+                     "and keypoints.json)")
+
+
+def subset_frames(folder: Path, out: Path, test_patterns: str | None, n: int, seed: int, reference: str) -> Path:
+    """``out`` holding the test frames and ``n`` training frames, copied: the reference frame
+    (the puppet's template, which the user has) and ``n - 1`` others drawn with ``seed``."""
+    import fnmatch
+    import random
+
+    frames = sorted(p for p in (folder / "frames").iterdir() if p.suffix.lower() == ".png")
+    pats = [t.strip() for t in (test_patterns or "").split(",") if t.strip()]
+    if not pats:
+        raise SystemExit("--train-frames needs the test frames (--test-frames, or a character with a default)")
+    is_test = lambda p: any(fnmatch.fnmatch(p.stem, t) or fnmatch.fnmatch(p.name, t) for t in pats)  # noqa: E731
+    test = [p for p in frames if is_test(p)]
+    ref = [p for p in frames if p.name == reference and not is_test(p)]
+    rest = [p for p in frames if not is_test(p) and p.name != reference]
+    if not ref:
+        raise SystemExit(f"{folder / 'frames' / reference}: the reference frame is missing or a test frame")
+    if not 1 <= n <= len(rest) + 1:
+        raise SystemExit(f"--train-frames {n}: between 1 and {len(rest) + 1} (the frames that are not test frames)")
+    keep = ref + sorted(random.Random(seed).sample(rest, n - 1)) + test
+    out.mkdir(parents=True)
+    for p in keep:
+        shutil.copy(p, out / p.name)
+    return out
 
 
 def _call(cli, argv: list[str]) -> float:
@@ -62,8 +115,9 @@ def figures(results: dict, timing: dict) -> dict:
     out["l2_identity"] = t1["reference"]["l2"]
     out["sse_identity"] = t1["reference"]["sse"]
     corr = results.get("correspondence") or {}
-    tmpl = (corr.get("sets") or {}).get("template", {})
-    for m in ("dis", "tvl1", "identity", "dae"):
+    sets = corr.get("sets") or {}
+    tmpl = sets.get("template") or next(iter(sets.values()), {})  # a rig's template points, or named points
+    for m in ("dis", "tvl1", "identity", "dae"):  # ours (default fit, network alone): template_fit above
         for part, pre in (("pairs", "pair_"), ("reference", "")):
             r = tmpl.get(part, {}).get(m)
             for a, key in ((0.1, "01"), (0.05, "005"), (0.025, "0025")):
@@ -108,26 +162,30 @@ def table(name: str, f: dict) -> str:
 
 
 def run_character(cli, name: str, folder: Path, work: Path, args) -> dict:
-    gt = json.loads((folder / "ground_truth.json").read_text())
-    order = ",".join(p["name"] for p in sorted(gt["parts"], key=lambda p: int(p["label"])))
+    files = character_files(folder)
+    order = ",".join(files["order"])
+    test_frames = args.test_frames or files["test"]
     out = work / name
     timing = {}
     if args.evaluate_only:  # the run is there: its stages' times come from its records
         if not (out / "run" / "checkpoint.pt").is_file():
             raise SystemExit(f"{out / 'run'}: no trained run to evaluate")
-        return _evaluate(cli, name, out, args, _recorded_timing(out / "run"))
+        return _evaluate(cli, name, out, args, _recorded_timing(out / "run"), files["truth"])
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)
-    timing["puppet_seconds"] = _call(cli, ["puppet", "build", "--image", str(folder / "frames" / "rest_000.png"),
-                                           "--parts", str(folder / "masks" / "rest_000.png"), "--order", order,
+    frames = folder / "frames"
+    if args.train_frames is not None:
+        frames = subset_frames(folder, out / "frames", test_frames, args.train_frames, args.seed, files["reference"])
+    timing["puppet_seconds"] = _call(cli, ["puppet", "build", "--image", str(folder / "frames" / files["reference"]),
+                                           "--parts", str(folder / "masks" / files["reference"]), "--order", order,
                                            "--out", str(out / "puppet"), *args.build_args.split()])
-    train = ["train", "--puppet", str(out / "puppet"), "--frames", str(folder / "frames"), "--out", str(out / "run"),
+    train = ["train", "--puppet", str(out / "puppet"), "--frames", str(frames), "--out", str(out / "run"),
              "--device", args.device, "--quiet"]
     if args.steps:
         train += ["--steps", str(args.steps)]
-    if args.test_frames:
-        train += ["--test-frames", args.test_frames]
+    if test_frames:
+        train += ["--test-frames", test_frames]
     train += args.train_args.split()
     timing["deform_seconds"] = _call(cli, train)
     timing.update({k: v for k, v in _recorded_timing(out / "run").items() if k in ("deform_steps", "search_seconds")})
@@ -137,7 +195,7 @@ def run_character(cli, name: str, folder: Path, work: Path, args) -> dict:
             refine += ["--refine-steps", str(args.refine_steps)]
         timing["refine_seconds"] = _call(cli, refine)
     timing["train_seconds"] = timing["deform_seconds"] + timing.get("refine_seconds", 0.0)
-    return _evaluate(cli, name, out, args, timing)
+    return _evaluate(cli, name, out, args, timing, files["truth"])
 
 
 def _recorded_timing(run: Path) -> dict:
@@ -157,9 +215,9 @@ def _recorded_timing(run: Path) -> dict:
     return t
 
 
-def _evaluate(cli, name: str, out: Path, args, timing: dict) -> dict:
+def _evaluate(cli, name: str, out: Path, args, timing: dict, truth: Path) -> dict:
     ev = ["evaluate", str(out / "run"), "--out", str(out / "report"), "--force", "--pair-limit", str(args.pair_limit),
-          "--device", args.device, "--quiet"]
+          "--ground-truth", str(truth), "--device", args.device, "--quiet"]
     if args.dae_seconds:
         ev += ["--dae-seconds", str(args.dae_seconds)]
     if args.no_dae:
@@ -183,7 +241,12 @@ def main(argv=None) -> int:
     ap.add_argument("--refine-steps", type=int, default=None, help="refinement steps (default: train's default)")
     ap.add_argument("--no-refine", action="store_true", help="skip the refinement stage")
     ap.add_argument("--evaluate-only", action="store_true", help="evaluate the runs already in --work again")
-    ap.add_argument("--test-frames", default=None, help="hold out these frames (names or patterns, e.g. 'run_*,jump_*')")
+    ap.add_argument("--test-frames", default=None, help="hold out these frames (names or patterns, e.g. 'run_*,jump_*'; "
+                    "default: the character's own, grant's GRANT_TEST_FRAMES, else train's split)")
+    ap.add_argument("--train-frames", type=int, default=None, metavar="N",
+                    help="train on N of the training frames: the reference frame and N - 1 drawn at random with "
+                    "--seed (the same test frames)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of --train-frames' draw (default 0)")
     ap.add_argument("--train-args", default="", help="more `train` options, for ablations (e.g. '--search-at none')")
     ap.add_argument("--build-args", default="", help="more `puppet build` options, for ablations")
     ap.add_argument("--pair-limit", type=int, default=100)
@@ -207,8 +270,7 @@ def main(argv=None) -> int:
     out, names = {}, []
     for name in [c.strip() for c in args.characters.split(",") if c.strip()]:
         folder = args.datasets / name
-        if not (folder / "ground_truth.json").is_file():
-            raise SystemExit(f"{folder}: not a character folder (frames/, masks/, ground_truth.json)")
+        character_files(folder)  # a clear stop before any work if it is not a character folder
         out[name] = run_character(cli, name, folder, work, args)
         names.append(name)
         print(table(name, out[name]), file=sys.stderr, flush=True)
