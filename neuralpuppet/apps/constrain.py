@@ -68,6 +68,9 @@ if TYPE_CHECKING:
 #: the paper's weights of Eq. 8
 ALPHA_REG = 25.0
 ALPHA_JOINTS = 50.0
+#: how far off the canvas a target may lie, in canvas sizes (a puppet dragged further than this
+#: is a typing error, and 1e30 px overflows the solve)
+TARGET_REACH = 3.0
 #: L_user's unit: pixels of the 128 x 128 reference canvas (see the module doc)
 USER_UNIT = float(REFERENCE_SIDE)
 
@@ -208,6 +211,11 @@ def _check_targets(controls: Controls, targets) -> torch.Tensor:
         raise InputError(f"{t.shape[0]} targets for {controls.face.shape[0]} control points")
     if not bool(torch.isfinite(t).all()):
         raise InputError("targets must be finite")
+    off = ((t < -TARGET_REACH) | (t > 1 + TARGET_REACH)).any(1)
+    if bool(off.any()):
+        i = int(off.nonzero()[0, 0])
+        raise InputError(f"target {i + 1} ({float(t[i, 0]):g}, {float(t[i, 1]):g} in canvas sizes) is more than "
+                         f"{TARGET_REACH:g} canvas sizes off the canvas")
     return t
 
 

@@ -60,8 +60,34 @@ class RunImage:
         return self.transform.to_original(np.asarray(points_canvas_px, dtype=np.float64).reshape(-1, 2))
 
 
+#: the smallest image side fitted, pixels: a smaller image (a stray 1 x 1 pixel) holds no character
+MIN_FIT_SIDE = 8
+
+
+def check_something_to_fit(path, frames) -> None:
+    """Refuse an image (a one-frame :class:`~neuralpuppet.data.frames.FrameSet` read from
+    ``path``) that holds nothing to fit.
+
+    Raises:
+        InputError: a side under :data:`MIN_FIT_SIDE` pixels, or no foreground on the canvas
+            (every pixel transparent or of the background colour).
+    """
+    W, H = (int(v) for v in frames.source_sizes[0])
+    if min(W, H) < MIN_FIT_SIDE:
+        raise InputError(f"{path}: nothing to fit: the image is {W} x {H} pixels (at least "
+                         f"{MIN_FIT_SIDE} x {MIN_FIT_SIDE})")
+    if not np.asarray(frames.masks[0]).any():
+        bg = ",".join(str(int(c)) for c in frames.background)
+        raise InputError(f"{path}: nothing to fit: no foreground (every pixel is transparent or of the "
+                         f"run's background colour {bg})")
+
+
 def load_run_image(model: DeformationModel, path) -> RunImage:
-    """Load one image file onto ``model``'s canvas (see the module doc)."""
+    """Load one image file onto ``model``'s canvas (see the module doc).
+
+    Raises:
+        InputError: not an image, or nothing to fit in it (:func:`check_something_to_fit`).
+    """
     from neuralpuppet.data.frames import FrameWarning, load_frames, to_tensor
 
     path = Path(path)
@@ -75,6 +101,7 @@ def load_run_image(model: DeformationModel, path) -> RunImage:
         size = tuple(int(v) for v in probe.source_sizes[0])
         same = size == tuple(model.source_size or model.puppet.image_size)
         frames = load_frames(path, canvas_size=S, background=bg255, transform=model.transform) if same else probe
+    check_something_to_fit(path, frames)
     x, m = to_tensor(frames, device=model.device)
     return RunImage(path, x[:1], m[:1], frames.transform, size, same)
 

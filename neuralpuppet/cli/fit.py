@@ -64,6 +64,7 @@ def run(args) -> int:
     import numpy as np
     import torch
 
+    from neuralpuppet.apps.images import load_run_image
     from neuralpuppet.utils.images import contact_sheet
     from neuralpuppet.data.frames import FrameWarning, load_frames, to_tensor
     from neuralpuppet.deform.preview import fit_panels
@@ -82,6 +83,8 @@ def run(args) -> int:
     S = model.canvas_size
     src_size = tuple(model.puppet.image_size)
     bg255 = tuple(int(round(c * 255)) for c in model.background)
+    for path in args.images:  # an image with nothing to fit: one line, before anything is written
+        load_run_image(model, path)
     records, tiles, labels = [], [], []
     for i, path in enumerate(args.images):
         with warnings.catch_warnings():

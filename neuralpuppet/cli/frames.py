@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import warnings
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
@@ -28,6 +30,32 @@ def parse_color(text: str) -> tuple[int, int, int]:
     if len(vals) != 3 or min(vals) < 0 or max(vals) > 255:
         raise InputError(f"--background {text!r}: expected R,G,B (0..255), #rrggbb, white or black")
     return vals  # type: ignore[return-value]
+
+
+@contextlib.contextmanager
+def frame_warnings() -> Iterator[None]:
+    """Print what reading frames warns about as one line each, ``warning: ...``, once the block
+    ends (also when it raises): the :class:`~neuralpuppet.data.readers.FrameWarning` of each
+    file skipped, and PIL's own warnings about a file it reads (a damaged APNG...). Warnings of
+    other kinds are shown as they would have been."""
+    from neuralpuppet.data.readers import FrameWarning
+
+    caught: list[warnings.WarningMessage] = []
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", FrameWarning)  # other categories keep their filters
+            yield
+    finally:
+        for w in caught:
+            if issubclass(w.category, FrameWarning) or _from_pil(w):
+                print(f"warning: {' '.join(str(w.message).split())}", file=sys.stderr)
+            else:
+                warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+
+
+def _from_pil(w: warnings.WarningMessage) -> bool:
+    """A UserWarning that PIL raised while reading an image."""
+    return issubclass(w.category, UserWarning) and "PIL" in Path(w.filename).parts
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -79,22 +107,18 @@ def _check_outputs(args: argparse.Namespace) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from neuralpuppet.utils.images import contact_sheet
-    from neuralpuppet.data.frames import FrameWarning, load_frames
+    from neuralpuppet.data.frames import load_frames
     from neuralpuppet.data.split import split_indices, write_manifest
     from neuralpuppet.utils.io import write_image
 
+    if args.max_frames is not None and args.max_frames < 1:
+        raise InputError(f"--max-frames must be at least 1, got {args.max_frames}")
     _check_outputs(args)
     sheet_grid = args.grid if args.grid else (f"cell:{args.cell}" if args.cell else None)
     load = {"canvas_size": args.size, "background": list(args.background), "sheet_grid": sheet_grid,
             "margin": args.margin, "fit": args.fit, "max_frames": args.max_frames}
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", FrameWarning)  # other categories keep their filters
+    with frame_warnings():
         fs = load_frames(args.source, **load)
-    for w in caught:
-        if issubclass(w.category, FrameWarning):
-            print(f"warning: {w.message}", file=sys.stderr)
-        else:
-            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
     train, test = split_indices(len(fs), seed=args.seed, train_fraction=args.train_fraction)
     is_train = np.zeros(len(fs), bool)
     is_train[train] = True

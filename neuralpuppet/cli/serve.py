@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import ipaddress
 import sys
 from pathlib import Path
@@ -122,8 +123,10 @@ def run(args) -> int:
     hosts = allowed_host_names(args.host, getattr(args, "allow_host", ()) or ())
     if not loopback:
         print(f"!! answering the host names {', '.join(hosts)} only (--allow-host NAME adds one)", file=sys.stderr)
-    app = make_app(args, hosts, loopback)
+    if args.run is not None and not args.run.exists():  # said before a port is taken
+        raise InputError(f"{args.run}: no such run folder")
     family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
+    # the port first: a busy one is refused before the run is loaded or a temporary folder made.
     # proto IPPROTO_TCP, not 0: asyncio sets TCP_NODELAY only on sockets that say they are TCP,
     # and without it every response waits ~40 ms for a delayed ACK (Nagle)
     sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
@@ -132,7 +135,15 @@ def run(args) -> int:
         sock.bind((args.host.strip("[]"), args.port))
     except OSError as exc:
         sock.close()
-        raise InputError(f"cannot listen on {args.host}:{args.port}: {exc.strerror or exc}") from None
+        why = exc.strerror or str(exc)
+        if exc.errno == errno.EADDRINUSE:
+            why += " (another server?); choose another --port, or --port 0 for a free one"
+        raise InputError(f"cannot listen on {args.host}:{args.port}: {why}") from None
+    try:
+        app = make_app(args, hosts, loopback)
+    except BaseException:
+        sock.close()
+        raise
     sock.listen(128)  # connections wait in the backlog from now on, so the printed URL works at once
     port = sock.getsockname()[1]
     shown = f"[{args.host}]" if family == socket.AF_INET6 else args.host

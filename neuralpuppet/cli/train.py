@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from neuralpuppet.cli.frames import frame_warnings
 from neuralpuppet.cli.options import (
     add_device_option,
     add_json_option,
@@ -54,6 +55,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    "seconds (a live view; default: at the preview steps only)")
     p.add_argument("--checkpoint-every", type=int, default=250, help="steps between checkpoints (default 250)")
     p.add_argument("--sheet-grid", default=None, help="cut FRAMES as a sprite sheet: ROWSxCOLS or cell:WxH")
+    p.add_argument("--max-frames", type=int, default=None, metavar="N",
+                   help="train on the first N frames of FRAMES only (a long video; default all, up to the "
+                   "2048 frames read from one source; --resume keeps the run's own)")
     add_device_option(p)
     p.add_argument("--resume", action="store_true", help="continue the run at --out from its last checkpoint (--out must be a run)")
     p.add_argument("--tensorboard", action="store_true", help="also log to RUN/tensorboard")
@@ -116,7 +120,7 @@ def _check_options(args) -> None:
     at_least_one = {"--steps": args.steps, "--refine-steps": args.refine_steps, "--critic-steps": args.critic_steps,
                     "--batch-size": args.batch_size,
                     "--latent-dim": args.latent_dim, "--preview-every": args.preview_every,
-                    "--checkpoint-every": args.checkpoint_every}
+                    "--checkpoint-every": args.checkpoint_every, "--max-frames": args.max_frames}
     for flag, value in at_least_one.items():
         if value is not None and value < 1:
             raise InputError(f"{flag} must be at least 1, got {value}")
@@ -151,6 +155,36 @@ def _same_frames(run_dir: Path, frames) -> None:
             abs(a.offset[0] - b.offset[0]), abs(a.offset[1] - b.offset[1])) > 1e-6:
         raise InputError("--frames: these frames fit into the canvas differently from the run's frames "
                          f"(scale {b.scale:.4f} vs {a.scale:.4f}); resume with the run's own frames")
+
+
+def _refuse_one_drawing(frames, source, chosen_test: bool) -> None:
+    """Frames that all show one drawing (copies, at the training canvas) leave no frame to train
+    on: identical frames go to one side of the split as a group, and the test side needs one.
+
+    The test of :func:`~neuralpuppet.data.split.split_frames` (one group of duplicates), made
+    cheaply where it can: distances to the first frame beyond what a chain of links spans prove
+    two groups, and all within one link prove one; only between does it group them all.
+
+    Raises:
+        InputError: in one line naming the frames.
+    """
+    import numpy as np
+
+    from neuralpuppet.data.split import DUPLICATE_RMS, _sq_distances, duplicate_groups
+    from neuralpuppet.errors import InputError
+
+    n = len(frames)
+    if n < 2 or chosen_test:  # one frame: the split says so; chosen test frames leave the others to train
+        return
+    images = frames.images
+    rms = np.sqrt(_sq_distances(images, None, images[0]) / images[0].size)
+    if rms.max() > (n - 1) * DUPLICATE_RMS:
+        return
+    if rms.max() > DUPLICATE_RMS and len(np.unique(duplicate_groups(images, DUPLICATE_RMS))) > 1:
+        return
+    raise InputError(f"{source}: all {n} frames show the same drawing (copies of one frame): identical frames stay "
+                     "on one side of the train/test split, so it leaves no frame to train on; give frames of more "
+                     "than one pose, or choose the test frames with --test-frames")
 
 
 def _model_and_train_config(args, size: int):
@@ -211,7 +245,13 @@ def run_deform_stage(args):
         size = args.size
     if saved is None:
         _model_and_train_config(args, size)  # settings checked before the frames are read
-    frames = load_frames(frames_src, canvas_size=size, sheet_grid=args.sheet_grid)
+    max_frames = args.max_frames
+    if max_frames is None and saved is not None and (run_dir / run_folder.MANIFEST).exists():
+        from neuralpuppet.data.split import read_manifest
+
+        max_frames = read_manifest(run_dir).load.get("max_frames")  # resumed on the frames it had
+    with frame_warnings():
+        frames = load_frames(frames_src, canvas_size=size, sheet_grid=args.sheet_grid, max_frames=max_frames)
     if saved is not None and args.frames is not None and (run_dir / run_folder.CHECKPOINT).exists():
         _same_frames(run_dir, frames)
     summary = frames.summary()
@@ -219,10 +259,14 @@ def run_deform_stage(args):
     sizes = ", ".join(f"{w}x{h}" for w, h in summary["source_sizes"])
     print(f"frames: {len(frames)} from {frames_src} ({sizes}) fitted into the {size}x{size} canvas "
           f"(scale {t.scale:.3f}, offset {t.offset[0]:.1f},{t.offset[1]:.1f})", file=sys.stderr)
+    if not (saved is not None and (run_dir / run_folder.CHECKPOINT).exists()):  # a resumed run keeps its split
+        chosen = args.test_frames or (saved or {}).get("train", {}).get("test_frames")
+        _refuse_one_drawing(frames, frames_src, bool(chosen))
     mc, tc = _model_and_train_config(args, size)
     result = train_deformation(puppet, frames, run_dir, mc, tc, LossWeights(mask=args.mask_weight),
                                device=args.device, resume=args.resume, frames_source=str(frames_src),
-                               frames_load={"canvas_size": size, "sheet_grid": args.sheet_grid},
+                               frames_load={"canvas_size": size, "sheet_grid": args.sheet_grid,
+                                            **({"max_frames": max_frames} if max_frames is not None else {})},
                                progress=not args.quiet)
     last = result.history[-1] if result.history else {}
     print(f"deformation stage: {result.steps} steps in {result.train_seconds:.0f} s, final loss "
@@ -262,7 +306,7 @@ def _run_wild_deform_stage(args, saved):
         if args.puppet is None or args.frames is None:
             raise InputError("train --in-the-wild needs --puppet DIR and --frames FRAMES")
         size = args.size
-        raw = wild.read_raw_frames(args.frames)
+        raw = wild.read_raw_frames(args.frames, max_frames=args.max_frames)
         crops = wild.make_crops(raw, size, boxes=args.boxes, track=args.track, on_lost=args.on_lost,
                                 tracker=args.tracker, margin=args.crop_margin)
         frames, store = wild.prepare_wild_frames(raw, crops)
@@ -272,6 +316,8 @@ def _run_wild_deform_stage(args, saved):
         lost = f"; track lost in {len(crops.lost)} frame(s), last box kept" if crops.lost else ""
         print(f"in the wild: {len(frames)} frames from {args.frames} cropped around their boxes "
               f"({crops.method}) into the {size}x{size} canvas{lost}", file=sys.stderr)
+    if saved is None:
+        _refuse_one_drawing(frames, args.frames, bool(args.test_frames))
     mc, tc = _model_and_train_config(args, size)
     result = train_deformation(puppet, frames, run_dir, mc, tc, LossWeights(mask=0.0, masked=True),
                                device=args.device, resume=args.resume,

@@ -226,6 +226,10 @@ def load_checkpoint(run_dir: Path, puppet: Puppet, map_location="cpu") -> dict:
     path = Path(run_dir) / CHECKPOINT
     state = run_folder.load_checkpoint(path, "deform", CHECKPOINT_VERSION, map_location,
                                        missing="no checkpoint (was the run trained?)")
+    for key, kind in (("puppet_hash", str), ("network", dict)):
+        if not isinstance(state.get(key), kind):
+            raise CheckpointError(f"{path}: incomplete deformation checkpoint: {key!r} is missing or not a "
+                                  f"{'string' if kind is str else 'dict of tensors'} (a damaged file?)")
     if state["puppet_hash"] != puppet.content_hash():
         raise CheckpointError(
             f"{path}: this checkpoint was trained with another puppet (hash {state['puppet_hash'][:12]}, "
@@ -251,9 +255,33 @@ def load_deformation_model(run_dir: str | Path, device: str = "cpu") -> Deformat
         tuple(c / 255.0 for c in cfg.get("background", (255, 255, 255))), device,
     )
     state = load_checkpoint(run_dir, puppet, map_location=device)
-    model.network.load_state_dict(state["network"])
+    restore_network(model.network, state, run_dir / CHECKPOINT)
     model.network.eval()
-    released = json.loads(state.get("extra", "{}")).get("released_joints")
-    if released:
-        model.release(released)
+    try:
+        released = json.loads(state.get("extra", "{}")).get("released_joints")
+        if released:
+            model.release(released)
+    except (TypeError, ValueError, AttributeError, IndexError) as exc:
+        raise CheckpointError(f"{run_dir / CHECKPOINT}: the released joints cannot be read "
+                              f"({exc.__class__.__name__}: {one_line(exc)})") from None
     return model
+
+
+def one_line(exc: BaseException, limit: int = 240) -> str:
+    """An exception's message on one line (torch's load_state_dict lists its problems on several), cut at ``limit``."""
+    text = " ".join(str(exc).split())
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def restore_network(network: torch.nn.Module, state: dict, path: Path) -> None:
+    """Load ``state["network"]`` into ``network``, strictly.
+
+    Raises:
+        CheckpointError: weights of other shapes, or keys missing or left over: a checkpoint of
+            another model configuration than the run's config.json, or a damaged one.
+    """
+    try:
+        network.load_state_dict(state["network"])
+    except (RuntimeError, TypeError, ValueError, KeyError, AttributeError) as exc:
+        raise CheckpointError(f"{path}: the weights do not fit the network of the run's {CONFIG} ({one_line(exc)}); "
+                              "the checkpoint and the config are of different runs, or the file is damaged") from None

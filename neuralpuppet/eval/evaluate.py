@@ -268,10 +268,11 @@ def truth_track_sets(truth, manifest, puppet, names: list[str], reference_names:
     annotation as the template where there is one.
 
     Raises:
-        InputError: a rig whose parts are not the puppet's, frames of another size, or a
-            reference frame the rig does not have.
+        InputError: a rig whose parts are not the puppet's, frames of another size, a
+            reference frame the rig does not have, or point tracks with a part the puppet
+            lacks or a point far outside its frame (:func:`~neuralpuppet.data.truth.check_tracks`).
     """
-    from neuralpuppet.data.truth import match_parts, rig_tracks
+    from neuralpuppet.data.truth import check_tracks, match_parts, rig_tracks
 
     tr = manifest.transform
     notes: list[str] = []
@@ -313,6 +314,8 @@ def truth_track_sets(truth, manifest, puppet, names: list[str], reference_names:
         on_frames(tracks, f"template points ({len(tracks.names)} on a grid over the reference frame)")
     if truth.tracks is not None:
         tk = truth.tracks
+        # a part the puppet lacks, or a point far outside its frame: one line, not a part -1
+        check_tracks(tk, puppet.part_names, dict(zip(manifest.names, manifest.source_sizes)))
         template = tk.template
         for n in reference_names:
             i = tk.frame_index(n)

@@ -39,7 +39,7 @@ from neuralpuppet.geometry.triangulate import BACKENDS, TriMesh, triangulate_pol
 from neuralpuppet.puppet.atlas import pack_atlas, vertex_uvs
 from neuralpuppet.puppet.inpaint import fill_hidden
 from neuralpuppet.puppet.model import Puppet
-from neuralpuppet.puppet.sources import PartSource, from_arrays
+from neuralpuppet.puppet.sources import PartSource, check_puppet_size, from_arrays
 from neuralpuppet.utils.io import read_json
 
 
@@ -279,13 +279,15 @@ def build_puppet(
 
     Raises:
         PuppetError: an empty part, a part in several pieces, a bad joint.
-        InputError: bad settings, masks of the wrong size.
+        InputError: bad settings, masks of the wrong size, a reference frame over
+            :data:`~neuralpuppet.puppet.sources.MAX_PUPPET_PIXELS`.
     """
     t_start = time.perf_counter()
     settings = (settings or BuildSettings()).validate()
     notes: list[str] = list(source.warnings)
     ref = source.reference
     H, W = ref.shape[:2]
+    check_puppet_size(source.path or "the reference frame", W, H)  # before a mask is cut at this size
     layers = source.parts
     if not layers:
         raise PuppetError(f"{source.path or 'parts'}: no parts to build a puppet from")

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import re
 import xml.etree.ElementTree as ET
 import zipfile
@@ -53,6 +54,36 @@ MAX_STACK_XML_BYTES = 4 * 2 ** 20
 #: a full-canvas texture and mask (5 bytes a pixel, 1.3 GB here): 16 layers of 4096 x 4096,
 #: 64 of 2048 x 2048. Checked before any layer is decoded.
 MAX_LAYER_PIXELS = 2 ** 28
+#: the largest reference frame a puppet is built from, W x H pixels (4096 x 4096): every part
+#: is cut, cleaned and grown under the others at full size, about 75 bytes and 2 s a megapixel
+#: (an 8000 x 8000 label map took 4.9 GB and 130 s). The mesh and the training canvas (at most
+#: 512) need far fewer. Checked from the headers, before anything is decoded.
+MAX_PUPPET_PIXELS = 4096 * 4096
+
+
+def check_puppet_size(label: str, width: int, height: int) -> None:
+    """Refuse a reference frame over :data:`MAX_PUPPET_PIXELS` (from its header).
+
+    Raises:
+        InputError: one line naming ``label``, the size and the limit.
+    """
+    if width * height > MAX_PUPPET_PIXELS:
+        side = math.isqrt(MAX_PUPPET_PIXELS)
+        raise InputError(f"{label}: the reference frame is {width} x {height} pixels ({width * height / 1e6:.1f} "
+                         f"megapixels), more than the {side} x {side} ({MAX_PUPPET_PIXELS / 1e6:.1f} megapixels) a "
+                         "puppet is built from; scale the image and its parts down (the puppet is trained on a "
+                         "canvas of at most 512 x 512)")
+
+
+def _header_size(path: Path) -> tuple[int, int]:
+    """(W, H) of an image file from its header (nothing decoded)."""
+    try:
+        with open_image(path) as im:
+            return int(im.size[0]), int(im.size[1])
+    except InputError:
+        raise
+    except UNREADABLE_IMAGE as exc:
+        raise InputError(f"{path}: not a readable image ({exc.__class__.__name__})") from None
 
 
 @dataclass
@@ -139,6 +170,9 @@ def read_parts(parts: str | Path, image: str | Path | None = None, order: list[s
         return src
     if image is None:
         raise InputError(f"{p}: --image is required with a label map or a mask folder (only PSD/ORA files carry their own image)")
+    check_puppet_size(str(image), *_header_size(Path(image)))
+    if p.is_file():
+        check_puppet_size(str(p), *_header_size(p))
     ref = read_image(image, "RGBA")
     if p.is_dir():
         return read_mask_folder(p, ref, order)
@@ -397,6 +431,7 @@ def read_psd(path: Path) -> PartSource:
         raise InputError(f"{path}: not a readable PSD file ({exc.__class__.__name__}: {exc})") from None
     H, W = psd.height, psd.width
     check_image_size(str(path), W, H)
+    check_puppet_size(str(path), W, H)
     try:
         pixel_layers = [la for la in psd.descendants() if not la.is_group() and la.has_pixels()]
         _check_layer_budget(path, sum(1 for la in pixel_layers if la.is_visible()), W, H)
@@ -482,6 +517,7 @@ def read_ora(path: Path) -> PartSource:
         if W < 1 or H < 1:
             raise InputError(f"{path}: stack.xml gives an image of {W} x {H} pixels")
         check_image_size(str(path), W, H)
+        check_puppet_size(str(path), W, H)
 
         def png(name: str) -> np.ndarray:
             try:
@@ -589,6 +625,7 @@ def from_arrays(reference: np.ndarray, parts: list[tuple[str, np.ndarray]], text
 __all__ = [
     "PartLayer",
     "PartSource",
+    "check_puppet_size",
     "from_arrays",
     "over",
     "parse_order",

@@ -63,12 +63,20 @@ def load_generator(run_dir: str | Path, device: str | torch.device = "cpu") -> U
     if path.is_dir():
         path = path / run_folder.CHECKPOINT
     state = load_checkpoint(path, map_location=device)
+    for key in ("config", "generator"):
+        if not isinstance(state.get(key), dict):
+            raise CheckpointError(f"{path}: incomplete refinement checkpoint: {key!r} is missing or not a dict "
+                                  "(a damaged file?)")
     try:
         config = RefineConfig.from_dict(state["config"])
         generator = UNetGenerator(config).to(device)
         generator.load_state_dict(state["generator"])
-    except (InputError, KeyError, RuntimeError) as exc:
-        raise CheckpointError(f"{path}: generator cannot be restored ({exc})") from None
+    except (InputError, KeyError, RuntimeError, TypeError, ValueError, AttributeError) as exc:
+        # torch lists the weights that do not fit on several lines: one line here
+        detail = " ".join(str(exc).split())
+        detail = detail if len(detail) <= 240 else detail[:237] + "..."
+        raise CheckpointError(f"{path}: generator cannot be restored ({detail}); the weights do not fit the "
+                              "settings saved with them (a damaged file, or one of another release)") from None
     return generator.eval()
 
 

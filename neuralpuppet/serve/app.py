@@ -12,7 +12,8 @@ side comparison, :func:`~neuralpuppet.apps.inbetween.inbetween` /
 
 Coordinates on the wire are canvas pixels (x right, y down, 0..S), images are PNGs
 (base64 in JSON, or ``image/png`` bodies). Errors are JSON ``{"error": "..."}`` with a 4xx
-status (5xx only for a bug).
+status (5xx only for a bug, and 507 for a full disk). Downloads are named by
+:func:`~neuralpuppet.serve.http.attachment` (RFC 5987 for names outside ASCII).
 
 Safety: frames are addressed by index, sessions and sequences by server-made ids, never by
 path; uploads are raw image bodies of at most :data:`MAX_UPLOAD_BYTES`, decoded by Pillow
@@ -46,7 +47,8 @@ from pydantic import BaseModel, Field
 
 from neuralpuppet.errors import InputError, NeuralPuppetError
 from neuralpuppet.serve.http import (LOOPBACK_HOSTS, MAX_JSON_BYTES, MAX_UPLOAD_BYTES, MAX_UPLOAD_PIXELS,  # noqa: F401
-                                     UPLOAD_FORMATS, b64 as _b64, decode_upload, error as _error, header_name,
+                                     UPLOAD_FORMATS, attachment, b64 as _b64, decode_upload, error as _error,
+                                     header_name,
                                      host_name, install_common, json_response as _json, png as _png, read_limited,
                                      safe_label as _safe_label)
 
@@ -432,16 +434,22 @@ def _session_routes(app: FastAPI, srv: Server, max_upload_bytes: int) -> None:
 
     @app.post("/api/sessions/{sid}/drag")
     def drag(sid: str, body: Drag):
-        from neuralpuppet.apps.constrain import Controls, constrained_deformation, vertex_space_deformation
+        from neuralpuppet.apps.constrain import (TARGET_REACH, Controls, constrained_deformation,
+                                                 vertex_space_deformation)
 
         t0 = time.perf_counter()
         with srv.lock:
             s = srv.sessions.get_or_404(sid)
-            for pid, (x, y) in body.targets.items():
+            reach = TARGET_REACH * S  # a target off the canvas by more than this is a bad request, not a drag
+            for pid, (x, y) in body.targets.items():  # every target checked before any pin moves
                 if pid not in s.pins:
                     raise HTTPException(404, f"no pin {pid!r} in this session (add it first)")
                 if not (math.isfinite(x) and math.isfinite(y)):
                     raise HTTPException(422, f"pin {pid}: target must be finite")
+                if not (-reach <= x <= S + reach and -reach <= y <= S + reach):
+                    raise HTTPException(422, f"pin {pid}: target ({x:g}, {y:g}) is more than {TARGET_REACH:g} canvas "
+                                             f"sizes off the {S} x {S} canvas")
+            for pid, (x, y) in body.targets.items():
                 s.pins[pid].target = (float(x), float(y))
             out = {"iterations": 0, "solve_ms": 0.0, "vertex_space": None}
             if s.pins:
@@ -522,8 +530,7 @@ def _session_routes(app: FastAPI, srv: Server, max_upload_bytes: int) -> None:
                 one = InbetweenResult(s.z, v, out.rendered, out.generated, torch.zeros(1, dtype=torch.long), None, None)
                 rgba = sequence_rgba(model, one, size or None, generated=True)[0]
         name = f"{_safe_label(s.name).rsplit('.', 1)[0].replace(' ', '_')}_{which}_{kind}.png"
-        return Response(_png(rgba), media_type="image/png",
-                        headers={"Content-Disposition": f'attachment; filename="{name}"'})
+        return Response(_png(rgba), media_type="image/png", headers=attachment(name))
 
     @app.get("/api/sessions/{sid}/engine")
     def session_engine(sid: str, format: str = "gltf", which: str = "current"):
@@ -544,8 +551,7 @@ def _session_routes(app: FastAPI, srv: Server, max_upload_bytes: int) -> None:
         doc = {"format": "neuralpuppet.pose", "name": f"{label}_{which}", "canvas_size": S,
                "vertices_canvas_px": np.round(v.detach().reshape(-1, 2).cpu().numpy().astype(np.float64) * S,
                                               4).tolist()}
-        return Response(json.dumps(doc), media_type="application/json",
-                        headers={"Content-Disposition": f'attachment; filename="{label}_{which}_pose.json"'})
+        return Response(json.dumps(doc), media_type="application/json", headers=attachment(f"{label}_{which}_pose.json"))
 
 
 ENGINE_FORMATS = ("gltf", "spine", "godot")
@@ -572,7 +578,7 @@ def _engine_response(srv: Server, poses: np.ndarray, names: list[str], fmt: str,
         data, media, filename = export_archive(scene, fmt, name, work)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    return Response(data, media_type=media, headers={"Content-Disposition": f'attachment; filename="{filename}"'})
+    return Response(data, media_type=media, headers=attachment(filename))
 
 
 def _inbetween_routes(app: FastAPI, srv: Server) -> None:
@@ -655,8 +661,7 @@ def _inbetween_routes(app: FastAPI, srv: Server) -> None:
         if format == "png":
             if not 0 <= index < len(seq):
                 raise HTTPException(422, f"index must lie in 0..{len(seq) - 1}, got {index}")
-            return Response(_png(seq[index]), media_type="image/png",
-                            headers={"Content-Disposition": f'attachment; filename="inbetween_{index:03d}.png"'})
+            return Response(_png(seq[index]), media_type="image/png", headers=attachment(f"inbetween_{index:03d}.png"))
         work = Path(tempfile.mkdtemp(prefix="export-", dir=srv.tmp))
         try:
             if format == "gif":
@@ -672,7 +677,7 @@ def _inbetween_routes(app: FastAPI, srv: Server) -> None:
             data = path.read_bytes()
         finally:
             shutil.rmtree(work, ignore_errors=True)
-        return Response(data, media_type=media, headers={"Content-Disposition": f'attachment; filename="{path.name}"'})
+        return Response(data, media_type=media, headers=attachment(path.name))
 
     @app.get("/api/inbetween/{qid}/engine")
     def inbetween_engine(qid: str, format: str = "gltf", fps: float = 12.0):

@@ -6,8 +6,10 @@ sent in headers, errors as ``{"error": message}`` and plain JSON and PNG respons
 from __future__ import annotations
 
 import base64
+import errno
 import io
 import json
+import os
 import warnings
 
 import numpy as np
@@ -226,6 +228,30 @@ def header_name(value: str | None) -> str | None:
     return None if value is None else unquote(value, errors="replace")
 
 
+def attachment(filename: str) -> dict[str, str]:
+    """The ``Content-Disposition`` header of a download named ``filename``.
+
+    Headers carry Latin-1 only: a name outside ASCII (``Кадр.png``) goes as RFC 5987's
+    ``filename*=UTF-8''...`` (percent-encoded UTF-8, what browsers use), after an ASCII
+    ``filename="..."`` for clients that read only that one.
+    """
+    import re
+    import unicodedata
+    from urllib.parse import quote
+
+    if filename.isascii() and filename.isprintable() and not any(c in filename for c in '"\\'):
+        return {"Content-Disposition": f'attachment; filename="{filename}"'}
+
+    def ascii_part(text: str) -> str:
+        text = unicodedata.normalize("NFKD", text).encode("ascii", "ignore").decode("ascii")
+        return re.sub(r"[^A-Za-z0-9_-]+", "_", text).strip("_")
+
+    stem, dot, ext = filename.rpartition(".")
+    stem, ext = (stem, ascii_part(ext)) if dot else (filename, "")
+    fallback = (ascii_part(stem) or "download") + (f".{ext}" if ext else "")
+    return {"Content-Disposition": f"attachment; filename=\"{fallback}\"; filename*=UTF-8''{quote(filename, safe='')}"}
+
+
 def safe_label(text: str | None) -> str:
     """A display name from the client (never used as a path)."""
     base = (text or "").replace("\\", "/").rsplit("/", 1)[-1]
@@ -234,7 +260,8 @@ def safe_label(text: str | None) -> str:
 
 
 def install_common(app: FastAPI, allowed_hosts: tuple[str, ...] | None, body_limit) -> None:
-    """What every page of the server shares: errors as ``{"error": message}``, the ``Host``
+    """What every page of the server shares: errors as ``{"error": message}`` (a full disk as
+    507 Insufficient Storage, naming the file; a bug as 500), the ``Host``
     check against DNS rebinding (``allowed_hosts``; None: any), the refusal (403) of
     state-changing requests from pages of another origin (:func:`foreign_origin`) and body
     limits (``body_limit(path) -> bytes``), streamed bodies included."""
@@ -281,5 +308,10 @@ def install_common(app: FastAPI, allowed_hosts: tuple[str, ...] | None, body_lim
             return await call_next(request)
         except BodyTooLarge as exc:
             return error(413, exc.detail)
+        except OSError as exc:
+            if exc.errno in (errno.ENOSPC, errno.EDQUOT):  # a full disk: 507 Insufficient Storage
+                where = f" {exc.filename}" if exc.filename else " a file"
+                return error(507, f"could not write{where}: {os.strerror(exc.errno).lower()} on the server")
+            return error(500, f"internal error: {exc.__class__.__name__}: {exc}")
         except Exception as exc:  # noqa: BLE001 (a bug: still one JSON line for the page)
             return error(500, f"internal error: {exc.__class__.__name__}: {exc}")

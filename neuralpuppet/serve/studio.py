@@ -30,6 +30,7 @@ otherwise frames and templates come in as uploads.
 from __future__ import annotations
 
 import base64
+import errno
 import os
 import re
 import shutil
@@ -194,6 +195,37 @@ def _parse_canvas(size: int) -> int:
     return DeformConfig(canvas_size=size).canvas_size
 
 
+class OriginalFrames:
+    """A project's frames at their own resolution, decoded one at a time when asked for, not
+    kept (300 decoded frames of 1024 x 1024 are 0.8 GB): ``frames[i]`` is (H, W, C) uint8; the
+    last one asked for is kept. Sizes are in the FrameSet (``fs.source_sizes``)."""
+
+    def __init__(self, source: Path, sheet_grid, names):
+        self.source, self.sheet_grid, self.names = Path(source), sheet_grid, tuple(names)
+        self._last: tuple[int, np.ndarray] | None = None
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def __getitem__(self, index: int) -> np.ndarray:
+        from neuralpuppet.data.readers import _iter_folder, _make_source, parse_sheet_grid
+
+        last = self._last
+        if last is not None and last[0] == index:
+            return last[1]
+        name = self.names[index]
+        if self.source.is_dir():  # a folder's frame is its file: read it alone
+            frames = _iter_folder([self.source / name])
+        else:  # a video or sheet: read up to the frame
+            frames = _make_source(self.source, parse_sheet_grid(self.sheet_grid))[0]()
+        frame = next((f for n, f, _ in frames if n == name), None)
+        frames.close()
+        if frame is None:
+            raise InputError(f"{self.source}: frame {name} is gone (the frames changed while they were read)")
+        self._last = (index, frame)
+        return frame
+
+
 class Studio:
     """The workspace, its projects' cached frames, the training jobs and the posing pages."""
 
@@ -207,6 +239,7 @@ class Studio:
         self._frames: dict[str, tuple[tuple, object, list]] = {}
         self.run_apps: dict[str, tuple[float, FastAPI]] = {}
         self._project_locks: dict[str, threading.Lock] = {}
+        self.train_lock = threading.Lock()  # held while a training job is checked for and started
         self.attach_orphans()
 
     def attach_orphans(self) -> list[str]:
@@ -241,13 +274,27 @@ class Studio:
             raise InputError(f"project name {name!r}: use letters, digits, spaces, '.', '_' or '-' "
                              "(at most 60, starting with a letter or digit)")
         folder = self.workspace / name
-        if folder.exists():
-            raise HTTPException(409, f"{name!r} already exists in the workspace: open it, or choose another name")
-        folder.mkdir(parents=True)
-        p = Project(name, folder, {"version": PROJECT_VERSION, "canvas_size": _parse_canvas(canvas_size),
-                                   "frames": {}, "reference": None})
-        p.save()
-        return p
+        taken = HTTPException(409, f"{name!r} already exists in the workspace: open it, or choose another name")
+        if folder.exists() and not (folder.is_dir() and not any(folder.iterdir())):
+            raise taken
+        doc = {"version": PROJECT_VERSION, "canvas_size": _parse_canvas(canvas_size), "frames": {}, "reference": None}
+        # built under a temporary name and renamed into place: a creation that fails (a full disk)
+        # leaves nothing; an empty folder of the name (left by one before this was so) is taken over
+        try:
+            if folder.is_dir():
+                folder.rmdir()
+            with atomic_dir(folder) as tmp:
+                Project(name, tmp, doc).save()
+        except InputError:  # created meanwhile by another request
+            raise taken from None
+        except OSError as exc:
+            if exc.errno in (errno.EEXIST, errno.ENOTEMPTY):
+                raise taken from None
+            if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+                raise HTTPException(507, f"project {name!r} not created: {os.strerror(exc.errno).lower()} "
+                                         f"in {self.workspace} (nothing was written)") from None
+            raise
+        return Project(name, folder, doc)
 
     def listing(self) -> dict:
         projects, runs = [], []
@@ -271,9 +318,14 @@ class Studio:
 
     # -- frames --------------------------------------------------------------------------------
     def frameset(self, p: Project):
-        """The project's frames as the trainer will load them, and the raw frames (cached)."""
-        from neuralpuppet.data.frames import load_frames, parse_sheet_grid
-        from neuralpuppet.data.readers import _make_source
+        """The project's frames as the trainer will load them, and the original frames
+        (:class:`OriginalFrames`, decoded on demand); cached.
+
+        Raises:
+            HTTPException: 413, more frames or pixels than one source may hold (one line).
+        """
+        from neuralpuppet.data.frames import load_frames
+        from neuralpuppet.data.readers import SourceTooLarge
 
         src = p.source
         if src is None:
@@ -284,9 +336,11 @@ class Studio:
         cached = self._frames.get(p.name)
         if cached is not None and cached[0] == key:
             return cached[1], cached[2]
-        fs = load_frames(src, canvas_size=p.canvas_size, sheet_grid=grid)
-        frames_of, _ = _make_source(src, parse_sheet_grid(grid))
-        raw = [frame for _, frame, _ in frames_of()]
+        try:
+            fs = load_frames(src, canvas_size=p.canvas_size, sheet_grid=grid)
+        except SourceTooLarge as exc:
+            raise HTTPException(413, str(exc)) from None
+        raw = OriginalFrames(src, grid, fs.names)  # decoded on demand, not kept
         self._frames[p.name] = (key, fs, raw)
         return fs, raw
 
@@ -316,14 +370,15 @@ class Studio:
         folder = p.folder / FRAMES_DIR
         final = folder / staged.relative_to(staging)
         trial = Project(p.name, p.folder, {**p.doc, "frames": {"source": str(staged), "sheet_grid": grid}})
+        # named as the user sent it, not by the staging folder's path
+        shown = str(folder) if staged == staging else staged.name
         try:
             self.frameset(trial)  # the trainer's reader and the raw frames: what frames_doc will read
         except NeuralPuppetError as exc:
-            # named as the user sent it, not by the staging folder's path
-            shown = str(folder) if staged == staging else staged.name
             raise InputError(str(exc).replace(str(staged), shown).replace(str(staging), str(folder))) from None
-        except HTTPException:
-            raise
+        except HTTPException as exc:  # 413: too many frames
+            raise HTTPException(exc.status_code, str(exc.detail).replace(str(staged), shown)
+                                .replace(str(staging), str(folder))) from None
         except Exception as exc:  # noqa: BLE001 (a reader's own error: still a 400 that keeps the frames)
             raise InputError(f"{staged.name}: cannot read these frames ({exc.__class__.__name__}: {exc})") from None
         cached = self._frames.get(p.name)
@@ -334,7 +389,7 @@ class Studio:
         p.doc["frames"] = {"source": str(final.relative_to(p.folder)), "sheet_grid": grid}
         p.save()
         if cached is not None and cached[0][0] == str(staged):  # the same files, renamed: not read again
-            self._frames[p.name] = (self._frames_key(p), cached[1], cached[2])
+            self._frames[p.name] = (self._frames_key(p), cached[1], OriginalFrames(p.source, grid, cached[1].names))
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
 
@@ -351,12 +406,12 @@ class Studio:
         return ["train" if i in train else "test" for i in range(len(fs))]
 
     def frames_doc(self, p: Project) -> dict:
-        fs, raw = self.frameset(p)
+        fs, _ = self.frameset(p)
         split = self.split(p, fs)
         return {"count": len(fs), "canvas_size": fs.canvas_size, "reference": p.doc.get("reference"),
                 "source": str(p.source), "sheet_grid": p.doc["frames"].get("sheet_grid"),
-                "frames": [{"index": i, "name": n, "split": split[i], "size": [int(r.shape[1]), int(r.shape[0])]}
-                           for i, (n, r) in enumerate(zip(fs.names, raw))]}
+                "frames": [{"index": i, "name": n, "split": split[i], "size": [int(w), int(h)]}
+                           for i, (n, (w, h)) in enumerate(zip(fs.names, fs.source_sizes))]}
 
     # -- template and puppet -------------------------------------------------------------------
     def reference_path(self, p: Project) -> Path:
@@ -794,6 +849,12 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
 
     @app.post("/api/projects/{name}/train")
     def start_training(name: str, body: TrainRequest):
+        # one start at a time: the checks, the deletion of a replaced run and the start, so that
+        # concurrent requests never delete a run that another one has just started (409, not 500)
+        with st.train_lock:
+            return _start_training(name, body)
+
+    def _start_training(name: str, body: TrainRequest):
         p = st.project(name)
         if not (p.puppet_dir / "puppet.json").is_file():
             raise HTTPException(409, "build the puppet first")
@@ -819,6 +880,10 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
 
     @app.post("/api/projects/{name}/train/resume")
     def resume_training(name: str):
+        with st.train_lock:
+            return _resume_training(name)
+
+    def _resume_training(name: str):
         p = st.project(name)
         try:
             st.jobs.check_free()  # a job running (or one left running by a killed server) comes first
@@ -869,11 +934,11 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
         from neuralpuppet.data.truth import PointTracks, load_truth
 
         p = st.project(name)
-        fs, raw = st.frameset(p)
+        fs, _ = st.frameset(p)
         names = [n.strip() for n in body.points]
         if len(set(names)) != len(names) or any(not n for n in names):
             raise InputError("point names must be unique and not empty")
-        sizes = {Path(n).name: (r.shape[1], r.shape[0]) for n, r in zip(fs.names, raw)}
+        sizes = {Path(n).name: (int(w), int(h)) for n, (w, h) in zip(fs.names, fs.source_sizes)}
         order = {n: i for i, n in enumerate(fs.names)}
         frames = sorted(body.frames, key=lambda f: order.get(f, len(order)))
         xy = np.full((len(frames), len(names), 2), np.nan)

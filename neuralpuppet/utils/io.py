@@ -131,6 +131,21 @@ def load_tensors(path: str | os.PathLike, map_location: Any = "cpu") -> Any:
         raise CheckpointError(f"{p}: cannot read checkpoint ({exc.__class__.__name__}: {first})") from None
 
 
+def named_error(exc: OSError, written: Path, shown: Path) -> OSError:
+    """``exc`` as an OSError that names ``shown`` where it names the temporary ``written`` (or a
+    file inside it), or no file at all (a write that fails on a full disk names none); else ``exc``."""
+    name = exc.filename
+    if exc.errno is None:
+        return exc
+    if name is None:
+        where = str(shown)
+    elif str(name) == str(written) or str(name).startswith(str(written) + os.sep):
+        where = str(shown) + str(name)[len(str(written)):]
+    else:
+        return exc
+    return OSError(exc.errno, exc.strerror or os.strerror(exc.errno), where)
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success it is renamed onto ``path``.
@@ -144,7 +159,13 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     os.close(fd)
     tmp_path = Path(tmp)
     try:
-        yield tmp_path
+        try:
+            yield tmp_path
+        except OSError as exc:  # a full disk: name the file the user knows, not the temporary one
+            named = named_error(exc, tmp_path, dst)
+            if named is exc:
+                raise
+            raise named from exc
         # mkstemp creates 0600 files: give the result the permissions a plain open() would
         os.chmod(tmp_path, 0o666 & ~_umask())
         os.replace(tmp_path, dst)
@@ -213,7 +234,13 @@ def atomic_dir(path: str | os.PathLike, force: bool = False, kind: str | None = 
     dst.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{dst.name}.", dir=dst.parent))
     try:
-        yield tmp
+        try:
+            yield tmp
+        except OSError as exc:  # a file of the folder, named where it would have been
+            named = named_error(exc, tmp, dst)
+            if named is exc:
+                raise
+            raise named from exc
         if kind is not None:
             write_output_marker(tmp, kind)
         os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp creates 0700 folders

@@ -18,8 +18,11 @@ file renamed into place, so a kill leaves the previous one) and read with ``weig
 
 from __future__ import annotations
 
+import errno
 import json
+import os
 import random
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -102,8 +105,26 @@ def save_checkpoint(path: Path, stage: str, version: int, state: dict) -> Path:
     """Write ``state`` tagged with the stage's format and ``version`` to ``path``, atomically."""
     state = {"format": checkpoint_format(stage), "version": version, **state}
     with atomic_path(path) as tmp:
-        torch.save(state, tmp)
+        try:
+            torch.save(state, tmp)
+        except RuntimeError as exc:
+            # torch's zip writer reports a full disk as a RuntimeError of its own ("unexpected pos
+            # ..."), without an errno: an OSError of the disk's, where the disk has not room for it
+            if shutil.disk_usage(tmp.parent).free > _tensor_bytes(state) + 2 ** 20:
+                raise
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp)) from exc
     return Path(path)
+
+
+def _tensor_bytes(obj) -> int:
+    """Bytes of the tensors in ``obj`` (dicts, lists and tuples of them walked)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.numel() * obj.element_size()
+    if isinstance(obj, dict):
+        return sum(_tensor_bytes(v) for v in obj.values())
+    if isinstance(obj, (list, tuple)):
+        return sum(_tensor_bytes(v) for v in obj)
+    return 0
 
 
 def load_checkpoint(path: Path, stage: str, version: int, map_location="cpu", missing: str | None = None,
