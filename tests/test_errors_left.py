@@ -72,6 +72,24 @@ def test_a_deformation_checkpoint_that_does_not_fit_the_network_is_one_line(tiny
     assert str(ckpt) in _error_line(capsys)
 
 
+@pytest.mark.parametrize("damage", ["missing key", "other shape"])
+def test_train_resume_of_a_checkpoint_that_does_not_fit_is_one_line(tiny_run, tmp_path, damage, capsys):
+    run = shutil.copytree(tiny_run["dir"], tmp_path / "run")
+    ckpt = run / "checkpoint.pt"
+    state = torch.load(ckpt, weights_only=True)
+    net = state["network"]
+    key = next(k for k, v in net.items() if v.ndim == 2)
+    if damage == "missing key":
+        del net[key]
+    else:
+        net[key] = torch.zeros(net[key].shape[0] + 1, net[key].shape[1])
+    torch.save(state, ckpt)
+    before = ckpt.read_bytes()
+    assert main(["train", "--out", str(run), "--resume", "--steps", "45", "--quiet"]) == 2
+    assert str(ckpt) in _error_line(capsys)
+    assert ckpt.read_bytes() == before  # nothing written over it
+
+
 def test_a_refinement_checkpoint_that_does_not_fit_its_generator_is_one_line(tmp_path):
     from neuralpuppet.refine.config import RefineConfig
     from neuralpuppet.refine.networks import UNetGenerator

@@ -44,8 +44,9 @@ from neuralpuppet.deform.stage import (
     build_model,
     load_checkpoint,
     read_run_config,
+    restore_network,
 )
-from neuralpuppet.errors import InputError, TrainingError
+from neuralpuppet.errors import CheckpointError, InputError, TrainingError
 from neuralpuppet.puppet.model import Puppet, save_puppet
 from neuralpuppet.utils import run_folder
 from neuralpuppet.utils.run_folder import write_progress
@@ -226,8 +227,12 @@ def _restore(run: _Run, run_dir: Path, device) -> None:
     recorded = read_manifest(run_dir)
     run.set_split(recorded.train, recorded.test)
     state = load_checkpoint(run_dir, run.model.puppet, map_location=device)
-    run.model.network.load_state_dict(state["network"])
-    run.optimizer.load_state_dict(state["optimizer"])
+    restore_network(run.model.network, state, run_dir / CHECKPOINT)
+    try:
+        run.optimizer.load_state_dict(state["optimizer"])
+    except (RuntimeError, TypeError, ValueError, KeyError) as exc:
+        raise CheckpointError(f"{run_dir / CHECKPOINT}: the optimiser state does not fit the network "
+                              f"({exc.__class__.__name__}); the file is damaged or of another run") from None
     run_folder.set_rng_state(state["rng"], run.gen)
     run.history = json.loads(state["history"])
     run.start = int(state["step"])
