@@ -77,6 +77,8 @@ def check_puppet_size(label: str, width: int, height: int) -> None:
 
 def _header_size(path: Path) -> tuple[int, int]:
     """(W, H) of an image file from its header (nothing decoded)."""
+    if not Path(path).is_file():
+        raise InputError(f"{path}: file not found")
     try:
         with open_image(path) as im:
             return int(im.size[0]), int(im.size[1])
