@@ -41,8 +41,8 @@ import pytest
 import torch
 from PIL import Image
 
-from neuralpuppet.apps.engines.gltf import Z_STEP, gltf_document, write_gltf
-from neuralpuppet.apps.engines.scene import Bone, EngineScene, PartMesh, scene_from_model
+from neuralpuppet.apps.engines.gltf import Z_STEP, blender_suffix, gltf_document, write_gltf
+from neuralpuppet.apps.engines.scene import Bone, EngineScene, PartMesh, scene_from_model, unique_names
 from neuralpuppet.errors import InputError
 
 #: the run fixtures every run-based test is repeated on: the procedural tiny run and tiny runs
@@ -192,7 +192,7 @@ def check_export(scene: EngineScene, doc: dict, buf: bytes, png: bytes, ppu: flo
             np.testing.assert_allclose(layer_z[k, key], scene.layer(k, key) * z_step, rtol=0, atol=1e-7,
                                        err_msg=f"{part.name}: z at key {key}")
         all_z.append(layer_z[k])
-        assert mesh["extras"]["targetNames"] == list(_unique_like(scene.key_names))
+        assert mesh["extras"]["targetNames"] == list(unique_names(scene.key_names, blender_suffix))
         # triangles: in range, the scene's own with two corners swapped, front-facing from +z
         tri = accessor(doc, buf, prim["indices"]).astype(np.int64).reshape(-1, 3)
         assert prim.get("mode", 4) == 4 and tri.min() >= 0 and tri.max() < n
@@ -206,18 +206,6 @@ def check_export(scene: EngineScene, doc: dict, buf: bytes, png: bytes, ppu: flo
     _check_skeleton(scene, doc, ppu)
     _check_camera(scene, doc, np.concatenate(all_z), ppu)
     _check_material(scene, doc, png)
-
-
-def _unique_like(names):
-    seen, out = set(), []
-    for n in names:
-        cand, i = n, 0
-        while cand in seen:
-            i += 1
-            cand = f"{n}.{i:03d}"
-        seen.add(cand)
-        out.append(cand)
-    return out
 
 
 def _check_skeleton(scene, doc, ppu):
@@ -271,7 +259,7 @@ def _check_animation(scene, doc, buf) -> np.ndarray:
             assert out.shape == (K + 1, 3) and (out[:, :2] == 0).all()
             np.testing.assert_array_equal(out[K], out[K - 1], err_msg="the closing key repeats the last")
             z[ch["target"]["node"]] = out[:K, 2]
-    assert anim["extras"]["keyNames"] == _unique_like(scene.key_names)
+    assert anim["extras"]["keyNames"] == unique_names(scene.key_names, blender_suffix)
     return z
 
 

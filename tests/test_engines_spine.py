@@ -15,13 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from neuralpuppet.apps.engines.scene import Bone, EngineScene, PartMesh
+from neuralpuppet.apps.engines.scene import Bone, EngineScene, PartMesh, unique_names
 from neuralpuppet.apps.engines.spine import (
     _apply_offsets,
     draw_order_keys,
     read_atlas,
     read_spine,
-    unique_names,
     write_spine,
 )
 from engine_scenes import run_model, scenes  # noqa: F401 (fixtures)

@@ -70,7 +70,7 @@ from urllib.parse import quote
 import numpy as np
 from PIL import Image
 
-from neuralpuppet.apps.engines.scene import EngineScene
+from neuralpuppet.apps.engines.scene import EngineScene, unique_names
 from neuralpuppet.errors import InputError
 from neuralpuppet.utils.io import atomic_path, write_json
 
@@ -142,18 +142,9 @@ class _Buffer:
         return b"".join(self.chunks) + b"\0" * ((-self.length) % 4)
 
 
-def _unique(names: list[str]) -> list[str]:
-    """The names, each made unique by a ``.001``-style suffix where an earlier one has it."""
-    seen: set[str] = set()
-    out = []
-    for n in names:
-        cand, i = n, 0
-        while cand in seen:
-            i += 1
-            cand = f"{n}.{i:03d}"
-        seen.add(cand)
-        out.append(cand)
-    return out
+def blender_suffix(name: str, i: int) -> str:
+    """The ``i``-th repeat of ``name`` as Blender names it: ``name.001``, ``name.002``..."""
+    return f"{name}.{i:03d}"
 
 
 def _plain(x):
@@ -249,9 +240,10 @@ def gltf_document(scene: EngineScene, *, pixels_per_unit: float = 100.0,
         return np.stack([px[:, 0] / ppu, -px[:, 1] / ppu, np.zeros(len(px))], 1)
 
     # names: parts keep theirs, bones are "<bone>_bone", the camera "camera"; all unique
-    node_names = _unique([p.name for p in scene.parts] + [f"{b.name}_bone" for b in scene.bones] + ["camera"])
+    node_names = unique_names([p.name for p in scene.parts] + [f"{b.name}_bone" for b in scene.bones] + ["camera"],
+                              blender_suffix)
     part_names, bone_names, camera_name = node_names[:P], node_names[P:-1], node_names[-1]
-    target_names = _unique(list(scene.key_names))
+    target_names = unique_names(list(scene.key_names), blender_suffix)
     bone_node0 = P  # nodes: parts, then bones (skeleton root first), then the camera
     camera_node = P + B
 

@@ -48,7 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
-from neuralpuppet.apps.engines.scene import export_folder, export_stem
+from neuralpuppet.apps.engines.scene import export_folder, export_stem, unique_name, unique_names
 from neuralpuppet.errors import InputError
 from neuralpuppet.utils.io import atomic_path, write_image
 
@@ -115,14 +115,14 @@ def tscn_text(scene, texture: str, root: str = "puppet") -> str:
     H, W = scene.atlas.shape[:2]
     K, P = scene.num_keys, len(scene.parts)
     step = scene.interpolation == "step"
-    part_nodes = _unique([node_name(p.name) for p in scene.parts])
+    part_nodes = unique_names([node_name(p.name) for p in scene.parts])
 
     # bones: node paths under Skeleton2D, names unique among siblings
     bone_path: list[str] = []
     children: dict[int | None, set[str]] = {}
     for b in scene.bones:
         taken = children.setdefault(b.parent, set())
-        n = _unique_in(node_name(b.name), taken)
+        n = unique_name(node_name(b.name), taken)
         bone_path.append(n if b.parent is None else f"{bone_path[b.parent]}/{n}")
 
     lines = ["[gd_scene load_steps=4 format=3]", "",
@@ -174,19 +174,6 @@ def tscn_text(scene, texture: str, root: str = "puppet") -> str:
     lines += ['[node name="AnimationPlayer" type="AnimationPlayer" parent="."]', "libraries = {",
               '&"": SubResource("AnimationLibrary_1")', "}", f"autoplay = &{_str(ANIMATION)}", ""]
     return "\n".join(lines)
-
-
-def _unique(names: list[str]) -> list[str]:
-    taken: set[str] = set()
-    return [_unique_in(n, taken) for n in names]
-
-
-def _unique_in(name: str, taken: set[str]) -> str:
-    m, i = name, 2
-    while m in taken:
-        m, i = f"{name}_{i}", i + 1
-    taken.add(m)
-    return m
 
 
 def _float(x: float) -> str:

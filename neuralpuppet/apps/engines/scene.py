@@ -282,3 +282,24 @@ def export_folder(folder) -> Path:
     except OSError as exc:
         raise InputError(f"{out}: cannot create the output folder ({exc.strerror or exc})") from None
     return out
+
+
+def _numbered(name: str, i: int) -> str:
+    return f"{name}_{i + 1}"
+
+
+def unique_name(name: str, taken: set[str], suffix=_numbered) -> str:
+    """``name``, or the first of ``suffix(name, 1)``, ``suffix(name, 2)``, ... not in ``taken``;
+    the name chosen is added to ``taken``. The default suffix gives ``name_2``, ``name_3``..."""
+    cand, i = name, 0
+    while cand in taken:
+        i += 1
+        cand = suffix(name, i)
+    taken.add(cand)
+    return cand
+
+
+def unique_names(names, suffix=_numbered) -> list[str]:
+    """``names`` with each later repeat renamed by :func:`unique_name`."""
+    taken: set[str] = set()
+    return [unique_name(n, taken, suffix) for n in names]

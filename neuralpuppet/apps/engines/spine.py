@@ -49,7 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
-from neuralpuppet.apps.engines.scene import export_folder, export_stem
+from neuralpuppet.apps.engines.scene import export_folder, export_stem, unique_names
 from neuralpuppet.errors import InputError
 from neuralpuppet.utils.io import atomic_path, write_image
 
@@ -211,18 +211,6 @@ def _deform_key(time: float, offsets: np.ndarray, stepped: bool) -> dict:
     if stepped:
         key["curve"] = "stepped"
     return key
-
-
-def unique_names(names: list[str]) -> list[str]:
-    """``names`` with later repeats suffixed ``_2``, ``_3``... (a part named "root" beside the skeleton root)."""
-    seen, out = set(), []
-    for n in names:
-        m, i = n, 2
-        while m in seen:
-            m, i = f"{n}_{i}", i + 1
-        seen.add(m)
-        out.append(m)
-    return out
 
 
 def _flip(v) -> np.ndarray:
