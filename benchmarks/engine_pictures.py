@@ -75,7 +75,6 @@ def three_js_renders(glb: Path, times: list[float]) -> list[np.ndarray]:
 def main(argv=None) -> int:
     from neuralpuppet.apps.engines.scene import part_meshes, skeleton
     from neuralpuppet.deform.stage import load_deformation_model
-    from neuralpuppet.render.renderer import render
     from neuralpuppet.utils.images import contact_sheet
     from neuralpuppet.utils.io import write_image
 
@@ -100,44 +99,25 @@ def main(argv=None) -> int:
     times = [k / 12.0 for k in range(K)]
     three = three_js_renders(glb, times)
 
-    # the project's renderer at the exported keys, read back from the file: each part's world
-    # origin (its bone chain and its own translation) + POSITION + the key's morph target
+    # the project's renderer at the exported keys, read back from the file by the test suite's
+    # glTF reader, drawn part by part back to front as a layered player draws them
     sys.path.insert(0, str(ROOT / "tests"))
-    from test_engines_gltf import accessor, read_glb  # the test suite's reader of glTF files
+    from test_engines_gltf import RENDER_SIZE, key_vertices, project_renders, read_glb
 
+    assert RENDER_SIZE == SIZE
     doc, buf = read_glb(glb)
     model = load_deformation_model(args.run)
-    extras = doc["scenes"][0]["extras"]
-    ppu = float(extras["pixelsPerUnit"])
-    parents = {c: i for i, n in enumerate(doc["nodes"]) for c in n.get("children", [])}
-    by_name = {n.get("name"): i for i, n in enumerate(doc["nodes"])}
     S = model.canvas_size
     tiles, labels, mads = [], [], []
-    R = model.renderer
     _, bone_of_part = skeleton(model.puppet, model.kinematic_tree(), np.zeros((model.puppet.num_vertices, 2)))
     parts = part_meshes(model.puppet, bone_of_part)  # the export's vertex order of each part
     for k, name in enumerate(names):
         v = np.zeros((model.puppet.num_vertices, 2))
+        got = key_vertices(doc, buf, k)
         for part in parts:
-            at, origin = by_name[part.name], np.zeros(3)
-            node = doc["nodes"][at]
-            while at is not None:
-                origin += doc["nodes"][at].get("translation", [0.0, 0.0, 0.0])
-                at = parents.get(at)
-            prim = doc["meshes"][node["mesh"]]["primitives"][0]
-            base = accessor(doc, buf, prim["attributes"]["POSITION"]).astype(np.float64)
-            delta = accessor(doc, buf, prim["targets"][k]["POSITION"]).astype(np.float64)
-            xy = (base + delta + origin)[:, :2] * ppu * np.array([1.0, -1.0])
-            v[part.vertex_index] = xy
-        canvas = model.transform.to_canvas(v) / S
-        vt = torch.as_tensor(canvas[None], dtype=torch.float32)
-        with torch.no_grad():  # the parts one by one, stacked back to front, as a layered player draws them
-            layered = torch.zeros(4, SIZE, SIZE)
-            for part in range(len(model.puppet.part_names)):
-                sel = R.face_layer == part
-                o = render(vt, R.faces[sel], R.uvs, R.face_layer[sel], R.atlas, SIZE, background=None)
-                layered = o.rgba[0] + (1 - o.rgba[0, 3:]) * layered
-        ours = layered.permute(1, 2, 0).numpy()
+            v[part.vertex_index] = got[part.name]
+        vt = torch.as_tensor(model.transform.to_canvas(v)[None] / S, dtype=torch.float32)
+        ours = project_renders(model, vt)[1]
         theirs = three[k].astype(np.float64) / 255.0
         white = lambda a: a[..., :3] + (1 - a[..., 3:])  # noqa: E731
         a, b = white(theirs), white(ours)

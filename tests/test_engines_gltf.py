@@ -137,6 +137,21 @@ def _world_translation(doc: dict, node: int, parents: dict[int, int]) -> np.ndar
     return world
 
 
+def key_vertices(doc: dict, buf: bytes, key: int) -> dict[str, np.ndarray]:
+    """Part node name -> (n, 2) its vertices at key ``key`` in export pixels, as a player computes
+    them: the node's world origin + POSITION + the key's morph target."""
+    ppu = float(doc["scenes"][0]["extras"]["pixelsPerUnit"])
+    parents = _parents(doc)
+    out = {}
+    for i, node in enumerate(doc["nodes"]):
+        if "mesh" in node:
+            prim = doc["meshes"][node["mesh"]]["primitives"][0]
+            p = (accessor(doc, buf, prim["attributes"]["POSITION"]).astype(np.float64)
+                 + accessor(doc, buf, prim["targets"][key]["POSITION"]))
+            out[node["name"]] = _to_px(p + _world_translation(doc, i, parents), ppu)
+    return out
+
+
 def check_export(scene: EngineScene, doc: dict, buf: bytes, png: bytes, ppu: float = PPU, z_step: float = Z_STEP):
     """Assert that the glTF ``doc`` + ``buf`` (+ its image ``png``) holds ``scene`` exactly.
 
@@ -634,7 +649,7 @@ def three_page():
     thread.join(5)
 
 
-def _project_renders(model, v: torch.Tensor, order=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def project_renders(model, v: torch.Tensor, order=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The project's renderer at (1, V, 2) normalised vertices, background None: (H, W, 4)
     premultiplied, as one surface per pixel (``model.renderer``, which draws the parts in index
     order) and as its parts rendered one by one and put over each other back to front in
@@ -730,7 +745,7 @@ def test_three_js_renders_like_the_project(run_scenes, three_page, tmp_path):
             assert got["z"][p.name] == pytest.approx(scene.layer(k, key) * Z_STEP, abs=1e-7), f"{label}: {p.name}'s z"
         key_order = np.arange(P) if key is None else scene.draw_order[key]
         three = got["rgba"].astype(np.float64) / 255.0
-        direct, layered, overlap = _project_renders(model, v, key_order)
+        direct, layered, overlap = project_renders(model, v, key_order)
         tw, dw, lw = _over_white(three), _over_white(direct), _over_white(layered)
         ys, xs = np.nonzero((three[..., 3] > 0) | (direct[..., 3] > 0))
         box = (slice(ys.min(), ys.max() + 1), slice(xs.min(), xs.max() + 1))
@@ -743,7 +758,7 @@ def test_three_js_renders_like_the_project(run_scenes, three_page, tmp_path):
         rows = [np.concatenate([tw, ref, np.clip(np.abs(tw - ref) * 8, 0, 1)], 1) for ref in (dw, lw)]
         if not (key_order == np.arange(P)).all():
             # where the key's layering and the rest order's differ, three.js shows the key's
-            _, rest_layered, _ = _project_renders(model, v)
+            _, rest_layered, _ = project_renders(model, v)
             rw = _over_white(rest_layered)
             differ = np.abs(lw - rw).max(-1) > 0.1
             mad["order_differs_px"] = int(differ.sum())  # 0 where the swapped parts do not overlap

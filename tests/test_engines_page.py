@@ -9,7 +9,6 @@ Headless Chromium through Selenium, as ``test_browser.py``; screenshots go to
 from __future__ import annotations
 
 import io
-import json
 import socket
 import threading
 import time
@@ -20,6 +19,7 @@ import numpy as np
 import pytest
 
 from test_browser import ARTIFACTS, _need_browser, by_id, wait
+from test_engines_gltf import key_vertices, read_glb, validate
 
 
 @pytest.fixture(scope="module")
@@ -57,24 +57,6 @@ def _downloaded(folder: Path, suffix: str, timeout: float = 60.0) -> Path:
     raise AssertionError(f"no {suffix} file downloaded into {folder}: {sorted(p.name for p in folder.iterdir())}")
 
 
-def _glb(data: bytes):
-    """(json, binary chunk) of a .glb."""
-    n = int.from_bytes(data[12:16], "little")
-    doc = json.loads(data[20:20 + n])
-    off = 20 + n
-    m = int.from_bytes(data[off:off + 4], "little")
-    return doc, data[off + 8:off + 8 + m]
-
-
-def _accessor(doc, binary, i) -> np.ndarray:
-    a = doc["accessors"][i]
-    view = doc["bufferViews"][a["bufferView"]]
-    dtype = {5126: np.float32, 5125: np.uint32, 5123: np.uint16}[a["componentType"]]
-    width = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}[a["type"]]
-    start = view.get("byteOffset", 0) + a.get("byteOffset", 0)
-    return np.frombuffer(binary, dtype, a["count"] * width, start).reshape(a["count"], width)
-
-
 def test_pose_and_inbetween_exported_from_the_page(page, tiny_run):
     from neuralpuppet.apps.engines.scene import scene_from_model
     from neuralpuppet.deform.stage import load_deformation_model
@@ -90,28 +72,15 @@ def test_pose_and_inbetween_exported_from_the_page(page, tiny_run):
     d.execute_script("document.getElementById('engine-format').value = 'gltf';")
     by_id(d, "export-engine").click()
     glb = _downloaded(downloads, ".glb")
-    doc, binary = _glb(glb.read_bytes())
+    doc, binary = read_glb(glb)
     assert doc["asset"]["generator"].startswith("neuralpuppet")
     want = scene_from_model(model, pose[None] / S, fps=12, interpolation="step", key_names=["pose"])
-    ppu = doc["scenes"][0]["extras"]["pixelsPerUnit"]
-    from test_engines_gltf import validate
-
     report = validate(glb)
     assert report["issues"]["numErrors"] == 0 and report["issues"]["numWarnings"] == 0, report["issues"]
-    parent = {c: i for i, n in enumerate(doc["nodes"]) for c in n.get("children", [])}
-    by_name = {n.get("name"): i for i, n in enumerate(doc["nodes"])}
+    got = key_vertices(doc, binary, 0)
     for k, part in enumerate(want.parts):
-        at, origin = by_name[part.name], np.zeros(3)
-        node = doc["nodes"][at]
-        while at is not None:  # the part's world origin: its bone chain and its own translation
-            origin += doc["nodes"][at].get("translation", [0.0, 0.0, 0.0])
-            at = parent.get(at)
-        prim = doc["meshes"][node["mesh"]]["primitives"][0]
-        base = _accessor(doc, binary, prim["attributes"]["POSITION"]).astype(np.float64)
-        delta = _accessor(doc, binary, prim["targets"][0]["POSITION"]).astype(np.float64)
-        xy = (base + delta + origin)[:, :2] * ppu * np.array([1.0, -1.0])
         # the page rounds the pose it shows to 0.01 canvas px: 0.01 / scale frame px
-        np.testing.assert_allclose(xy, want.part_vertices(k, 0), atol=0.011 / model.transform.scale + 1e-3)
+        np.testing.assert_allclose(got[part.name], want.part_vertices(k, 0), atol=0.011 / model.transform.scale + 1e-3)
     glb.unlink()
 
     # -- an in-between as Spine and as Godot: one key per frame ---------------------------------
