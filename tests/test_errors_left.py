@@ -46,10 +46,8 @@ def _enospc(*_args, **_kwargs):
 
 
 # ---- a: a checkpoint with other shapes or a missing key ------------------------------------------
-@pytest.mark.parametrize("damage", ["missing key", "other shape", "not a dict", "no puppet hash"])
-def test_a_deformation_checkpoint_that_does_not_fit_the_network_is_one_line(tiny_run, tmp_path, damage, capsys):
-    from neuralpuppet.deform.stage import load_deformation_model
-
+def _damaged_run(tiny_run, tmp_path, damage: str):
+    """(a copy of the tiny run, its checkpoint) with the checkpoint damaged as ``damage`` says."""
     run = shutil.copytree(tiny_run["dir"], tmp_path / "run")
     ckpt = run / "checkpoint.pt"
     state = torch.load(ckpt, weights_only=True)
@@ -64,6 +62,14 @@ def test_a_deformation_checkpoint_that_does_not_fit_the_network_is_one_line(tiny
     else:
         del state["puppet_hash"]
     torch.save(state, ckpt)
+    return run, ckpt
+
+
+@pytest.mark.parametrize("damage", ["missing key", "other shape", "not a dict", "no puppet hash"])
+def test_a_deformation_checkpoint_that_does_not_fit_the_network_is_one_line(tiny_run, tmp_path, damage, capsys):
+    from neuralpuppet.deform.stage import load_deformation_model
+
+    run, ckpt = _damaged_run(tiny_run, tmp_path, damage)
     with pytest.raises(CheckpointError) as e:
         load_deformation_model(run)
     assert str(ckpt) in str(e.value) and "\n" not in str(e.value), e.value
@@ -74,16 +80,7 @@ def test_a_deformation_checkpoint_that_does_not_fit_the_network_is_one_line(tiny
 
 @pytest.mark.parametrize("damage", ["missing key", "other shape"])
 def test_train_resume_of_a_checkpoint_that_does_not_fit_is_one_line(tiny_run, tmp_path, damage, capsys):
-    run = shutil.copytree(tiny_run["dir"], tmp_path / "run")
-    ckpt = run / "checkpoint.pt"
-    state = torch.load(ckpt, weights_only=True)
-    net = state["network"]
-    key = next(k for k, v in net.items() if v.ndim == 2)
-    if damage == "missing key":
-        del net[key]
-    else:
-        net[key] = torch.zeros(net[key].shape[0] + 1, net[key].shape[1])
-    torch.save(state, ckpt)
+    run, ckpt = _damaged_run(tiny_run, tmp_path, damage)
     before = ckpt.read_bytes()
     assert main(["train", "--out", str(run), "--resume", "--steps", "45", "--quiet"]) == 2
     assert str(ckpt) in _error_line(capsys)
