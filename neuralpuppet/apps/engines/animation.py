@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from neuralpuppet.errors import InputError
-from neuralpuppet.utils.io import OUTPUT_KINDS, write_output_marker
+from neuralpuppet.utils.io import OUTPUT_KINDS, atomic_dir, write_output_marker
 
 #: export formats and what ``--out`` names for each
 FORMATS = {"gltf": "a .glb or .gltf file, or a folder", "spine": "a folder", "godot": "a folder"}
@@ -187,33 +187,24 @@ def export_scene(scene, fmt: str, out: Path, name: str, force: bool = False) -> 
     """
     folder, main = output_target(fmt, Path(out), name)
     writer = _writer(fmt)
-    single_file = folder != Path(out)
-    (folder if single_file else folder.parent).mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=f".{main.stem}.export.", dir=folder if single_file else folder.parent))
-    try:
-        staged = writer(scene, stage / main.name if fmt == "gltf" else stage, name)
-        if single_file:  # the file and its companions go beside it, one by one (each replace is atomic)
-            written = []
-            for p in staged:
-                dst = folder / Path(p).name
-                os.replace(p, dst)
-                written.append(dst)
-            return written
-        write_output_marker(stage, "export", format=fmt, name=name)  # MARKER, with the format and name
-        os.chmod(stage, 0o777 & ~_umask())
-        if folder.exists():
-            shutil.rmtree(folder)
-        os.replace(stage, folder)
+    if folder == Path(out):  # a folder of its own: built beside it, moved into place when all is written
+        with atomic_dir(folder, force=True) as stage:  # claim_output checked what --force may replace
+            staged = writer(scene, stage / main.name if fmt == "gltf" else stage, name)
+            write_output_marker(stage, "export", format=fmt, name=name)  # MARKER, with the format and name
         return [folder / Path(p).name for p in staged]
+    # a .glb / .gltf among other files: it and its companions go beside them, one by one (each
+    # replace is atomic)
+    folder.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=f".{main.stem}.export.", dir=folder))
+    try:
+        written = []
+        for p in writer(scene, stage / main.name, name):
+            dst = folder / Path(p).name
+            os.replace(p, dst)
+            written.append(dst)
+        return written
     finally:
-        if stage.exists():
-            shutil.rmtree(stage, ignore_errors=True)
-
-
-def _umask() -> int:
-    m = os.umask(0)
-    os.umask(m)
-    return m
+        shutil.rmtree(stage, ignore_errors=True)
 
 
 def _writer(fmt: str):
