@@ -16,8 +16,11 @@ function endBusy() {
   busy = Math.max(0, busy - 1);
   if (busy === 0) { clearTimeout(busyTimer); busyTimer = null; $("progress").hidden = true; }
 }
-function showError(msg) { $("error-text").textContent = msg; $("error").hidden = false; }
-$("error-close").onclick = () => { $("error").hidden = true; };
+// the banner floats over the page (it moves nothing under the pointer) and holds one line; it
+// goes when the user's next request starts, so that it always speaks of the last action
+function showError(msg) { $("error-text").textContent = String(msg).replace(/\s*\n\s*/g, " "); $("error").hidden = false; }
+function clearError() { $("error").hidden = true; }
+$("error-close").onclick = clearError;
 
 async function errorOf(res) {
   try { const j = await res.json(); return j.error || JSON.stringify(j); }
@@ -26,6 +29,7 @@ async function errorOf(res) {
 
 // fetch JSON (or a blob with {blob: true}); throws Error(message) after showing it
 async function api(method, url, body, opts = {}) {
+  if (!opts.quiet) clearError();
   startBusy(opts.label);
   try {
     const init = {method, headers: {}};

@@ -1,0 +1,305 @@
+"""The start screen's page state, in headless Chromium (issue 32): an error banner that goes
+when the next action succeeds and moves nothing, buttons that cannot be pressed twice, the
+training form and the built puppet as the project left them, shortcuts, undo, questions
+before layers or a trained puppet are replaced, uploads that name each bad file, a warning
+before unsaved edits are lost.
+
+One server and one browser for the module; projects are built through the API (64 px frames,
+a 32 px canvas) so that each test starts where the user would be.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+from PIL import Image
+from test_browser import _need_browser, by_id, wait
+
+from neuralpuppet.serve.headless import drag_on, launch
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+@pytest.fixture(scope="module")
+def driver():
+    _need_browser()
+    d = launch()
+    yield d
+    d.quit()
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    import uvicorn
+
+    from neuralpuppet.data.synth import SynthConfig, synthesize, write_character
+    from neuralpuppet.serve.studio import create_studio
+
+    _need_browser()
+    root = tmp_path_factory.mktemp("studio_page")
+    folder = write_character(synthesize(SynthConfig(frames=6, size=64, seed=3)), root / "char")
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    server = uvicorn.Server(uvicorn.Config(create_studio(root / "workspace"), log_level="error"))
+    t = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    t.start()
+    while not server.started:
+        time.sleep(0.05)
+    url = f"http://127.0.0.1:{sock.getsockname()[1]}/"
+    yield {"url": url, "frames": folder / "frames", "workspace": root / "workspace", "root": root}
+    server.should_exit = True
+    t.join(15)
+
+
+# ---- helpers ------------------------------------------------------------------------------------
+def _bands(H=64, W=64):
+    a = np.zeros((H, W), bool)
+    a[H // 2 - 8:H // 2 + 8, 10:W - 10] = True
+    b = np.zeros((H, W), bool)
+    b[8:H - 8, W // 2 - 6:W // 2 + 6] = True
+    c = np.zeros((H, W), bool)
+    c[4:14, 4:20] = True
+    return a, b, c
+
+
+def _data_url(mask):
+    import base64
+
+    rgba = np.zeros(mask.shape + (4,), np.uint8)
+    rgba[mask] = 255
+    buf = io.BytesIO()
+    Image.fromarray(rgba).save(buf, "PNG")
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
+
+
+def _api(server, method, path, body=None):
+    import httpx
+
+    r = httpx.request(method, server["url"] + path, json=body, timeout=120)
+    assert r.status_code == 200, (path, r.text)
+    return r.json()
+
+
+def _project(server, name, parts=("body", "arm"), build=True):
+    """A project with frames, a reference, the painted parts and (build) its puppet."""
+    _api(server, "POST", "api/projects", {"name": name, "canvas_size": 32})
+    _api(server, "POST", f"api/projects/{name}/frames/path", {"path": str(server["frames"])})
+    _api(server, "POST", f"api/projects/{name}/reference", {"frame": 0})
+    masks = dict(zip(("body", "arm", "hat"), _bands()))
+    _api(server, "POST", f"api/projects/{name}/template",
+         {"parts": [{"name": n, "mask": _data_url(masks[n])} for n in parts]})
+    if build:
+        return _api(server, "POST", f"api/projects/{name}/puppet", {})
+
+
+def _train_to_end(server, name, steps=2):
+    _api(server, "POST", f"api/projects/{name}/train",
+         {"steps": steps, "batch_size": 2, "search": False, "pose_augment": 0})
+    t0 = time.time()
+    while (s := _api(server, "GET", f"api/projects/{name}/train"))["state"] == "running":
+        assert time.time() - t0 < 120, s
+        time.sleep(0.3)
+    assert s["state"] == "done", s
+
+
+def _open(d, server, name, step=None):
+    d.get(server["url"] + f"?project={name}")
+    wait(d, f"state.project && state.project.name === {json.dumps(name)} && busy === 0", what=f"project {name}")
+    if step:
+        d.find_element("css selector", f"#steps [data-step={step}]").click()
+
+
+def _banner(d):
+    return d.execute_script("return document.getElementById('error').hidden ? null : "
+                            "document.getElementById('error-text').textContent;")
+
+
+def _answer_confirms(d, answer: bool):
+    """window.confirm answers ``answer``; the questions asked go to window.asked."""
+    d.execute_script(f"window.asked = []; window.confirm = (m) => {{ window.asked.push(m); return {str(answer).lower()}; }};")
+
+
+def _painted(d, k):
+    return d.execute_script(f"return state.parts[{k}].ctx.getImageData(0, 0, state.W, state.H).data"
+                            ".filter((v, i) => i % 4 === 3 && v > 0).length;")
+
+
+# ---- 1, 2: the error banner ---------------------------------------------------------------------
+def test_the_banner_goes_when_the_next_action_succeeds(driver, server):
+    d = driver
+    d.get(server["url"])
+    wait(d, "state.studio && busy === 0", what="the start screen")
+    by_id(d, "new-name").send_keys("   ")
+    by_id(d, "new-create").click()
+    wait(d, "!document.getElementById('error').hidden", what="the refused name")
+    assert "project name" in _banner(d)
+    by_id(d, "new-name").clear()
+    by_id(d, "new-name").send_keys("fresh")
+    by_id(d, "new-create").click()
+    wait(d, "state.project && state.project.name === 'fresh' && busy === 0", what="the new project")
+    assert _banner(d) is None
+
+
+def test_the_banner_moves_nothing_under_the_pointer(driver, server):
+    d = driver
+    _project(server, "still", build=False)
+    _open(d, server, "still", "template")
+    wait(d, "state.ref", what="the reference")
+    top = d.execute_script("return document.getElementById('paint-canvas').getBoundingClientRect().top;")
+    d.execute_script("showError('a long error that the user reads');")
+    assert _banner(d)
+    assert d.execute_script("return document.getElementById('paint-canvas').getBoundingClientRect().top;") == top
+
+
+# ---- 3, 4: one training job per press, and the form as the job was started ---------------------
+@pytest.mark.xfail(strict=True, reason='issue 32 bug 3, 4: not fixed yet')
+def test_a_double_click_starts_one_job_and_the_form_keeps_its_settings(driver, server):
+    d = driver
+    _project(server, "twice")
+    _open(d, server, "twice", "train")
+    for i, v in (("train-steps", "200"), ("train-batch", "4"), ("train-augment", "0")):
+        d.execute_script(f"document.getElementById('{i}').value = '{v}';")
+    d.execute_script("document.getElementById('train-search').checked = false;")
+    d.execute_script("const b = document.getElementById('train-start'); b.click(); b.click();")
+    wait(d, "busy === 0 && document.getElementById('train-text').textContent.startsWith('running')", what="the job")
+    time.sleep(0.5)
+    assert _banner(d) is None
+    log = (server["workspace"] / "twice" / "train.log").read_text()
+    assert log.count("$ ") == 1, log
+    # reopened (a reload): the form shows what the job runs with, not the defaults
+    _open(d, server, "twice", "train")
+    form = d.execute_script("return [document.getElementById('train-steps').value, "
+                            "document.getElementById('train-batch').value, document.getElementById('train-search').checked];")
+    assert form == ["200", "4", False]
+    _api(server, "POST", "api/projects/twice/train/stop")
+    wait(d, "!document.getElementById('train-text').textContent.startsWith('running')", timeout=90, what="the stop")
+
+
+# ---- 5: a reopened project shows its puppet -----------------------------------------------------
+@pytest.mark.xfail(strict=True, reason='issue 32 bug 5: not fixed yet')
+def test_a_reopened_project_shows_its_built_puppet(driver, server):
+    d = driver
+    built = _project(server, "built")
+    _open(d, server, "built", "template")
+    wait(d, "state.puppet && state.ref", what="the saved puppet")
+    info = by_id(d, "puppet-info").text
+    assert "2 parts" in info and f"{built['info']['vertices']} vertices" in info
+    assert d.execute_script("return state.puppet.mesh.faces.length;") == built["info"]["triangles"]
+
+
+# ---- 6: shortcuts, undo, and a field's own Ctrl+Z -------------------------------------------------
+@pytest.mark.xfail(strict=True, reason='issue 32 bug 6: not fixed yet')
+def test_shortcuts_and_undo(driver, server):
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.keys import Keys
+
+    d = driver
+    _project(server, "keys", build=False)
+    _open(d, server, "keys", "template")
+    wait(d, "state.ref && state.parts.length === 2", what="the saved layers")
+    body = d.find_element("css selector", "body")
+    body.click()
+    for key, tool in (("e", "eraser"), ("f", "fill"), ("l", "lasso"), ("b", "brush")):
+        ActionChains(d).send_keys(key).perform()
+        assert d.execute_script("return state.tool;") == tool
+        assert d.find_element("css selector", f"#tools [data-tool={tool}]").get_attribute("class") == "active"
+    before = _painted(d, 1)
+    canvas = by_id(d, "paint-canvas")
+    drag_on(d, canvas, [(5, 50), (30, 50), (60, 50)], (64, 64))
+    painted = _painted(d, 1)
+    assert painted > before
+    ActionChains(d).key_down(Keys.CONTROL).send_keys("z").key_up(Keys.CONTROL).perform()
+    assert _painted(d, 1) == before
+    ActionChains(d).key_down(Keys.CONTROL).key_down(Keys.SHIFT).send_keys("z").key_up(Keys.SHIFT).key_up(Keys.CONTROL).perform()
+    assert _painted(d, 1) == painted
+    # Ctrl+Z in the fill tolerance: the field keeps a number, and the fill uses it
+    tol = by_id(d, "fill-tolerance")
+    tol.click()
+    ActionChains(d).key_down(Keys.CONTROL).send_keys("z").key_up(Keys.CONTROL).perform()
+    assert d.execute_script("return fillTolerance();") == 24
+    assert tol.get_attribute("value") == "24"
+
+
+# ---- 7: an import asks before it replaces painted layers -----------------------------------------
+@pytest.mark.xfail(strict=True, reason='issue 32 bug 7: not fixed yet')
+def test_an_import_asks_before_replacing_painted_layers(driver, server, tmp_path):
+    d = driver
+    _project(server, "imp")
+    _open(d, server, "imp", "template")
+    wait(d, "state.puppet && state.parts.length === 2", what="the built project")
+    labels = np.zeros((64, 64), np.uint8)
+    labels[10:30, 10:30], labels[30:50, 30:50], labels[5:10, 40:60] = 1, 2, 3
+    path = tmp_path / "labels.png"
+    Image.fromarray(labels).save(path)
+    _answer_confirms(d, False)
+    by_id(d, "import-upload").send_keys(str(path))
+    wait(d, "window.asked.length === 1", what="the question")
+    time.sleep(0.5)
+    assert d.execute_script("return state.parts.map(p => p.name);") == ["body", "arm"]
+    _answer_confirms(d, True)
+    by_id(d, "import-upload").send_keys(str(path))
+    wait(d, "state.parts.length === 3 && busy === 0", what="the imported layers")
+    assert "2 parts" not in by_id(d, "puppet-info").text and not by_id(d, "puppet-warnings").text
+    assert d.execute_script("return state.puppet;") is None
+
+
+# ---- 8: a multi-file upload goes on past a bad file and names it ---------------------------------
+@pytest.mark.xfail(strict=True, reason='issue 32 bug 8: not fixed yet')
+def test_an_upload_names_each_bad_file_and_keeps_the_others(driver, server, tmp_path):
+    d = driver
+    _api(server, "POST", "api/projects", {"name": "many", "canvas_size": 32})
+    _open(d, server, "many")
+    files = sorted(server["frames"].glob("*.png"))[:4]
+    bad = tmp_path / "notes.txt"
+    bad.write_text("not an image")
+    paths = [files[0], bad, *files[1:]]
+    by_id(d, "frames-upload").send_keys("\n".join(str(p) for p in paths))
+    wait(d, "busy === 0 && state.frames && state.frames.count === 4", timeout=60, what="the good frames")
+    msg = _banner(d)
+    assert msg and "notes.txt" in msg and "1 of 5" in msg and "\n" not in msg, msg
+
+
+# ---- 9: unsaved edits ask before they are lost ---------------------------------------------------
+@pytest.mark.xfail(strict=True, reason='issue 32 bug 9: not fixed yet')
+def test_unsaved_template_edits_ask_before_they_are_lost(driver, server):
+    d = driver
+    _project(server, "edits", build=False)
+    _open(d, server, "edits", "template")
+    wait(d, "state.ref && state.parts.length === 2", what="the layers")
+    leave = ("const e = new Event('beforeunload', {cancelable: true}); window.dispatchEvent(e); "
+             "return e.defaultPrevented;")
+    assert d.execute_script(leave) is False
+    drag_on(d, by_id(d, "paint-canvas"), [(5, 5), (20, 5)], (64, 64))
+    assert d.execute_script(leave) is True
+    _answer_confirms(d, False)
+    by_id(d, "home").click()
+    assert d.execute_script("return window.asked.length;") == 1
+    assert not by_id(d, "project").get_attribute("hidden")
+    by_id(d, "build").click()
+    wait(d, "state.puppet && busy === 0", what="the build")
+    assert d.execute_script(leave) is False
+
+
+# ---- 10: a rebuild after training says what the run keeps ----------------------------------------
+@pytest.mark.xfail(strict=True, reason='issue 32 bug 10: not fixed yet')
+def test_a_rebuild_after_training_asks_and_says_the_run_keeps_its_puppet(driver, server):
+    d = driver
+    _project(server, "trained")
+    _train_to_end(server, "trained")
+    _open(d, server, "trained", "template")
+    wait(d, "state.ref && state.parts.length === 2", what="the layers")
+    d.execute_script("state.parts[0].name = 'hat'; renderParts();")
+    _answer_confirms(d, False)
+    by_id(d, "build").click()
+    assert d.execute_script("return window.asked.length;") == 1
+    _answer_confirms(d, True)
+    by_id(d, "build").click()
+    wait(d, "state.puppet && busy === 0", what="the rebuild")
+    warnings = by_id(d, "puppet-warnings").text
+    assert "trained run" in warnings and "Start over" in warnings, warnings
