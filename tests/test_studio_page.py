@@ -158,7 +158,6 @@ def test_the_banner_moves_nothing_under_the_pointer(driver, server):
 
 
 # ---- 3, 4: one training job per press, and the form as the job was started ---------------------
-@pytest.mark.xfail(strict=True, reason='issue 32 bug 3, 4: not fixed yet')
 def test_a_double_click_starts_one_job_and_the_form_keeps_its_settings(driver, server):
     d = driver
     _project(server, "twice")

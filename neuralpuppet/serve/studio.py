@@ -46,7 +46,9 @@ from fastapi.responses import FileResponse, RedirectResponse, Response
 from pydantic import BaseModel, Field
 
 from neuralpuppet.data.canvas import _as_rgba
+from neuralpuppet.deform.config import TrainConfig
 from neuralpuppet.errors import InputError, NeuralPuppetError
+from neuralpuppet.refine.config import RefineConfig
 from neuralpuppet.serve.app import STATIC_DIR
 from neuralpuppet.serve.http import (LOOPBACK_HOSTS, MAX_JSON_BYTES, decode_upload, header_name, install_common,
                                      read_limited)
@@ -114,14 +116,25 @@ class TemplateImport(BaseModel):
 
 
 class TrainRequest(BaseModel):
-    steps: int = Field(3000, ge=1, le=200000)
-    batch_size: int = Field(16, ge=1, le=256)
+    """A training job's settings; the defaults are train's own (:func:`train_defaults`)."""
+
+    steps: int = Field(TrainConfig.steps, ge=1, le=200000)
+    batch_size: int = Field(TrainConfig.batch_size, ge=1, le=256)
     search: bool = True
     pose_augment: int | None = Field(None, ge=0, le=64)
     stage: str = Field("deform", pattern="^(deform|all)$",
                        description="deform: the deformation stage; all: then the refinement stage (generated frames)")
     refine_steps: int | None = Field(None, ge=1, le=100000)
     replace: bool = Field(False, description="start over: the existing run of this project is deleted")
+
+
+def train_defaults() -> dict:
+    """The training page's starting values (``GET /api/studio``: ``train_defaults``), read from
+    :class:`~neuralpuppet.deform.config.TrainConfig` and
+    :class:`~neuralpuppet.refine.config.RefineConfig`, so a default is written once."""
+    deform = TrainConfig()
+    return {"steps": deform.steps, "batch_size": deform.batch_size, "search": bool(deform.search_at),
+            "pose_augment": deform.pose_augment, "refine_steps": RefineConfig().steps}
 
 
 class Keypoints(BaseModel):
@@ -314,7 +327,7 @@ class Studio:
         job = self.jobs.active()
         return {"workspace": str(self.workspace), "local_paths": self.local_paths, "projects": projects,
                 "runs": runs, "job": None if job is None else job.status(),
-                "limits": {"upload_bytes": MAX_STUDIO_UPLOAD, "parts": MAX_PARTS}}
+                "limits": {"upload_bytes": MAX_STUDIO_UPLOAD, "parts": MAX_PARTS}, "train_defaults": train_defaults()}
 
     # -- frames --------------------------------------------------------------------------------
     def frameset(self, p: Project):
@@ -394,14 +407,17 @@ class Studio:
             shutil.rmtree(old, ignore_errors=True)
 
     def split(self, p: Project, fs) -> list[str]:
-        """"train" / "test" per frame, as ``train`` will split them (seed 0, the reference trains)."""
-        from neuralpuppet.data.split import split_frames
+        """"train" / "test" per frame, as ``train`` will split them: the run's split
+        (:func:`~neuralpuppet.data.split.run_split`) with the training defaults the page starts
+        (:class:`~neuralpuppet.deform.config.TrainConfig`), the reference frame training."""
+        from neuralpuppet.data.split import run_split
 
         ref = p.doc.get("reference")
         reference = fs.images[fs.names.index(ref)] if ref in fs.names else None
         if len(fs) < 2:
             return ["train"] * len(fs)
-        s = split_frames(fs.images, seed=0, reference=reference)
+        defaults = TrainConfig()
+        s = run_split(fs, reference, seed=defaults.seed, test_frames=defaults.test_frames)
         train = set(np.asarray(s.train).tolist())
         return ["train" if i in train else "test" for i in range(len(fs))]
 
@@ -597,7 +613,7 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
         p = st.project(name)
         out = {"name": p.name, "canvas_size": p.canvas_size, "reference": p.doc.get("reference"),
                "frames": None, "template": None, "has_puppet": (p.puppet_dir / "puppet.json").is_file(),
-               "has_run": is_run(p.run_dir), "train": train_status(p)}
+               "has_run": is_run(p.run_dir), "train": train_status(p), "train_settings": p.doc.get("train")}
         if p.source is not None:
             out["frames"] = st.frames_doc(p)
         masks = p.template / "masks"
@@ -874,7 +890,9 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
                             batch_size=body.batch_size, sheet_grid=p.doc["frames"].get("sheet_grid"),
                             search=body.search, pose_augment=body.pose_augment, stage=body.stage,
                             refine_steps=body.refine_steps)
-        p.doc["train"] = {"stage": body.stage, "refine_steps": body.refine_steps}
+        # the settings the job runs with: the page shows them again (a reload, Start over) and resume reads them
+        p.doc["train"] = {"steps": body.steps, "batch_size": body.batch_size, "search": body.search,
+                          "pose_augment": body.pose_augment, "stage": body.stage, "refine_steps": body.refine_steps}
         p.save()
         return start_job(TrainingJob(p.name, p.run_dir, cmd, p.folder / LOG_FILE))
 

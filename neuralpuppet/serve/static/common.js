@@ -46,6 +46,23 @@ async function api(method, url, body, opts = {}) {
   } finally { endBusy(); }
 }
 
+// ---- buttons: one press at a time --------------------------------------------------------
+// pressed(button, fn): fn runs on a press, the button disabled until fn's promise settles, so a
+// double click starts one request, not two. setDisabled(button, v) says whether the button is
+// usable once no press is pending (a pending press keeps it disabled).
+function setDisabled(button, v) { button.dataset.want = v ? "1" : ""; button.disabled = v || !!button.dataset.pending; }
+function pressed(button, fn) {
+  return async (...args) => {
+    if (button.dataset.pending) return undefined;
+    if (button.dataset.want === undefined) button.dataset.want = button.disabled ? "1" : "";
+    button.dataset.pending = "1"; button.disabled = true;
+    try { return await fn(...args); } catch (e) { return undefined; /* shown */ } finally {
+      delete button.dataset.pending; button.disabled = button.dataset.want === "1";
+    }
+  };
+}
+function onPress(id, fn) { const b = $(id); b.onclick = pressed(b, fn); }
+
 function loadImage(src) {
   return new Promise((resolve, reject) => {
     const im = new Image();

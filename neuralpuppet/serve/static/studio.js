@@ -24,6 +24,7 @@ async function showStart() {
   state.project = null;
   $("project").hidden = true; $("start").hidden = false; $("project-title").textContent = "";
   const s = state.studio = await api("GET", "api/studio", undefined, {label: "loading…"});
+  fillTrainDefaults(s.train_defaults);
   $("workspace-note").textContent = `workspace: ${s.workspace}` + (s.local_paths ? "" : " — files come in as uploads only (not bound to loopback)");
   const pl = $("project-list"); pl.innerHTML = "";
   for (const p of s.projects) {
@@ -65,6 +66,7 @@ async function openProject(name) {
   showFrames(doc.frames);
   if (doc.reference) await loadReference(doc.template ? doc.template.parts : []);
   updatePoseLink(doc.has_run && doc.train.state !== "running");
+  showTrainSettings(doc.train_settings || (state.studio && state.studio.train_defaults));
   showTrain(doc.train);
   if (doc.train.state === "running") startPolling();
   showStep(doc.reference ? (doc.has_puppet ? "train" : "template") : "frames");
@@ -420,6 +422,13 @@ function toggleJointAt(pt) {
 }
 
 // ---- 3 train --------------------------------------------------------------------------------
+// the training fields start at train's own defaults (GET api/studio: train_defaults), once
+function fillTrainDefaults(d) {
+  if (!d || state.trainDefaultsFilled) return;
+  state.trainDefaultsFilled = true;
+  $("train-steps").value = d.steps; $("train-batch").value = d.batch_size; $("train-search").checked = d.search;
+  $("train-augment").value = d.pose_augment; $("train-refine-steps").value = d.refine_steps;
+}
 function trainBody(replace) {
   return {steps: Number($("train-steps").value), batch_size: Number($("train-batch").value), search: $("train-search").checked,
           pose_augment: Number($("train-augment").value), stage: $("train-stage").value,
@@ -429,13 +438,21 @@ async function startTraining(replace) {
   const st = await api("POST", P("/train"), trainBody(replace), {label: "starting the training job…"});
   showTrain(st); startPolling();
 }
-$("train-start").onclick = () => startTraining(false).catch(() => {});
-$("train-restart").onclick = () => {
-  if (!confirm("Delete this project's run and train from the start?")) return;
-  startTraining(true).catch(() => {});
-};
-$("train-stop").onclick = async () => { try { showTrain(await api("POST", P("/train/stop"), undefined, {label: "stopping after this step…"})); } catch (e) { /* shown */ } };
-$("train-resume").onclick = async () => { try { showTrain(await api("POST", P("/train/resume"), undefined, {label: "resuming…"})); startPolling(); } catch (e) { /* shown */ } };
+onPress("train-start", () => startTraining(false));
+onPress("train-restart", async () => {
+  if (!confirm("Delete this project's run and train from the start (with the settings above)?")) return;
+  await startTraining(true);
+});
+onPress("train-stop", async () => showTrain(await api("POST", P("/train/stop"), undefined, {label: "stopping after this step…"})));
+onPress("train-resume", async () => { showTrain(await api("POST", P("/train/resume"), undefined, {label: "resuming…"})); startPolling(); });
+// the fields as a job was started (project.json "train"), or train's defaults for a project without one
+function showTrainSettings(s) {
+  if (!s) return;
+  const set = (id, v) => { if (v !== undefined && v !== null) $(id).value = String(v); };
+  set("train-steps", s.steps); set("train-batch", s.batch_size); set("train-augment", s.pose_augment);
+  set("train-stage", s.stage); set("train-refine-steps", s.refine_steps);
+  if (s.search !== undefined) $("train-search").checked = !!s.search;
+}
 function startPolling() {
   stopPolling();
   state.poll = setInterval(async () => {
@@ -447,10 +464,10 @@ function stopPolling() { if (state.poll) clearInterval(state.poll); state.poll =
 function fmtTime(s) { if (s == null) return "?"; s = Math.round(s); return s >= 60 ? `${Math.floor(s / 60)} min ${s % 60} s` : `${s} s`; }
 function showTrain(st) {
   const p = st.progress, running = st.state === "running";
-  $("train-start").disabled = running || (state.project && state.project.has_run) || st.state !== "none";
-  $("train-stop").disabled = !running;
-  $("train-resume").disabled = running || !(st.state === "stopped" || (st.state === "failed" && p));
-  $("train-restart").disabled = running || st.state === "none";
+  setDisabled($("train-start"), running || (state.project && state.project.has_run) || st.state !== "none");
+  setDisabled($("train-stop"), !running);
+  setDisabled($("train-resume"), running || !(st.state === "stopped" || (st.state === "failed" && p)));
+  setDisabled($("train-restart"), running || st.state === "none");
   const bar = $("train-progress");
   if (p) {
     bar.max = p.steps; bar.value = p.step;
