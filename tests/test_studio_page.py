@@ -181,7 +181,6 @@ def test_a_double_click_starts_one_job_and_the_form_keeps_its_settings(driver, s
 
 
 # ---- 5: a reopened project shows its puppet -----------------------------------------------------
-@pytest.mark.xfail(strict=True, reason='issue 32 bug 5: not fixed yet')
 def test_a_reopened_project_shows_its_built_puppet(driver, server):
     d = driver
     built = _project(server, "built")

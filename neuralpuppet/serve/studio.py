@@ -441,7 +441,6 @@ class Studio:
         import warnings
 
         from neuralpuppet.puppet.build import BuildSettings, build_puppet, read_joints_file
-        from neuralpuppet.puppet.info import describe
         from neuralpuppet.puppet.model import save_puppet
         from neuralpuppet.puppet.sources import read_parts
 
@@ -460,12 +459,30 @@ class Studio:
         with atomic_dir(p.puppet_dir, force=True) as tmp:
             save_puppet(puppet, tmp)
         self._write_build_txt(p, target_vertices, "labels.png" if source.modal else "masks")
+        # the build's own warnings, kept so that a reopened project shows them again
+        p.doc["build"] = {"warnings": sorted({str(w.message) for w in caught}), "target_vertices": target_vertices}
+        p.save()
+        return self.puppet_doc(p, puppet)
+
+    def puppet_doc(self, p: Project, puppet=None) -> dict:
+        """What the page shows of the built puppet (``puppet`` or the saved one): its description,
+        the build's warnings, the mesh and the joint edits."""
+        from neuralpuppet.puppet.info import describe
+        from neuralpuppet.puppet.model import load_puppet
+
+        if puppet is None:
+            if not (p.puppet_dir / "puppet.json").is_file():
+                raise HTTPException(404, "no puppet built yet")
+            puppet = load_puppet(p.puppet_dir)
         info = describe(puppet)
-        info["warnings"] = sorted({str(w.message) for w in caught} | set(info.get("warnings", [])))
+        built = p.doc.get("build") or {}
+        info["warnings"] = sorted(set(built.get("warnings", [])) | set(info.get("warnings", [])))
+        joints_file = p.template / "joints.json"
         return {"info": info, "mesh": {"vertices": np.round(puppet.vertices, 2).tolist(),
                                        "faces": np.asarray(puppet.faces).tolist(),
                                        "vertex_part": np.asarray(puppet.vertex_part).tolist()},
-                "joints_file": read_json(joints_file) if joints_file.is_file() else None}
+                "joints_file": read_json(joints_file) if joints_file.is_file() else None,
+                "target_vertices": built.get("target_vertices")}
 
     @staticmethod
     def modal(source) -> bool:
@@ -838,6 +855,11 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
             else:
                 (p.template / "joints.json").unlink(missing_ok=True)
         return _json(st.build(p, body.target_vertices))
+
+    @app.get("/api/projects/{name}/puppet")
+    def get_puppet(name: str):
+        """The saved puppet as the build answered it (a reopened project shows it)."""
+        return _json(st.puppet_doc(st.project(name)))
 
     @app.get("/api/projects/{name}/puppet/preview.png")
     def puppet_preview(name: str):

@@ -65,6 +65,8 @@ async function openProject(name) {
   state.parts = []; state.active = -1; state.puppet = null; state.ref = null;
   showFrames(doc.frames);
   if (doc.reference) await loadReference(doc.template ? doc.template.parts : []);
+  $("puppet-info").textContent = ""; $("puppet-warnings").innerHTML = ""; $("build-command").hidden = true;
+  if (doc.has_puppet && state.ref) showBuilt(await api("GET", P("/puppet"), undefined, {label: "loading the puppet…"}));
   updatePoseLink(doc.has_run && doc.train.state !== "running");
   showTrainSettings(doc.train_settings || (state.studio && state.studio.train_defaults));
   showTrain(doc.train);
@@ -350,8 +352,13 @@ async function saveAndBuild(joints) {
   await api("POST", P("/template"), {parts: state.parts.map((p) => ({name: p.name, mask: maskDataURL(p)}))}, {label: "saving the template…"});
   const tv = Number($("target-vertices").value) || null;
   const r = await api("POST", P("/puppet"), {joints, target_vertices: tv}, {label: "building the puppet…"});
+  showBuilt(r);
+}
+// a built puppet (just built, or the saved one of a reopened project): mesh, joints, counts, warnings
+function showBuilt(r) {
   state.puppet = r; state.jointEdits = (r.joints_file && r.joints_file.joints) || [];
   state.project.has_puppet = true;
+  if (r.target_vertices) $("target-vertices").value = String(r.target_vertices);
   showPuppetInfo(); redrawPaint();
 }
 $("build").onclick = () => saveAndBuild(null).catch(() => {});
