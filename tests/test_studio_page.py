@@ -192,7 +192,6 @@ def test_a_reopened_project_shows_its_built_puppet(driver, server):
 
 
 # ---- 6: shortcuts, undo, and a field's own Ctrl+Z -------------------------------------------------
-@pytest.mark.xfail(strict=True, reason='issue 32 bug 6: not fixed yet')
 def test_shortcuts_and_undo(driver, server):
     from selenium.webdriver.common.action_chains import ActionChains
     from selenium.webdriver.common.keys import Keys
@@ -201,8 +200,7 @@ def test_shortcuts_and_undo(driver, server):
     _project(server, "keys", build=False)
     _open(d, server, "keys", "template")
     wait(d, "state.ref && state.parts.length === 2", what="the saved layers")
-    body = d.find_element("css selector", "body")
-    body.click()
+    d.execute_script("document.activeElement.blur();")
     for key, tool in (("e", "eraser"), ("f", "fill"), ("l", "lasso"), ("b", "brush")):
         ActionChains(d).send_keys(key).perform()
         assert d.execute_script("return state.tool;") == tool
@@ -264,7 +262,6 @@ def test_an_upload_names_each_bad_file_and_keeps_the_others(driver, server, tmp_
 
 
 # ---- 9: unsaved edits ask before they are lost ---------------------------------------------------
-@pytest.mark.xfail(strict=True, reason='issue 32 bug 9: not fixed yet')
 def test_unsaved_template_edits_ask_before_they_are_lost(driver, server):
     d = driver
     _project(server, "edits", build=False)

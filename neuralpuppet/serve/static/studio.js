@@ -51,7 +51,11 @@ $("new-project").onsubmit = async (ev) => {
     await openProject(r.name);
   } catch (e) { /* shown */ }
 };
-$("home").onclick = (ev) => { ev.preventDefault(); history.pushState(null, "", "./"); showStart().catch(() => {}); };
+$("home").onclick = (ev) => {
+  ev.preventDefault();
+  if (!mayLeave()) return;
+  state.dirty = false; history.pushState(null, "", "./"); showStart().catch(() => {});
+};
 
 // ---- one project ----------------------------------------------------------------------------
 async function openProject(name) {
@@ -62,7 +66,7 @@ async function openProject(name) {
   $("project-title").textContent = `— ${doc.name} (${doc.canvas_size} px canvas)`;
   $("frames-local").hidden = !(state.studio && state.studio.local_paths);
   $("import-local").hidden = !(state.studio && state.studio.local_paths);
-  state.parts = []; state.active = -1; state.puppet = null; state.ref = null;
+  state.parts = []; state.active = -1; state.puppet = null; state.ref = null; state.dirty = false;
   showFrames(doc.frames);
   if (doc.reference) await loadReference(doc.template ? doc.template.parts : []);
   $("puppet-info").textContent = ""; $("puppet-warnings").innerHTML = ""; $("build-command").hidden = true;
@@ -153,6 +157,7 @@ async function loadReference(savedParts) {
     } catch (e) { /* no saved mask */ }
   }
   state.active = state.parts.length - 1;
+  clearHistory(); state.dirty = false;  // the layers as saved
   renderParts(); redrawPaint();
 }
 function newPart(name) {
@@ -180,13 +185,16 @@ function renderParts() {
     li.className = i === state.active ? "active" : "";
     const sw = document.createElement("span"); sw.className = "swatch"; sw.style.background = `rgb(${p.colour.join(",")})`;
     const name = document.createElement("input"); name.value = p.name; name.size = 10; name.className = "part-name";
-    name.onchange = () => { p.name = name.value.trim(); };
+    name.onchange = () => { recordLayers(); p.name = name.value.trim(); };
     const up = document.createElement("button"); up.textContent = "↑"; up.title = "one step back (drawn earlier)";
     up.onclick = (e) => { e.stopPropagation(); movePart(i, i - 1); };
     const down = document.createElement("button"); down.textContent = "↓"; down.title = "one step to the front";
     down.onclick = (e) => { e.stopPropagation(); movePart(i, i + 1); };
     const del = document.createElement("button"); del.textContent = "×"; del.title = "delete this part";
-    del.onclick = (e) => { e.stopPropagation(); state.parts.splice(i, 1); state.active = Math.min(state.active, state.parts.length - 1); renderParts(); redrawPaint(); };
+    del.onclick = (e) => {
+      e.stopPropagation(); recordLayers();
+      state.parts.splice(i, 1); state.active = Math.min(state.active, state.parts.length - 1); renderParts(); redrawPaint();
+    };
     li.append(sw, name, up, down, del);
     li.onclick = () => { state.active = i; renderParts(); redrawPaint(); };
     li.ondragstart = (e) => { e.dataTransfer.setData("text/plain", String(i)); };
@@ -197,6 +205,7 @@ function renderParts() {
 }
 function movePart(from, to) {
   if (to < 0 || to >= state.parts.length || from === to) return;
+  recordLayers();
   const activePart = state.parts[state.active];
   const [p] = state.parts.splice(from, 1); state.parts.splice(to, 0, p);
   state.active = state.parts.indexOf(activePart);
@@ -206,14 +215,30 @@ $("part-add").onclick = () => {
   if (!state.ref) { showError("choose the reference frame first (step 1)"); return; }
   const name = $("part-name").value.trim() || `part${state.parts.length + 1}`;
   if (state.parts.some((p) => p.name === name)) { showError(`there is already a part named ${name}`); return; }
+  recordLayers();
   newPart(name); state.active = state.parts.length - 1; $("part-name").value = "";
   renderParts(); redrawPaint();
 };
-for (const b of document.querySelectorAll("#tools button")) {
-  b.onclick = () => {
-    state.tool = b.dataset.tool;
-    for (const o of document.querySelectorAll("#tools button")) o.classList.toggle("active", o === b);
-  };
+function selectTool(tool) {
+  state.tool = tool;
+  for (const o of document.querySelectorAll("#tools button")) o.classList.toggle("active", o.dataset.tool === tool);
+}
+for (const b of document.querySelectorAll("#tools button")) b.onclick = () => selectTool(b.dataset.tool);
+// the fill tolerance as a number 0..255; an empty or bad field goes back to its last good value
+function fillTolerance() {
+  const f = $("fill-tolerance"), v = Number(f.value);
+  if (f.value.trim() === "" || !Number.isFinite(v) || v < 0 || v > 255) { f.value = f.dataset.good || "24"; return Number(f.value); }
+  f.dataset.good = f.value;
+  return v;
+}
+$("fill-tolerance").onchange = fillTolerance;
+// the template was edited: the built puppet no longer matches it, and the edits are not saved yet
+function templateChanged() {
+  state.dirty = true;
+  if (!state.puppet) return;
+  state.puppet = null;
+  $("puppet-info").textContent = "The template changed since the last build: Build puppet again to see the puppet.";
+  $("puppet-warnings").innerHTML = "";
 }
 $("show-others").onchange = () => redrawPaint();
 
@@ -252,7 +277,7 @@ function dab(part, a, b, erase) {
 // the flat-coloured region of the reference under (x, y): a scanline flood fill within the
 // tolerance, on typed arrays (a 512 px background region in a few milliseconds)
 function fillRegion(part, x0, y0) {
-  const {W, H} = state, d = state.refData.data, tol = Number($("fill-tolerance").value);
+  const {W, H} = state, d = state.refData.data, tol = fillTolerance();
   const s0 = (Math.floor(y0) * W + Math.floor(x0)) * 4;
   const r0 = d[s0], g0 = d[s0 + 1], b0 = d[s0 + 2], a0 = d[s0 + 3];
   const inside = new Uint8Array(W * H);  // 1: within tolerance of the seed colour
@@ -303,10 +328,11 @@ paintCanvas.addEventListener("pointerdown", (ev) => {
   if (toggleJointAt(pt)) return;
   const part = state.parts[state.active];
   if (!part) { showError("add a part first (right), then paint it"); return; }
-  if (state.puppet) state.puppet = null;  // painting edits the template: the built mesh is out of date
+  if (part.locked) { showError(`${part.name} is locked: unlock it in the list of parts to paint it`); return; }
   paintCanvas.setPointerCapture(ev.pointerId);
-  if (state.tool === "fill") { fillRegion(part, pt[0], pt[1]); timed(t0); return; }
   if (state.tool === "lasso") { state.lasso = [pt]; timed(t0); return; }
+  recordPixels(part);  // undo takes the stroke or the fill back; the built mesh is out of date
+  if (state.tool === "fill") { fillRegion(part, pt[0], pt[1]); timed(t0); return; }
   state.stroke = pt; dab(part, pt, pt, state.tool === "eraser"); timed(t0);
 });
 paintCanvas.addEventListener("pointermove", (ev) => {
@@ -316,7 +342,11 @@ paintCanvas.addEventListener("pointermove", (ev) => {
   dab(state.parts[state.active], state.stroke, pt, state.tool === "eraser"); state.stroke = pt; timed(t0);
 });
 const endStroke = () => {
-  if (state.lasso) { if (state.lasso.length > 2) fillLasso(state.parts[state.active], state.lasso); state.lasso = null; redrawPaint(); }
+  if (state.lasso) {
+    const part = state.parts[state.active];
+    if (state.lasso.length > 2 && part) { recordPixels(part); fillLasso(part, state.lasso); }
+    state.lasso = null; redrawPaint();
+  }
   state.stroke = null;
 };
 paintCanvas.addEventListener("pointerup", endStroke);
@@ -350,6 +380,7 @@ $("import-upload").onchange = async (ev) => {
 async function saveAndBuild(joints) {
   if (!state.parts.length) { showError("paint at least one part first"); return; }
   await api("POST", P("/template"), {parts: state.parts.map((p) => ({name: p.name, mask: maskDataURL(p)}))}, {label: "saving the template…"});
+  state.dirty = false;
   const tv = Number($("target-vertices").value) || null;
   const r = await api("POST", P("/puppet"), {joints, target_vertices: tv}, {label: "building the puppet…"});
   showBuilt(r);
