@@ -144,3 +144,54 @@ def test_manifest_records_the_honest_split(tmp_path):
     write_manifest(tmp_path / "run", fs, s, frames)
     m = read_manifest(tmp_path / "run")
     assert m.split_method == "chosen" and m.duplicates == {4: 0, 5: 1}
+
+
+# ---- one split: train, the studio and evaluate -----------------------------------------------------
+def _frames_with_copies(tmp_path):
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for i in range(9):
+        img = np.zeros((20, 30, 4), np.uint8)
+        img[5:15, 3 + 2 * (i % 6):13 + 2 * (i % 6)] = (200, 50, 50, 255)  # frames 6, 7, 8 copy 0, 1, 2
+        Image.fromarray(img).save(frames / f"f{i}.png")
+    return load_frames(frames, canvas_size=16)
+
+
+def test_run_split_is_split_frames_with_the_chosen_test_frames(tmp_path):
+    from neuralpuppet.data.split import run_split, select_frames, split_frames
+
+    fs = _frames_with_copies(tmp_path)
+    ref = fs.images[3]
+    for seed in range(3):
+        a, b = run_split(fs, ref, seed=seed), split_frames(fs.images, seed=seed, reference=ref)
+        assert (a.train.tolist(), a.test.tolist(), a.duplicates) == (b.train.tolist(), b.test.tolist(), b.duplicates)
+    chosen = run_split(fs, ref, test_frames="f4,f5*")
+    assert chosen.method == "chosen" and chosen.test.tolist() == select_frames(fs.names, "f4,f5*").tolist() == [4, 5]
+
+
+def test_the_studio_labels_its_frames_by_the_run_split(tmp_path):
+    from types import SimpleNamespace
+
+    from neuralpuppet.data.split import run_split
+    from neuralpuppet.deform.config import TrainConfig
+    from neuralpuppet.serve.studio import Studio
+
+    fs = _frames_with_copies(tmp_path)
+    studio = Studio(tmp_path / "ws", tmp_path / "tmp", local_paths=False)
+    for ref in (None, "f3.png", "f1.png"):
+        labels = studio.split(SimpleNamespace(doc={"reference": ref}), fs)
+        s = run_split(fs, None if ref is None else fs.images[fs.names.index(ref)], seed=TrainConfig().seed)
+        assert labels == ["train" if i in set(s.train.tolist()) else "test" for i in range(len(fs))]
+
+
+def test_evaluate_leaves_out_the_copies_the_split_found(tmp_path):
+    from types import SimpleNamespace
+
+    from neuralpuppet.data.split import run_split
+    from neuralpuppet.eval.evaluate import excluded_test_frames
+
+    fs = _frames_with_copies(tmp_path)
+    s = run_split(fs, fs.images[3], test_frames="f5,f6,f7,f8")
+    excluded = excluded_test_frames(SimpleNamespace(train=s.train, test=s.test), fs, fs.images[3])
+    assert set(excluded) == set(s.duplicates) == {6, 7, 8}
+    assert excluded[6] == "copies training frame f0.png"

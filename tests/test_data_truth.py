@@ -11,8 +11,9 @@ import pytest
 from PIL import Image
 
 from neuralpuppet.cli import main
+from neuralpuppet.data.split import select_frames
 from neuralpuppet.data.truth import (TRACKS_FORMAT, UnknownTruthFormat, label_at, load_truth, match_parts,
-                                     rig_tracks, select_frames, template_points)
+                                     rig_tracks, template_points)
 from neuralpuppet.errors import InputError
 
 FIXTURES = Path(__file__).parent / "fixtures"

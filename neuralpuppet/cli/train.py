@@ -157,36 +157,6 @@ def _same_frames(run_dir: Path, frames) -> None:
                          f"(scale {b.scale:.4f} vs {a.scale:.4f}); resume with the run's own frames")
 
 
-def _refuse_one_drawing(frames, source, chosen_test: bool) -> None:
-    """Frames that all show one drawing (copies, at the training canvas) leave no frame to train
-    on: identical frames go to one side of the split as a group, and the test side needs one.
-
-    The test of :func:`~neuralpuppet.data.split.split_frames` (one group of duplicates), made
-    cheaply where it can: distances to the first frame beyond what a chain of links spans prove
-    two groups, and all within one link prove one; only between does it group them all.
-
-    Raises:
-        InputError: in one line naming the frames.
-    """
-    import numpy as np
-
-    from neuralpuppet.data.split import DUPLICATE_RMS, _sq_distances, duplicate_groups
-    from neuralpuppet.errors import InputError
-
-    n = len(frames)
-    if n < 2 or chosen_test:  # one frame: the split says so; chosen test frames leave the others to train
-        return
-    images = frames.images
-    rms = np.sqrt(_sq_distances(images, None, images[0]) / images[0].size)
-    if rms.max() > (n - 1) * DUPLICATE_RMS:
-        return
-    if rms.max() > DUPLICATE_RMS and len(np.unique(duplicate_groups(images, DUPLICATE_RMS))) > 1:
-        return
-    raise InputError(f"{source}: all {n} frames show the same drawing (copies of one frame): identical frames stay "
-                     "on one side of the train/test split, so it leaves no frame to train on; give frames of more "
-                     "than one pose, or choose the test frames with --test-frames")
-
-
 def _model_and_train_config(args, size: int):
     """DeformConfig and TrainConfig from the command line.
 
@@ -220,6 +190,7 @@ def _fractions(text: str) -> tuple[float, ...]:
 
 def run_deform_stage(args):
     from neuralpuppet.data.frames import load_frames
+    from neuralpuppet.data.split import refuse_one_drawing
     from neuralpuppet.deform.losses import LossWeights
     from neuralpuppet.deform.stage import CONFIG, read_run_config
     from neuralpuppet.utils import run_folder
@@ -261,7 +232,8 @@ def run_deform_stage(args):
           f"(scale {t.scale:.3f}, offset {t.offset[0]:.1f},{t.offset[1]:.1f})", file=sys.stderr)
     if not (saved is not None and (run_dir / run_folder.CHECKPOINT).exists()):  # a resumed run keeps its split
         chosen = args.test_frames or (saved or {}).get("train", {}).get("test_frames")
-        _refuse_one_drawing(frames, frames_src, bool(chosen))
+        if not chosen:  # chosen test frames leave the others to train
+            refuse_one_drawing(frames.images, frames_src)
     mc, tc = _model_and_train_config(args, size)
     result = train_deformation(puppet, frames, run_dir, mc, tc, LossWeights(mask=args.mask_weight),
                                device=args.device, resume=args.resume, frames_source=str(frames_src),
@@ -289,7 +261,7 @@ def _print_joints(model: DeformationModel) -> None:
 
 def _run_wild_deform_stage(args, saved):
     """--in-the-wild: crop the frames around their boxes, train on the crops with the masked losses."""
-    from neuralpuppet.data.split import read_manifest
+    from neuralpuppet.data.split import read_manifest, refuse_one_drawing
     from neuralpuppet.deform.losses import LossWeights
     from neuralpuppet.deform.train import train_deformation
     from neuralpuppet.errors import InputError
@@ -317,7 +289,8 @@ def _run_wild_deform_stage(args, saved):
         print(f"in the wild: {len(frames)} frames from {args.frames} cropped around their boxes "
               f"({crops.method}) into the {size}x{size} canvas{lost}", file=sys.stderr)
     if saved is None:
-        _refuse_one_drawing(frames, args.frames, bool(args.test_frames))
+        if not args.test_frames:
+            refuse_one_drawing(frames.images, args.frames)
     mc, tc = _model_and_train_config(args, size)
     result = train_deformation(puppet, frames, run_dir, mc, tc, LossWeights(mask=0.0, masked=True),
                                device=args.device, resume=args.resume,

@@ -19,6 +19,7 @@ An honest split (:func:`split_frames`, what ``train`` uses):
 
 from __future__ import annotations
 
+import fnmatch
 import hashlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -163,6 +164,35 @@ def duplicate_groups(images: np.ndarray, threshold: float = DUPLICATE_RMS) -> np
     return label[label]  # copies of a representative follow its final group
 
 
+def refuse_one_drawing(images: np.ndarray, source) -> None:
+    """Frames that all show one drawing (copies, at the training canvas) leave no frame to train
+    on with the random split: identical frames go to one side as a group, and the test side
+    needs one. ``train`` asks before it loads anything else (chosen test frames need no check).
+
+    The test of :func:`split_frames` (one group of duplicates), made cheaply where it can:
+    distances to the first frame beyond what a chain of links spans prove two groups, and all
+    within one link prove one; only between does it group them all.
+
+    Args:
+        images: (N, S, S, C) uint8 frames on the canvas.
+        source: the frames' source, for the message.
+
+    Raises:
+        InputError: in one line naming the frames.
+    """
+    n = len(images)
+    if n < 2:  # one frame: the split says so
+        return
+    rms = np.sqrt(_sq_distances(images, None, images[0]) / images[0].size)
+    if rms.max() > (n - 1) * DUPLICATE_RMS:
+        return
+    if rms.max() > DUPLICATE_RMS and len(np.unique(duplicate_groups(images, DUPLICATE_RMS))) > 1:
+        return
+    raise InputError(f"{source}: all {n} frames show the same drawing (copies of one frame): identical frames stay "
+                     "on one side of the train/test split, so it leaves no frame to train on; give frames of more "
+                     "than one pose, or choose the test frames with --test-frames")
+
+
 def matching_frames(images: np.ndarray, image: np.ndarray, threshold: float = DUPLICATE_RMS) -> np.ndarray:
     """Indices of the frames (N, S, S, C) that show ``image`` (S, S, C), RMS <= threshold."""
     images = np.asarray(images)
@@ -252,12 +282,26 @@ def split_frames(images: np.ndarray, seed: int = 0, train_fraction: float = 0.7,
         train = np.asarray(sorted(train_set), np.int64)
         test_idx = np.asarray(sorted(set(range(n)) - train_set), np.int64)
         method = "random"
-    duplicates: dict[int, int] = {}
-    train_of = {}
+    return Split(train, test_idx, copies_in_test(groups, train, test_idx), tuple(sorted(ref)), method)
+
+
+def copies_in_test(groups: np.ndarray, train, test) -> dict[int, int]:
+    """The test frames that do not count: test frame -> the frame it copies.
+
+    A test frame copies the first training frame of its group of identical frames
+    (:func:`duplicate_groups`), or else the first test frame of its group; the first test frame
+    of a group with no training frame counts.
+
+    Args:
+        groups: (N,) int64 each frame's group, from :func:`duplicate_groups`.
+        train, test: int frame indices.
+    """
+    train_of: dict[int, int] = {}
     for i in train:
         train_of.setdefault(int(groups[i]), int(i))
+    duplicates: dict[int, int] = {}
     first_test: dict[int, int] = {}
-    for t in test_idx:
+    for t in test:
         g = int(groups[t])
         if g in train_of:
             duplicates[int(t)] = train_of[g]
@@ -265,7 +309,50 @@ def split_frames(images: np.ndarray, seed: int = 0, train_fraction: float = 0.7,
             duplicates[int(t)] = first_test[g]
         else:
             first_test[g] = int(t)
-    return Split(train, test_idx, duplicates, tuple(sorted(ref)), method)
+    return duplicates
+
+
+def select_frames(names, patterns: str) -> np.ndarray:
+    """Indices of the frames whose names match any of comma-separated names or glob patterns.
+
+    ``"run_*,jump_*"`` or ``"walk_003.png,walk_004.png"`` (``train --test-frames``); a pattern
+    without an extension also matches the names with one (``run_*`` matches ``run_000.png``).
+
+    Raises:
+        InputError: a pattern matches no frame.
+    """
+    pats = [p.strip() for p in str(patterns).split(",") if p.strip()]
+    if not pats:
+        raise InputError("--test-frames: give frame names or patterns, comma-separated")
+    out = set()
+    for pat in pats:
+        hit = [i for i, n in enumerate(names) if fnmatch.fnmatchcase(n, pat) or fnmatch.fnmatchcase(Path(n).stem, pat)]
+        if not hit:
+            raise InputError(f"--test-frames: {pat!r} matches none of the {len(names)} frames "
+                             f"(e.g. {', '.join(list(names)[:3])})")
+        out.update(hit)
+    return np.asarray(sorted(out), np.int64)
+
+
+def run_split(frames: FrameSet, reference: np.ndarray | None = None, *, seed: int = 0,
+              test_frames: str | None = None) -> Split:
+    """The split of a run's frames: the one rule ``train`` writes to ``manifest.json`` and the
+    studio labels its frames by (``evaluate`` reads the manifest and checks its test frames with
+    :func:`copies_in_test`).
+
+    Args:
+        frames: the frames on the training canvas.
+        reference: (S, S, 3) uint8 the puppet's reference frame on that canvas
+            (:func:`~neuralpuppet.data.canvas.reference_on_canvas`), or None.
+        seed: ``TrainConfig.seed``.
+        test_frames: ``TrainConfig.test_frames`` (``--test-frames``: names or patterns), or None
+            for the random 70/30 split over groups of identical frames.
+
+    Raises:
+        InputError: as :func:`split_frames` and :func:`select_frames`.
+    """
+    chosen = select_frames(frames.names, test_frames) if test_frames else None
+    return split_frames(frames.images, seed=seed, reference=reference, test=chosen)
 
 
 @dataclass(frozen=True)

@@ -42,7 +42,6 @@ Positions everywhere in this module are frame pixels of the ground truth's own f
 
 from __future__ import annotations
 
-import fnmatch
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -727,25 +726,3 @@ def match_parts(truth_parts, puppet_parts, source: str = "ground truth") -> dict
         raise InputError(f"{source}: its parts ({', '.join(t)}) are not the puppet's parts ({', '.join(p)}); "
                          "name the puppet's parts as the ground truth does")
     return {n: p.index(n) for n in t}
-
-
-def select_frames(names, patterns: str) -> np.ndarray:
-    """Indices of the frames whose names match any of comma-separated names or glob patterns.
-
-    ``"run_*,jump_*"`` or ``"walk_003.png,walk_004.png"``; a pattern without an extension also
-    matches the names with one (``run_*`` matches ``run_000.png``).
-
-    Raises:
-        InputError: a pattern matches no frame.
-    """
-    pats = [p.strip() for p in str(patterns).split(",") if p.strip()]
-    if not pats:
-        raise InputError("--test-frames: give frame names or patterns, comma-separated")
-    out = set()
-    for pat in pats:
-        hit = [i for i, n in enumerate(names) if fnmatch.fnmatchcase(n, pat) or fnmatch.fnmatchcase(Path(n).stem, pat)]
-        if not hit:
-            raise InputError(f"--test-frames: {pat!r} matches none of the {len(names)} frames "
-                             f"(e.g. {', '.join(list(names)[:3])})")
-        out.update(hit)
-    return np.asarray(sorted(out), np.int64)

@@ -29,7 +29,7 @@ import torch
 
 from neuralpuppet import __version__
 from neuralpuppet.data.frames import FrameSet, to_tensor
-from neuralpuppet.data.split import split_frames, write_manifest
+from neuralpuppet.data.split import run_split, write_manifest
 from neuralpuppet.deform.augment import random_poses, write_pose_sheet
 from neuralpuppet.deform.config import TrainConfig
 from neuralpuppet.deform.joints import JOINTS_FILE
@@ -114,16 +114,14 @@ def _search_pseudo_targets(model: DeformationModel, images: torch.Tensor, masks:
 
 
 def _honest_split(puppet: Puppet, frames: FrameSet, config: TrainConfig, source_size, progress: bool = True):
-    """The run's split (:func:`~neuralpuppet.data.split.split_frames`): the frames that show the
+    """The run's split (:func:`~neuralpuppet.data.split.run_split`): the frames that show the
     puppet's reference are training frames, identical frames stay on one side."""
     import sys
 
     from neuralpuppet.data.frames import reference_on_canvas
-    from neuralpuppet.data.truth import select_frames
 
     ref = reference_on_canvas(puppet.reference, frames.transform, source_size, frames.background)
-    chosen = select_frames(frames.names, config.test_frames) if config.test_frames else None
-    split = split_frames(frames.images, seed=config.seed, reference=ref, test=chosen)
+    split = run_split(frames, ref, seed=config.seed, test_frames=config.test_frames)
     notes = []
     if split.reference_frames:
         notes.append(f"{len(split.reference_frames)} frame(s) show the reference and train "

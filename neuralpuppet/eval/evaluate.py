@@ -227,27 +227,23 @@ def find_truth(manifest, frames: str | Path | None = None, ground_truth: str | P
 def excluded_test_frames(manifest, fs, reference_image: np.ndarray) -> dict[int, str]:
     """Test frames that must not count in the headline figures: frame index -> why.
 
-    A test frame that copies a training frame, an earlier test frame, or shows the puppet's
-    reference (RMS difference at most :data:`~neuralpuppet.data.split.DUPLICATE_RMS`)."""
-    from neuralpuppet.data.split import duplicate_groups, matching_frames
+    A test frame that shows the puppet's reference, or copies a training frame or an earlier test
+    frame (RMS difference at most :data:`~neuralpuppet.data.split.DUPLICATE_RMS`; the split's own
+    rule, :func:`~neuralpuppet.data.split.copies_in_test`, checked again on the frames as they load
+    now: manifests written before the honest split record no duplicates)."""
+    from neuralpuppet.data.split import copies_in_test, duplicate_groups, matching_frames
 
     groups = duplicate_groups(fs.images)
     ref = set(matching_frames(fs.images, reference_image).tolist())
+    train = {int(i) for i in manifest.train}
+    copies = copies_in_test(groups, manifest.train, [t for t in manifest.test if int(t) not in ref])
     out: dict[int, str] = {}
-    first_train = {}
-    for i in manifest.train:
-        first_train.setdefault(int(groups[i]), int(i))
-    seen: dict[int, int] = {}
     for t in manifest.test:
-        t, g = int(t), int(groups[t])
+        t = int(t)
         if t in ref:
             out[t] = "shows the puppet's reference frame"
-        elif g in first_train:
-            out[t] = f"copies training frame {fs.names[first_train[g]]}"
-        elif g in seen:
-            out[t] = f"copies test frame {fs.names[seen[g]]}"
-        else:
-            seen[g] = t
+        elif t in copies:
+            out[t] = f"copies {'training' if copies[t] in train else 'test'} frame {fs.names[copies[t]]}"
     return out
 
 
