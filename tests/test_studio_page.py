@@ -223,7 +223,6 @@ def test_shortcuts_and_undo(driver, server):
 
 
 # ---- 7: an import asks before it replaces painted layers -----------------------------------------
-@pytest.mark.xfail(strict=True, reason='issue 32 bug 7: not fixed yet')
 def test_an_import_asks_before_replacing_painted_layers(driver, server, tmp_path):
     d = driver
     _project(server, "imp")
@@ -233,6 +232,7 @@ def test_an_import_asks_before_replacing_painted_layers(driver, server, tmp_path
     labels[10:30, 10:30], labels[30:50, 30:50], labels[5:10, 40:60] = 1, 2, 3
     path = tmp_path / "labels.png"
     Image.fromarray(labels).save(path)
+    by_id(d, "import-order").send_keys("head,tail,hat")
     _answer_confirms(d, False)
     by_id(d, "import-upload").send_keys(str(path))
     wait(d, "window.asked.length === 1", what="the question")

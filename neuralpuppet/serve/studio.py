@@ -804,7 +804,11 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
         from neuralpuppet.puppet.sources import parse_order, read_parts
 
         # the reference frame is given, so read_parts checks the sizes against it
-        src = read_parts(path, st.reference_path(p), parse_order(order))
+        try:
+            src = read_parts(path, st.reference_path(p), parse_order(order))
+        except InputError as exc:  # the page's words: its order field, not the command's flag
+            raise InputError(str(exc).replace("pass --order", "type in the order field").replace(
+                "--order ", "the order field: ")) from None
         return {"parts": [{"name": layer.name, "mask": "data:image/png;base64," +
                            base64.b64encode(_mask_png(layer.mask)).decode()} for layer in src.parts]}
 
@@ -822,16 +826,24 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
         if not data:
             raise HTTPException(400, "empty upload")
         suffix = ".psd" if data[:4] == b"8BPS" else ".ora" if data[:2] == b"PK" else ".png"
+        sent = header_name(request.headers.get("x-filename"))
+        label = _safe_label(sent) if sent else f"the uploaded {suffix[1:].upper()} file"
 
         def work():
             work_dir = Path(tempfile.mkdtemp(dir=st.tmp))
             try:
                 path = work_dir / f"parts{suffix}"
-                if suffix == ".png":
+                if suffix == ".png" and data[:8] == b"\x89PNG\r\n\x1a\n":
+                    decode_upload(data)  # checked as an image; kept as sent (a grey label map stays one)
+                    path.write_bytes(data)
+                elif suffix == ".png":
                     path.write_bytes(_png(decode_upload(data)))
                 else:
                     path.write_bytes(data)
-                return _import(p, path, order)
+                try:
+                    return _import(p, path, order)
+                except InputError as exc:  # named as the user's file, not the server's temporary one
+                    raise InputError(str(exc).replace(str(path), label)) from None
             finally:
                 shutil.rmtree(work_dir, ignore_errors=True)
 

@@ -359,23 +359,38 @@ function maskDataURL(part) {  // the part's layer as a white-on-transparent mask
   ctx.globalCompositeOperation = "source-in"; ctx.fillStyle = "#fff"; ctx.fillRect(0, 0, state.W, state.H);
   return c.toDataURL("image/png");
 }
+function hasPaint(part) {
+  const a = part.ctx.getImageData(0, 0, state.W, state.H).data;
+  for (let i = 3; i < a.length; i += 4) if (a[i]) return true;
+  return false;
+}
+// an import replaces the layers: asked first when some are painted (undo brings them back)
+function mayReplaceLayers() {
+  const painted = state.parts.filter(hasPaint);
+  if (!painted.length) return true;
+  return confirm(`Importing replaces the ${state.parts.length} parts on the page (${state.parts.map((p) => p.name).join(", ")}). ` +
+                 "Replace them? (Undo brings them back.)");
+}
 async function importParts(doc) {
+  recordLayers();  // undo: the layers before the import; the built puppet is out of date
   state.parts = [];
   for (const p of doc.parts) tintInto(newPart(p.name), await loadImage(p.mask));
-  state.active = state.parts.length - 1; state.puppet = null;
+  state.active = state.parts.length - 1;
   renderParts(); redrawPaint();
 }
-$("import-load").onclick = async () => {
+onPress("import-load", async () => {
   if (!state.ref) { showError("choose the reference frame first (step 1)"); return; }
-  try { await importParts(await api("POST", P("/template/import"), {path: $("import-path").value, order: $("import-order").value || null}, {label: "importing…"})); }
-  catch (e) { /* shown */ }
-};
+  if (!mayReplaceLayers()) return;
+  await importParts(await api("POST", P("/template/import"), {path: $("import-path").value, order: $("import-order").value || null}, {label: "importing…"}));
+});
 $("import-upload").onchange = async (ev) => {
   const file = ev.target.files[0]; ev.target.value = "";
-  if (!file) return;
+  if (!file || !mayReplaceLayers()) return;
   const order = $("import-order").value ? `?order=${enc($("import-order").value)}` : "";
-  try { await importParts(await api("POST", P(`/template/upload${order}`), undefined, {raw: file, label: "importing…", headers: {"Content-Type": "application/octet-stream"}})); }
-  catch (e) { /* shown */ }
+  try {
+    await importParts(await api("POST", P(`/template/upload${order}`), undefined, {raw: file, label: "importing…",
+      headers: {"Content-Type": "application/octet-stream", "X-Filename": enc(safeName(file.name))}}));
+  } catch (e) { /* shown */ }
 };
 async function saveAndBuild(joints) {
   if (!state.parts.length) { showError("paint at least one part first"); return; }
