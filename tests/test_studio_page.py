@@ -246,7 +246,6 @@ def test_an_import_asks_before_replacing_painted_layers(driver, server, tmp_path
 
 
 # ---- 8: a multi-file upload goes on past a bad file and names it ---------------------------------
-@pytest.mark.xfail(strict=True, reason='issue 32 bug 8: not fixed yet')
 def test_an_upload_names_each_bad_file_and_keeps_the_others(driver, server, tmp_path):
     d = driver
     _api(server, "POST", "api/projects", {"name": "many", "canvas_size": 32})

@@ -116,15 +116,19 @@ $("frames-upload").onchange = async (ev) => {
   const kind = $("upload-kind").value;
   const limit = state.studio.limits.upload_bytes;
   let fr = null;
+  const refused = [];  // "name: why", for each file that was not added; the others still go in
+  if (files.length) clearError();
   for (const [i, file] of files.entries()) {
-    if (file.size > limit) { showError(`${file.name} is ${(file.size / 1048576).toFixed(1)} MiB: the limit is ${limit / 1048576} MiB`); return; }
+    if (file.size > limit) { refused.push(`${file.name}: ${(file.size / 1048576).toFixed(1)} MiB, the limit is ${limit / 1048576} MiB`); continue; }
     const q = kind === "sheet" ? `&sheet_grid=${enc($("frames-grid").value)}` : "";
     try {
-      fr = await api("POST", P(`/frames/upload?kind=${kind}${q}`), undefined, {raw: file, label: `uploading ${i + 1} of ${files.length}…`,
+      fr = await api("POST", P(`/frames/upload?kind=${kind}${q}`), undefined, {raw: file, quiet: true, label: `uploading ${i + 1} of ${files.length}…`,
         headers: {"Content-Type": "application/octet-stream", "X-Filename": enc(safeName(file.name))}});
-      $("upload-note").textContent = `saved ${fr.saved}`;
-    } catch (e) { break; }
+    } catch (e) { refused.push(`${file.name}: ${e.message}`); }
   }
+  const added = files.length - refused.length;
+  $("upload-note").textContent = files.length ? `added ${added} of ${files.length} files` : "";
+  if (refused.length) showError(`${refused.length} of ${files.length} files not added — ${refused.join("; ")}`);
   if (fr) showFrames(fr);
 };
 $("reference-set").onclick = async () => {
