@@ -8,7 +8,8 @@ import torch
 from neuralpuppet.deform.arap import arap_energy, joints_energy
 from neuralpuppet.deform.augment import articulate, random_poses
 from neuralpuppet.deform.losses import nmr_coordinates
-from neuralpuppet.deform.search import kinematic_tree, rotate_about
+from neuralpuppet.deform.search import rotate_about
+from neuralpuppet.puppet.skeleton import kinematic_tree
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

@@ -52,7 +52,8 @@ def test_the_frames_release_a_hand_thrown_off_the_arm():
     """Frames that show the hand away from the arm release its joint; frames that show it at
     the hinge (even turned about it) keep it."""
     from neuralpuppet.deform.joints import review_joints
-    from neuralpuppet.deform.search import kinematic_tree, rotate_about
+    from neuralpuppet.deform.search import rotate_about
+    from neuralpuppet.puppet.skeleton import kinematic_tree
 
     model = _hinged_hand_model()
     P = model.puppet
@@ -79,7 +80,7 @@ def test_a_fit_that_holds_the_hinge_open_is_compared_with_the_hinge_closed():
     open. The hinged alternative is then the hand put back on the hinge (and turned about it), so
     the frames still show the parts apart; a fit whose hinge is open by a pixel is not."""
     from neuralpuppet.deform.joints import review_joints
-    from neuralpuppet.deform.search import kinematic_tree
+    from neuralpuppet.puppet.skeleton import kinematic_tree
 
     model = _hinged_hand_model()
     P = model.puppet

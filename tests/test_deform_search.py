@@ -8,7 +8,8 @@ import torch
 from neuralpuppet.deform.arap import arap_energy, joints_energy
 from neuralpuppet.deform.fit import fit_frames
 from neuralpuppet.deform.losses import nmr_coordinates
-from neuralpuppet.deform.search import kinematic_tree, limb_search, rigidify, rotate_about
+from neuralpuppet.deform.search import limb_search, rigidify, rotate_about
+from neuralpuppet.puppet.skeleton import kinematic_tree
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

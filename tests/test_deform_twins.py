@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from neuralpuppet.deform.search import kinematic_tree, rotate_about, search_and_refine
-from neuralpuppet.deform.twins import look_alike_pairs, trade_places
+from neuralpuppet.deform.search import rotate_about, search_and_refine
+from neuralpuppet.deform.twins import trade_places
+from neuralpuppet.puppet.skeleton import kinematic_tree, look_alike_pairs
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -122,7 +123,6 @@ def test_search_puts_legs_fitted_the_wrong_way_round_right(legs_model):
 
 
 def test_a_part_and_the_part_hung_below_it_are_never_a_pair(tiny_model):
-    from neuralpuppet.deform.search import kinematic_tree
 
     P = tiny_model.puppet
     tree = kinematic_tree(P)

@@ -1,6 +1,8 @@
 """The package's layer map (``neuralpuppet/__init__.py``) holds: imports point downwards only, and
-no module of a layer is in an import cycle with another (issue 17). Every import counts, the
-ones inside functions too; only those under ``if TYPE_CHECKING:`` (annotations) are left out."""
+no module of a layer is in an import cycle with another (issues 17 and 33). Every import counts,
+the ones inside functions too; for the direction of the layers those under ``if TYPE_CHECKING:``
+(annotations) are left out, for the cycles they count as well: a circle closed by an import
+inside a function or by an annotation is still a circle."""
 
 from __future__ import annotations
 
@@ -14,11 +16,12 @@ LAYERS = ["errors", "utils", "geometry", "puppet", "render", "data", "refine", "
           "eval", "serve", "cli", "__main__"]
 
 
-def _runtime_imports(tree: ast.AST):
-    """Module names imported from neuralpuppet, leaving out ``if TYPE_CHECKING:`` blocks."""
+def _runtime_imports(tree: ast.AST, annotations: bool = False):
+    """Module names imported from neuralpuppet (at module level or in a function), leaving out
+    ``if TYPE_CHECKING:`` blocks unless ``annotations``."""
     skip = set()
     for node in ast.walk(tree):
-        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test) and not annotations:
             skip.update(id(n) for n in ast.walk(node))
     for node in ast.walk(tree):
         if id(node) in skip:
@@ -34,8 +37,8 @@ def _module_name(path: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-def _graph() -> dict[str, set[str]]:
-    return {_module_name(f): set(_runtime_imports(ast.parse(f.read_text()))) for f in ROOT.rglob("*.py")}
+def _graph(annotations: bool = False) -> dict[str, set[str]]:
+    return {_module_name(f): set(_runtime_imports(ast.parse(f.read_text()), annotations)) for f in ROOT.rglob("*.py")}
 
 
 def test_every_package_is_on_the_layer_map():
@@ -62,7 +65,7 @@ def test_imports_point_downwards():
 
 
 def test_no_import_cycles_between_modules():
-    graph = _graph()
+    graph = _graph(annotations=True)
     names = set(graph)
 
     def resolve(imp: str) -> str | None:

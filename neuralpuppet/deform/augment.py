@@ -7,7 +7,7 @@ frame combines limb angles that no training frame shows together.
 
 The puppet itself can make more frames. A training pose (the network's current fit of a
 training frame, or its limb-search pseudo-target) has each limb turned by a random angle about
-its hinge with its parent (:func:`~neuralpuppet.deform.search.kinematic_tree`, root-outwards, so
+its hinge with its parent (:func:`~neuralpuppet.puppet.skeleton.kinematic_tree`, root-outwards, so
 a hand follows its forearm), the whole puppet gets a small random rigid motion, and the result
 is rendered through the same renderer, over the frames' background. The renderer's image and
 the vertices that made it are an exact pair: the encoder is taught to recover the vertices,
@@ -28,7 +28,8 @@ from pathlib import Path
 import torch
 
 from neuralpuppet.deform.arap import rotate2d
-from neuralpuppet.deform.search import KinematicTree, rotate_about
+from neuralpuppet.deform.rigid import rotate_about
+from neuralpuppet.puppet.skeleton import KinematicTree
 
 
 def articulate(vertices: torch.Tensor, tree: KinematicTree, limb_angles: torch.Tensor,

@@ -44,6 +44,7 @@ import numpy as np
 import torch
 
 from neuralpuppet.deform.losses import REFERENCE_SIDE
+from neuralpuppet.puppet.skeleton import kinematic_tree
 from neuralpuppet.utils import run_folder
 
 if TYPE_CHECKING:
@@ -133,7 +134,6 @@ def review_joints(model: DeformationModel, fits: torch.Tensor, images: torch.Ten
     """
     from neuralpuppet.deform.search import (
         DEFAULT_ANGLES,
-        kinematic_tree,
         match_part,
         part_centres,
         rotate_about,

@@ -9,7 +9,7 @@ front arm wrong in 35 of 80 frames, 36 px off on average there; every other part
 The search tries discrete rotations of each part, with everything hung below it, about the
 hinge joint that ties it to its parent, and keeps a rotation where it lowers the frame's loss:
 
-1. the puppet's joints make a tree of parts (:func:`kinematic_tree`); the root is the part
+1. the puppet's joints make a tree of parts (:func:`~neuralpuppet.puppet.skeleton.kinematic_tree`); the root is the part
    with the most joints (the torso), each other part hangs from the part it was reached from;
    parts that no joint reaches (a floating hand) are roots of their own, free parts;
 2. first the whole character turns about the root's centre (a spin, a body lying on its
@@ -41,7 +41,6 @@ into such a minimum. After its rounds it also tries each pair of look-alike part
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -52,6 +51,7 @@ from neuralpuppet.deform.descent import VERTEX_LR, refine_adam
 from neuralpuppet.deform.model import frozen
 from neuralpuppet.deform.rigid import part_centres, rigid_pose, rotate_about
 from neuralpuppet.deform.twins import twin_pass
+from neuralpuppet.puppet.skeleton import KinematicTree
 
 if TYPE_CHECKING:
     from neuralpuppet.deform.stage import DeformationModel
@@ -61,84 +61,6 @@ DEFAULT_ANGLES = (-150.0, -120.0, -90.0, -60.0, -30.0, 30.0, 60.0, 90.0, 120.0, 
 #: candidate shifts of a free part, in pixels of a 128 px canvas: 8 directions at 3 distances
 DEFAULT_SHIFTS = tuple((r * np.cos(a), r * np.sin(a)) for r in (6.0, 12.0, 24.0)
                        for a in np.deg2rad(np.arange(0, 360, 45)))
-
-
-@dataclass(frozen=True)
-class KinematicTree:
-    """The parts as a tree hung from the joints.
-
-    Attributes:
-        root: index of the root part (most joints; ties broken by vertex count).
-        order: (K,) every part index: each tree root first and its parts breadth first, the
-            main tree (``root``'s) first.
-        parent: dict part -> parent part (None for a root).
-        pivot: dict part -> vertex index of its hinge with its parent (a vertex of the part).
-        moves: dict part -> (V,) bool, the vertices of the part and of every part below it.
-        roots: the roots, ``root`` first, then the free parts (parts no joint reaches from
-            ``root``, larger first), each with its own tree.
-    """
-
-    root: int
-    order: tuple[int, ...]
-    parent: dict
-    pivot: dict
-    moves: dict
-    roots: tuple[int, ...] = ()
-
-    @property
-    def limbs(self) -> tuple[int, ...]:
-        """The parts with a parent (hinged), in ``order``."""
-        return tuple(k for k in self.order if self.parent.get(k) is not None)
-
-    @property
-    def free(self) -> tuple[int, ...]:
-        """The roots other than ``root``: parts that float free of the main tree."""
-        return tuple(self.roots[1:])
-
-
-def kinematic_tree(puppet, joints: np.ndarray | None = None) -> KinematicTree:
-    """Build the tree of parts from the puppet's joints (pairs of vertices of two parts).
-
-    ``joints``: (J, 2) the joints to use instead of the puppet's (a run that released some,
-    :mod:`neuralpuppet.deform.joints`)."""
-    part = np.asarray(puppet.vertex_part)
-    K = len(puppet.part_names)
-    adj: dict[int, dict[int, int]] = {k: {} for k in range(K)}  # a -> {b: vertex of b at the hinge a-b}
-    for p, q in np.asarray(puppet.joints if joints is None else joints).reshape(-1, 2):
-        a, b = int(part[p]), int(part[q])
-        adj[a].setdefault(b, int(q))
-        adj[b].setdefault(a, int(p))
-    counts = np.bincount(part, minlength=K)
-    ranked = sorted(range(K), key=lambda k: (-len(adj[k]), -counts[k]))
-    parent: dict[int, int | None] = {}
-    pivot: dict[int, int] = {}
-    order: list[int] = []
-    roots: list[int] = []
-    for r in ranked:  # the main tree, then one tree per part no joint reaches
-        if r in parent or counts[r] == 0:
-            continue
-        roots.append(r)
-        parent[r] = None
-        i = len(order)
-        order.append(r)
-        while i < len(order):
-            a = order[i]
-            i += 1
-            for b in sorted(adj[a]):
-                if b not in parent:
-                    parent[b], pivot[b] = a, adj[a][b]
-                    order.append(b)
-    root = roots[0]
-    children = {k: [c for c in order if parent.get(c) == k] for k in order}
-
-    def below(k: int) -> list[int]:
-        out = [k]
-        for c in children[k]:
-            out += below(c)
-        return out
-
-    moves = {k: np.isin(part, below(k)) for k in order}
-    return KinematicTree(root, tuple(order), parent, pivot, moves, tuple(roots))
 
 
 def search_moves(tree: KinematicTree, vertex_part: np.ndarray, angles=DEFAULT_ANGLES, shifts=DEFAULT_SHIFTS,

@@ -34,6 +34,7 @@ from neuralpuppet.deform.losses import (
 from neuralpuppet.deform.model import DeformationNetwork, DeformConfig
 from neuralpuppet.errors import CheckpointError, InputError
 from neuralpuppet.puppet.model import Puppet, load_puppet
+from neuralpuppet.puppet.skeleton import KinematicTree, kinematic_tree, look_alike_pairs
 from neuralpuppet.render.renderer import PuppetRenderer
 from neuralpuppet.utils import run_folder
 
@@ -148,20 +149,17 @@ class DeformationModel:
     def canvas_size(self) -> int:
         return self.model_config.canvas_size
 
-    def kinematic_tree(self):
-        """The parts as a tree hung from the joints the run keeps (built once)."""
+    def kinematic_tree(self) -> KinematicTree:
+        """The parts as a tree hung from the joints the run keeps
+        (:func:`~neuralpuppet.puppet.skeleton.kinematic_tree`, built once)."""
         if self._tree is None:
-            from neuralpuppet.deform.search import kinematic_tree
-
             self._tree = kinematic_tree(self.puppet, self.joints.cpu().numpy())
         return self._tree
 
     def look_alike_pairs(self) -> list:
-        """The puppet's look-alike parts under the run's tree (:func:`~neuralpuppet.deform.twins.look_alike_pairs`),
+        """The puppet's look-alike parts under the run's tree (:func:`~neuralpuppet.puppet.skeleton.look_alike_pairs`),
         found once: every search of a training run and every test-time fit asks for them."""
         if self._pairs is None:
-            from neuralpuppet.deform.twins import look_alike_pairs
-
             self._pairs = look_alike_pairs(self.puppet, self.kinematic_tree())
         return self._pairs
 

@@ -39,6 +39,7 @@ from neuralpuppet.geometry.triangulate import BACKENDS, TriMesh, triangulate_pol
 from neuralpuppet.puppet.atlas import pack_atlas, vertex_uvs
 from neuralpuppet.puppet.inpaint import fill_hidden
 from neuralpuppet.puppet.model import Puppet
+from neuralpuppet.puppet.skeleton import hang_parts
 from neuralpuppet.puppet.sources import PartSource, check_puppet_size, from_arrays
 from neuralpuppet.utils.io import read_json
 
@@ -585,39 +586,20 @@ def kinematic_parents(overlaps, masks: list[np.ndarray]) -> dict[int, tuple[int,
     """The kinematic tree among overlapping parts: per part hung from another, ``(parent,
     overlap)`` (the overlap it hinges by, as in ``overlaps``); roots are absent.
 
-    One tree per connected group of parts, rooted at its part with the most overlapping
-    neighbours (ties: the larger part); breadth first, so each part hinges to a part one
-    hinge nearer the root (ties in hinge count: the larger overlap).
+    The skeleton's tree rule (:func:`~neuralpuppet.puppet.skeleton.hang_parts`) over the
+    overlaps: one tree per connected group of parts, rooted at its part with the most
+    overlapping neighbours (ties: the larger part); breadth first, so each part hinges to a part
+    one hinge nearer the root (ties in hinge count: the larger overlap).
 
     Args:
         overlaps: (a, b, (2,) centroid, overlap pixels) of each overlapping pair.
         masks: the parts' masks (their areas break ties for the root).
     """
-    K = len(masks)
-    adj: dict[int, dict[int, tuple]] = {k: {} for k in range(K)}
+    adj: list[dict[int, tuple[float, tuple]]] = [{} for _ in masks]
     for a, b, p, n in overlaps:
-        adj[a][b] = adj[b][a] = (a, b, p, n)
-    area = [int(m.sum()) for m in masks]
-    parents: dict[int, tuple[int, tuple]] = {}
-    seen: set[int] = set()
-    for root in sorted(range(K), key=lambda k: (-len(adj[k]), -area[k])):
-        if root in seen:
-            continue
-        seen.add(root)
-        frontier = [root]
-        while frontier:
-            nxt: dict[int, tuple[int, tuple]] = {}
-            for u in frontier:
-                for v, e in adj[u].items():
-                    if v in seen:
-                        continue
-                    if v not in nxt or e[3] > nxt[v][1][3]:
-                        nxt[v] = (u, e)
-            for v in sorted(nxt):
-                seen.add(v)
-                parents[v] = nxt[v]
-            frontier = sorted(nxt)
-    return parents
+        adj[a][b] = adj[b][a] = (n, (a, b, p, n))
+    order, parent, via, _ = hang_parts(adj, [int(m.sum()) for m in masks])
+    return {v: (parent[v], via[v]) for v in order if parent[v] is not None}
 
 
 def kinematic_joints(overlaps, masks: list[np.ndarray]):

@@ -199,7 +199,7 @@ def part_meshes(puppet, bone_of_part: list[int]) -> tuple[PartMesh, ...]:
 
 
 def skeleton(puppet, tree, rest: np.ndarray) -> tuple[tuple[Bone, ...], list[int]]:
-    """Bones from a kinematic tree (:func:`~neuralpuppet.deform.search.kinematic_tree`).
+    """Bones from a kinematic tree (:func:`~neuralpuppet.puppet.skeleton.kinematic_tree`).
 
     Args:
         tree: its ``order`` (parts, parents first), ``parent`` (part -> part or None) and
