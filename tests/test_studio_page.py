@@ -281,7 +281,6 @@ def test_unsaved_template_edits_ask_before_they_are_lost(driver, server):
 
 
 # ---- 10: a rebuild after training says what the run keeps ----------------------------------------
-@pytest.mark.xfail(strict=True, reason='issue 32 bug 10: not fixed yet')
 def test_a_rebuild_after_training_asks_and_says_the_run_keeps_its_puppet(driver, server):
     d = driver
     _project(server, "trained")

@@ -477,12 +477,29 @@ class Studio:
         info = describe(puppet)
         built = p.doc.get("build") or {}
         info["warnings"] = sorted(set(built.get("warnings", [])) | set(info.get("warnings", [])))
+        stale = self.run_puppet_note(p)
+        if stale:
+            info["warnings"].append(stale)
         joints_file = p.template / "joints.json"
         return {"info": info, "mesh": {"vertices": np.round(puppet.vertices, 2).tolist(),
                                        "faces": np.asarray(puppet.faces).tolist(),
                                        "vertex_part": np.asarray(puppet.vertex_part).tolist()},
                 "joints_file": read_json(joints_file) if joints_file.is_file() else None,
                 "target_vertices": built.get("target_vertices")}
+
+    def run_puppet_note(self, p: Project) -> str | None:
+        """A note when the project's trained run holds another puppet than the built one (it was
+        rebuilt after training): the run and its posing page keep the one they were trained on."""
+        from neuralpuppet.puppet.model import load_puppet
+
+        run_puppet = p.run_dir / run_folder.PUPPET_DIR
+        if not is_run(p.run_dir) or not (run_puppet / "puppet.json").is_file():
+            return None
+        if read_json(run_puppet / "puppet.json") == read_json(p.puppet_dir / "puppet.json"):
+            return None
+        old = load_puppet(run_puppet)
+        return (f"The trained run keeps the puppet it was trained on ({len(old.part_names)} parts: "
+                f"{', '.join(old.part_names)}), and so does its posing page: Start over in step 3 to train this one.")
 
     @staticmethod
     def modal(source) -> bool:

@@ -58,7 +58,12 @@ $("home").onclick = (ev) => {
 };
 
 // ---- one project ----------------------------------------------------------------------------
+// opening a project is one wait (the progress note stays up until its layers and puppet are shown)
 async function openProject(name) {
+  startBusy("opening the project…");
+  try { await showProject(name); } finally { endBusy(); }
+}
+async function showProject(name) {
   const doc = await api("GET", `api/projects/${enc(name)}`, undefined, {label: "opening…"});
   state.project = doc;
   history.replaceState(null, "", `?project=${enc(name)}`);
@@ -398,6 +403,8 @@ $("import-upload").onchange = async (ev) => {
 };
 async function saveAndBuild(joints) {
   if (!state.parts.length) { showError("paint at least one part first"); return; }
+  if (state.project.has_run && !confirm("This project has a trained run. A new build changes the puppet, but the run and " +
+      "its posing page keep the puppet they were trained on until you Start over in step 3. Build anyway?")) return;
   await api("POST", P("/template"), {parts: state.parts.map((p) => ({name: p.name, mask: maskDataURL(p)}))}, {label: "saving the template…"});
   state.dirty = false;
   const tv = Number($("target-vertices").value) || null;
@@ -411,7 +418,7 @@ function showBuilt(r) {
   if (r.target_vertices) $("target-vertices").value = String(r.target_vertices);
   showPuppetInfo(); redrawPaint();
 }
-$("build").onclick = () => saveAndBuild(null).catch(() => {});
+onPress("build", () => saveAndBuild(null));
 function showPuppetInfo() {
   const i = state.puppet.info;
   $("puppet-info").innerHTML = "";
