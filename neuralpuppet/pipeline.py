@@ -118,6 +118,22 @@ class Pipeline:
         images, masks = to_tensor(fs, device=self.model.device)
         return RunFrames(fs, images, masks, np.asarray(manifest.train, np.int64))
 
+    def explanation_limit(self) -> tuple[float, str | None]:
+        """The run's limit for flagging frames its puppet cannot explain
+        (:func:`~neuralpuppet.deform.explained.training_limit`), computed once; and a note when
+        the training frames cannot be read, so that the absolute limit alone is used."""
+        from neuralpuppet.deform.explained import flag_limit, training_limit
+        from neuralpuppet.errors import InputError
+
+        if getattr(self, "_limit", None) is None:
+            try:
+                rf = self.run_frames()
+                self._limit = (training_limit(self.model, rf.images, rf.masks, rf.train), None)
+            except InputError as e:
+                self._limit = (flag_limit(None), f"the run's training frames cannot be read ({e}); frames are "
+                               "flagged by the absolute limit alone")
+        return self._limit
+
     def fit(self, images: torch.Tensor, masks: torch.Tensor | None = None,
             settings: FitSettings | None = None) -> FitResult:
         """The puppet fitted to (B, 3, S, S) frames: vertices and latent codes (``settings``:

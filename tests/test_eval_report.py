@@ -83,6 +83,53 @@ def test_results_json_tables(report, trained):
     assert tf["pck_005"] == corr["sets"]["template"]["reference"]["ours"]["pck@0.05"]
 
 
+def test_frames_the_puppet_cannot_explain(report):
+    """Every test frame gets its unexplained share and flag; the PCK over flagged and unflagged
+    frames recombines into the whole table; the report lists them and shows them."""
+    r = json.loads((report / "results.json").read_text())
+    ex = r["explained"]
+    assert list(ex["frames"]) == r["test_frames"]
+    assert 0.2 <= ex["limit"] <= 0.5
+    for name, rec in ex["frames"].items():
+        assert 0.0 <= rec["unexplained"] <= 1.0 and 0.0 <= rec["coverage_iou"] <= 1.0
+        assert rec["flagged"] == (rec["unexplained"] > ex["limit"]) and (name in ex["flagged"]) == rec["flagged"]
+    md = (report / "report.md").read_text()
+    assert "### Frames the puppet cannot explain" in md and (report / "sheet_unexplained.png").is_file()
+    assert f"{len(ex['flagged'])} of {len(r['test_frames'])} test frames flagged" in md
+    tmpl = r["correspondence"]["sets"]["template"]
+    assert ("by_flag" in tmpl) == bool(ex["flagged"])
+
+
+def test_pck_over_flagged_and_unflagged_frames():
+    """Reference -> frame groups split by their frame's flag, pairs by either frame's, and the
+    two sides recombine into the whole."""
+    from neuralpuppet.eval import correspondence as C
+    from neuralpuppet.eval.evaluate import _pck_by_flag
+
+    rng = np.random.default_rng(0)
+    n, P, L = 5, 6, 100.0
+    truth = rng.uniform(0, 100, (n, P, 2))
+    template = rng.uniform(0, 100, (P, 2))
+    rsets = [C.FramePoints(f, np.arange(P), template, np.zeros(P, np.int64), truth[f]) for f in range(n)]
+    pairs = C.select_pairs(n)
+    psets = [C.PairPoints(a, b, np.arange(P), truth[a], truth[b]) for a, b in pairs]
+    noise = {f: rng.normal(0, 2 + 4 * f, (P, 2)) for f in range(n)}  # frame f: error grows with f
+    ref = {"ours": lambda s: s.truth + noise[s.frame]}
+    pair = {"ours": lambda a, b, p: truth[b] + noise[b]}
+    flagged = np.array([False, False, True, False, True])
+    by = _pck_by_flag(rsets, psets, ref, pair, L, flagged, True)
+    assert by["unflagged"]["frames"] == 3 and by["flagged"]["frames"] == 2
+    u, f = by["unflagged"]["pairs"]["ours"], by["flagged"]["pairs"]["ours"]
+    assert u["groups"] == 3 * 2 and f["groups"] == len(pairs) - 6  # both of 0, 1, 3; else any flagged
+    whole = C.pair_pck(psets, pair["ours"], L)
+    for a in (0.1, 0.05, 0.025):
+        k = f"pck@{a:g}"
+        assert (u["groups"] * u[k] + f["groups"] * f[k]) / whole["groups"] == pytest.approx(whole[k])
+    ru = by["unflagged"]["reference"]["ours"]
+    expect = np.mean([np.mean(np.linalg.norm(noise[i], axis=-1) <= 0.05 * L) for i in (0, 1, 3)])
+    assert ru["pck@0.05"] == pytest.approx(expect)
+
+
 def test_identity_rows_agree_with_the_rig_computed_directly(report, trained):
     """The no-motion row, recomputed here from the synth ground truth's affine maps and label maps."""
     from neuralpuppet.data.synth import load_ground_truth

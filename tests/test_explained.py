@@ -86,8 +86,10 @@ def test_flag_limit():
     assert X.flag_limit(None) == X.ABSOLUTE_LIMIT
     assert X.flag_limit(np.zeros(0)) == X.ABSOLUTE_LIMIT
     assert X.flag_limit(np.full(10, 0.01)) == X.ABSOLUTE_LIMIT  # a puppet that explains its frames
-    worse = np.linspace(0.1, 0.3, 11)  # one that never explains more than most of a frame
+    worse = np.linspace(0.05, 0.2, 11)  # one that explains less of its frames
     assert X.flag_limit(worse) == pytest.approx(X.RELATIVE_LIMIT * np.percentile(worse, 90))
+    assert X.ABSOLUTE_LIMIT < X.flag_limit(worse) < X.UPPER_LIMIT
+    assert X.flag_limit(np.full(10, 0.9)) == X.UPPER_LIMIT  # an untrained network: half unexplained is flagged
 
 
 def test_puppet_explains_its_own_poses_not_a_flip(free_hand_model, one_thread):
@@ -124,5 +126,34 @@ def test_training_limit_of_a_run(tiny_model, tiny_run, one_thread):
     man = read_manifest(tiny_run["dir"])
     images, masks = to_tensor(man.load_frames())
     limit = X.training_limit(tiny_model, images, masks, man.train)
-    assert limit >= X.ABSOLUTE_LIMIT
+    assert X.ABSOLUTE_LIMIT <= limit <= X.UPPER_LIMIT
     assert X.training_limit(tiny_model, images, masks, np.zeros(0, np.int64)) == X.ABSOLUTE_LIMIT
+
+
+def test_fit_reports_the_frames_it_cannot_explain(tiny_run, tmp_path, capsys, one_thread):
+    """`fit` writes each frame's figures in fit.json and warns, in one line, about a frame that
+    shows a figure the puppet does not have (a disc of a colour the puppet lacks)."""
+    import json
+
+    from PIL import Image
+
+    from neuralpuppet.cli import main
+
+    frame = sorted(tiny_run["frames"].glob("*.png"))[0]
+    img = np.asarray(Image.open(frame).convert("RGBA")).copy()
+    H, W = img.shape[:2]
+    yy, xx = np.mgrid[:H, :W]
+    disc = np.zeros_like(img)
+    disc[(yy - H / 2) ** 2 + (xx - W / 2) ** 2 < (0.3 * H) ** 2] = (20, 200, 230, 255)
+    odd = tmp_path / "odd.png"
+    Image.fromarray(disc).save(odd)
+    capsys.readouterr()
+    assert main(["fit", str(tiny_run["dir"]), str(frame), str(odd), "--out", str(tmp_path / "fit"),
+                 "--fit-mode", "none"]) == 0
+    err = capsys.readouterr().err
+    recs = json.loads((tmp_path / "fit" / "fit.json").read_text())["frames"]
+    a, b = recs[0]["explained"], recs[1]["explained"]
+    assert b["flagged"] and b["unexplained"] > 0.9 and a["unexplained"] < b["unexplained"]
+    assert a["flag_limit"] == b["flag_limit"] and X.ABSOLUTE_LIMIT <= a["flag_limit"] <= X.UPPER_LIMIT
+    warns = [ln for ln in err.splitlines() if "cannot explain" in ln]
+    assert len(warns) == 1 + a["flagged"] and "odd.png" in warns[-1] and "Traceback" not in err

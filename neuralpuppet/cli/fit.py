@@ -67,6 +67,7 @@ def run(args) -> int:
     from neuralpuppet.apps.images import load_run_image
     from neuralpuppet.utils.images import contact_sheet
     from neuralpuppet.data.frames import FrameWarning, load_frames, to_tensor
+    from neuralpuppet.deform.explained import explain_fits
     from neuralpuppet.deform.preview import fit_panels
     from neuralpuppet.utils.images import to_uint8
     from neuralpuppet.pipeline import Pipeline
@@ -85,6 +86,9 @@ def run(args) -> int:
     bg255 = tuple(int(round(c * 255)) for c in model.background)
     for path in args.images:  # an image with nothing to fit: one line, before anything is written
         load_run_image(model, path)
+    limit, limit_note = pipe.explanation_limit()
+    if limit_note:
+        print(f"note: {limit_note}", file=sys.stderr)
     records, tiles, labels = [], [], []
     for i, path in enumerate(args.images):
         with warnings.catch_warnings():
@@ -101,6 +105,11 @@ def run(args) -> int:
         x, m = to_tensor(frames, device=model.device)
         out = pipe(x, m, fit=fit)
         verts = out.vertices
+        explained = explain_fits(model, verts, x, m, limit).record(0)
+        if explained["flagged"]:
+            print(f"warning: {path}: the puppet cannot explain this frame ({100 * explained['unexplained']:.0f} % of "
+                  f"the figure unexplained, more than the run's {100 * limit:.0f} %): a view, a turn or a drawing the "
+                  "puppet does not have; its pose is a guess", file=sys.stderr)
         with torch.no_grad():
             rgba = model.renderer(verts, S, background=None).rgba
         name = _safe_name(path, i)
@@ -111,7 +120,7 @@ def run(args) -> int:
         row = fit_panels(model, x, verts)[0]
         write_image(args.out / f"{name}_overlay.png", row[2])
         tiles += row
-        labels += [f"{path.name}", "rendered", "wireframe"]
+        labels += [f"{path.name}", "rendered" + (" NOT EXPLAINED" if explained["flagged"] else ""), "wireframe"]
         if out.generated is not None:
             gen = to_uint8(out.generated)[0]
             write_image(args.out / f"{name}_generated.png", gen)
@@ -122,6 +131,7 @@ def run(args) -> int:
             "vertices_image_px": transform.to_original(px).round(4).tolist(),
             "canvas_size": S,
             "transform": transform.to_dict(),
+            "explained": explained,
         })
     write_json(args.out / "fit.json", {"run": str(args.run), "refine_steps": fit.steps, "refine": fit.refine,
                                        "frames": records})

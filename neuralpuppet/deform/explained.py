@@ -15,11 +15,12 @@ fraction is the share of the union that is not explained: 0 for a perfect fit, 1
 rendering and the frame share nothing. Scaling and translating the character does not change it.
 
 The flag. A frame is flagged when its unexplained fraction exceeds
-``max(ABSOLUTE_LIMIT, RELATIVE_LIMIT x the 90th percentile of the training frames')``, the
-training frames being fitted by the network alone: a puppet that explains its own training
-frames well flags what it explains worse than a fifth; a puppet that never explains more than
-most of a frame (a cut-out with lighting the atlas lacks) flags only what is far worse than
-that. ``benchmarks/real.py`` reports the flagged frames and the PCK over flagged and unflagged
+``RELATIVE_LIMIT x the 90th percentile of the training frames'``, clipped to
+``[ABSOLUTE_LIMIT, UPPER_LIMIT]``, the training frames being fitted by the network alone: a
+puppet that explains its own training frames well flags what it explains worse than a fifth; a
+puppet that explains less of its frames (a cut-out with lighting the atlas lacks) flags only
+what is far worse than that, and a frame with more than half of its figure unexplained is
+flagged whatever the training frames say. ``benchmarks/real.py`` reports the flagged frames and the PCK over flagged and unflagged
 frames.
 """
 
@@ -42,6 +43,9 @@ ABSOLUTE_LIMIT = 0.2
 
 RELATIVE_LIMIT = 2.0
 """... and one with more than this multiple of the training frames' 90th percentile."""
+
+UPPER_LIMIT = 0.5
+"""... and one with more than this fraction unexplained, whatever the training frames say."""
 
 BASELINE_FRAMES = 64
 """At most this many training frames (evenly spaced) set a run's flag limit."""
@@ -118,7 +122,8 @@ def flag_limit(train_unexplained: np.ndarray | None) -> float:
     limit alone, for a run whose training frames cannot be read)."""
     if train_unexplained is None or len(train_unexplained) == 0:
         return ABSOLUTE_LIMIT
-    return float(max(ABSOLUTE_LIMIT, RELATIVE_LIMIT * np.percentile(np.asarray(train_unexplained, float), 90)))
+    rel = RELATIVE_LIMIT * np.percentile(np.asarray(train_unexplained, float), 90)
+    return float(min(UPPER_LIMIT, max(ABSOLUTE_LIMIT, rel)))
 
 
 @torch.no_grad()

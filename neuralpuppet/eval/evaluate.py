@@ -158,6 +158,8 @@ class Evaluation:
     in_frame: list | None = field(default=None, repr=False)
     #: (faces (F, 3), vertex_part (V,), joints (J, 2)) of the puppet, to draw the fits
     mesh: tuple | None = field(default=None, repr=False)
+    #: (n, S, S) bool, the pixels of each test frame that ours' fit leaves unexplained
+    unexplained: np.ndarray | None = field(default=None, repr=False)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -440,6 +442,11 @@ def evaluate_run(run_dir: str | Path, frames: str | Path | None = None, ground_t
                     for i in range(0, len(rend), 16)])
     _log(f"ours: fitted {len(test)} test frames in {timing['ours_s']:.1f} s "
          f"({st.fit.describe()})", progress)
+    explanation = _explain(model, verts, x, m, images, masks, train)
+    if explanation.flagged.any():
+        _log(f"explained: {int(explanation.flagged.sum())} of {len(test)} test frames flagged as not explained by the "
+             f"puppet (more than {100 * explanation.limit:.0f} % of the figure unexplained): "
+             + ", ".join(names[i] for i in np.nonzero(explanation.flagged)[0]), progress)
     in_frame, in_frame_note = None, None
     if "wild" in cfg:
         in_frame, in_frame_note = _composite_in_frames(run_dir, cfg["wild"], model, verts, test, st.sheet_frames)
@@ -482,7 +489,7 @@ def evaluate_run(run_dir: str | Path, frames: str | Path | None = None, ground_t
     if truth_src is not None:
         vpx = {k: v.detach().cpu().numpy().astype(np.float64) * S for k, (_, v) in fits.items()}
         corr = _correspondences(truth_src, manifest, fs, model, test, names, truth, ref_img, vpx, dae_model, st,
-                                timing, progress)
+                                timing, progress, flagged=explanation.flagged)
         template_fit = _template_fit(corr, fit_masks, fs.masks[test], "ours")
         if "ours_net" in fits:
             template_fit["net"] = _template_fit(corr, fit_masks, fs.masks[test], "ours_net")
@@ -516,6 +523,7 @@ def evaluate_run(run_dir: str | Path, frames: str | Path | None = None, ground_t
         "correspondence": corr,
         "template_fit": template_fit,
         "summary": _summary(table1, corr),
+        "explained": _explained_record(explanation, names),
         "worst_frames": [{"frame": names[i], "l2": float(per_frame[ours_key]["l2"][i]), "method": ours_key}
                          for i in worst],
         "baselines": {"flow": {"methods": list(st.flow_methods),
@@ -531,7 +539,7 @@ def evaluate_run(run_dir: str | Path, frames: str | Path | None = None, ground_t
     }
     pup = model.puppet
     return Evaluation(_clean(results), truth, recon, names, fits=vpx_of(fits, S), in_frame=in_frame,
-                      mesh=(pup.faces, pup.vertex_part, pup.joints))
+                      mesh=(pup.faces, pup.vertex_part, pup.joints), unexplained=explanation.unexplained_map)
 
 
 def vpx_of(fits: dict, S: int) -> np.ndarray:
@@ -557,7 +565,7 @@ def _run_history(run_dir: Path) -> list[dict]:
 
 
 def _correspondences(truth_src, manifest, fs, model: DeformationModel, test, names, truth, ref_img, vpx, dae_model, st, timing,
-                     progress) -> dict:
+                     progress, flagged: np.ndarray | None = None) -> dict:
     from neuralpuppet.geometry.locate import correspond
     from neuralpuppet.eval.baselines import flow as flowlib
     from neuralpuppet.geometry.locate import carry_points
@@ -616,6 +624,8 @@ def _correspondences(truth_src, manifest, fs, model: DeformationModel, test, nam
                 row["reference"][key] = C.reference_pck(rsets, ref_carriers[key], L)
             if key in pair_carriers:
                 row["pairs"][key] = C.pair_pck(psets, pair_carriers[key], L)
+        if flagged is not None and flagged.any():
+            row["by_flag"] = _pck_by_flag(rsets, psets, ref_carriers, pair_carriers, L, flagged, face is not None)
         out_sets["template" if name.startswith("template") else "keypoints" if "keypoint" in name else name] = row
     return {"L": lengths, "L_used": "character",
             "L_definition": ("L = the longer side of the union bounding box of the character's masks over all the "
@@ -625,6 +635,44 @@ def _correspondences(truth_src, manifest, fs, model: DeformationModel, test, nam
             "alphas": list(C.ALPHAS), "pairs": len(pairs), "pair_seed": st.pair_seed,
             "methods": {k: v for k, v in CORR_LABELS.items()}, "sets": out_sets, "notes": notes,
             "truth": truth_src.kind}
+
+
+def _explain(model: DeformationModel, verts, x, m, images, masks, train):
+    """How well ours' fits explain the test frames, flagged against the run's training frames
+    (:mod:`neuralpuppet.deform.explained`)."""
+    from neuralpuppet.deform.explained import explain_fits, training_limit
+
+    return explain_fits(model, verts, x, m, training_limit(model, images, masks, train))
+
+
+def _explained_record(explanation, names: list[str]) -> dict:
+    """The evaluation's ``explained`` entry: the limit, the flagged frames, each frame's figures."""
+    from neuralpuppet.deform.explained import ABSOLUTE_LIMIT, RELATIVE_LIMIT, UPPER_LIMIT
+
+    return {"limit": float(explanation.limit),
+            "rule": (f"a frame is flagged when more of its figure is unexplained by the fitted rendering than "
+                     f"{RELATIVE_LIMIT:g} x the 90th percentile of the training frames', clipped to "
+                     f"[{ABSOLUTE_LIMIT:g}, {UPPER_LIMIT:g}]"),
+            "flagged": [names[i] for i in np.nonzero(explanation.flagged)[0]],
+            "frames": {n: explanation.record(i) for i, n in enumerate(names)}}
+
+
+def _pck_by_flag(rsets, psets, ref_carriers, pair_carriers, L, flagged: np.ndarray, has_template: bool) -> dict:
+    """PCK over the unflagged and the flagged frames (pairs: both frames unflagged, or either
+    flagged), for every method, so that flagged frames can be told apart from the rest."""
+    out = {}
+    for side in ("unflagged", "flagged"):
+        want = side == "flagged"
+        rs = [s for s in rsets if bool(flagged[s.frame]) == want]
+        ps = [q for q in psets if bool(flagged[q.a] or flagged[q.b]) == want]
+        row = {"frames": int((flagged == want).sum()), "reference": {}, "pairs": {}}
+        for key in CORR_LABELS:
+            if key in ref_carriers and rs and not (key.startswith("ours") and not has_template):
+                row["reference"][key] = C.reference_pck(rs, ref_carriers[key], L)
+            if key in pair_carriers and ps:
+                row["pairs"][key] = C.pair_pck(ps, pair_carriers[key], L)
+        out[side] = row
+    return out
 
 
 def _template_fit(corr: dict, fit_masks: dict, true_masks: np.ndarray, key: str) -> dict:

@@ -80,6 +80,8 @@ def report_images(ev: Evaluation) -> dict[str, tuple[str, np.ndarray]]:
         labels += [w["frame"], f"ours {w['l2']:.0f}", "|difference|"]
     out["sheet_worst.png"] = (f"The five test frames ours ({ours}) reconstructs worst: input, ours, "
                               "absolute difference (dark = large).", contact_sheet(tiles, columns=3, labels=labels))
+    if ev.unexplained is not None and ev.results.get("explained"):
+        out["sheet_unexplained.png"] = _unexplained_sheet(ev, ours)
     if ev.in_frame:
         tiles, labels = [], []
         for name, orig, comp in ev.in_frame:
@@ -88,6 +90,26 @@ def report_images(ev: Evaluation) -> dict[str, tuple[str, np.ndarray]]:
         out["sheet_in_frame.png"] = ("In the wild: test frames of the original footage and ours rendered back into "
                                      "them through each crop's transform.", contact_sheet(tiles, columns=2, labels=labels))
     return out
+
+
+def _unexplained_sheet(ev: Evaluation, ours: str, k: int = 5) -> tuple[str, np.ndarray]:
+    """The k test frames the fitted puppet explains least: input, ours, and the unexplained
+    pixels in red over the input."""
+    from neuralpuppet.utils.images import contact_sheet
+
+    frames = ev.results["explained"]["frames"]
+    order = sorted(range(len(ev.names)), key=lambda i: -frames[ev.names[i]]["unexplained"])[:k]
+    tiles, labels = [], []
+    for i in order:
+        rec = frames[ev.names[i]]
+        marked = ev.truth[i].copy()
+        marked[ev.unexplained[i]] = (marked[ev.unexplained[i]] // 3 + np.array([170, 0, 0])).astype(np.uint8)
+        tiles += [_upscale(ev.truth[i]), _upscale(ev.recon[ours][i]), _upscale(marked)]
+        labels += [ev.names[i], f"ours{' FLAGGED' if rec['flagged'] else ''}",
+                   f"unexplained {100 * rec['unexplained']:.0f}%"]
+    return (f"The {len(order)} test frames the fitted puppet explains least: input, ours ({ours}), and the pixels "
+            "it leaves unexplained (red). FLAGGED: more of the figure unexplained than the run's limit "
+            f"({100 * ev.results['explained']['limit']:.0f} %).", contact_sheet(tiles, columns=3, labels=labels))
 
 
 def _png_bytes(img: np.ndarray) -> bytes:
@@ -159,7 +181,38 @@ def markdown_tables(results: dict) -> str:
                   f"- between test pairs: {_pct(tf.get('pair_pck_01'))} / {_pct(tf.get('pair_pck_005'))} / "
                   f"{_pct(tf.get('pair_pck_0025'))} %",
                   f"- coverage IoU {tf.get('iou', float('nan')):.3f}", ""]
+    lines += _explained_md(results)
     return "\n".join(lines)
+
+
+def _explained_md(results: dict) -> list[str]:
+    """The frames the puppet cannot explain: how many, which, and PCK over flagged and
+    unflagged frames."""
+    ex = results.get("explained")
+    if not ex:
+        return []
+    frames = ex["frames"]
+    worst = sorted(frames, key=lambda n: -frames[n]["unexplained"])
+    lines = ["### Frames the puppet cannot explain", "",
+             f"{len(ex['flagged'])} of {len(frames)} test frames flagged: {ex['rule']} "
+             f"(this run: {100 * ex['limit']:.1f} %)" + (": " + ", ".join(ex["flagged"]) if ex["flagged"] else "") + ".",
+             "", "Least explained: " + ", ".join(f"{n} {100 * frames[n]['unexplained']:.1f} %" for n in worst[:5]) + ".",
+             ""]
+    corr = results.get("correspondence") or {}
+    for row in corr.get("sets", {}).values():
+        by = row.get("by_flag")
+        if not by:
+            continue
+        lines += [f"PCK@0.05 over unflagged / flagged frames, {row['label']}:", "",
+                  "| Method | ref -> frame unflagged | flagged | pairs unflagged | any flagged |",
+                  "|---|---:|---:|---:|---:|"]
+        keys = [k for k in CORR_LABELS if any(k in by[s][part] for s in by for part in ("reference", "pairs"))]
+        for k in keys:
+            cells = [_pct(by[s][part].get(k, {}).get("pck@0.05")) for part in ("reference", "pairs")
+                     for s in ("unflagged", "flagged")]
+            lines.append(f"| {CORR_LABELS.get(k, k)} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
 
 
 def _notes(results: dict) -> list[str]:
