@@ -586,19 +586,19 @@ def test_other_limb_counts_need_no_code_change(tmp_path):
 
 
 def test_several_clips_share_one_canvas_and_parts(synth, tmp_path):
-    """Two clips in one folder: one canvas, frames named by clip, and train --test-frames can
-    hold out the second clip by pattern."""
+    """Two clips in one folder, --frames per clip: one canvas, frames named by clip, and train
+    --test-frames can hold out the second clip by pattern."""
     from neuralpuppet.data.split import select_frames
 
     bvh2 = write_bvh(tmp_path / "other.bvh", frames=9, seed=5)
     out = tmp_path / "two"
     assert main(["synth", "--drawing", str(synth["char"]), "--bvh", str(synth["bvh"]), "--bvh", str(bvh2),
                  "--retarget", str(synth["retarget"]), "--motion", str(synth["motion"]), "--motion", str(synth["motion"]),
-                 "--frames", "2", "--out", str(out)]) == 0
+                 "--frames", "2", "--frames", "3", "--out", str(out)]) == 0
     gt = json.loads((out / "ground_truth.json").read_text())
     names = [f["file"] for f in gt["frames"]]
-    assert names == ["rest_000.png", "clip_000.png", "clip_001.png", "other_000.png", "other_001.png"]
-    assert list(select_frames(names, "other_*")) == [3, 4]
+    assert names == ["rest_000.png", "clip_000.png", "clip_001.png", "other_000.png", "other_001.png", "other_002.png"]
+    assert list(select_frames(names, "other_*")) == [3, 4, 5]
     assert len(gt["clips"]) == 2
 
 
@@ -608,5 +608,8 @@ def test_cli_parser_flags():
 
     args = build_parser().parse_args(["synth", "--drawing", "d", "--bvh", "a.bvh", "--bvh", "b.bvh",
                                       "--retarget", "r.yaml", "--out", "o"])
-    assert args.bvh == ["a.bvh", "b.bvh"] and args.retarget == ["r.yaml"] and args.frames is None
-    assert args.max_size == 512 and args.motion is None
+    assert args.bvh == ["a.bvh", "b.bvh"] and args.retarget == ["r.yaml"] and args.frames_given is None
+    assert args.max_size == 512 and args.motion is None and args.frames == 64  # the procedural default
+    args = build_parser().parse_args(["synth", "--drawing", "d", "--bvh", "a.bvh", "--frames", "4", "--bvh", "b.bvh",
+                                      "--frames", "2", "--retarget", "r.yaml", "--out", "o"])
+    assert args.frames_given == [4, 2]

@@ -10,6 +10,16 @@ from neuralpuppet.cli.options import say
 from neuralpuppet.data.synth import BACKGROUNDS, EFFECTS
 
 
+class _FramesAction(argparse.Action):
+    """``--frames N``: the procedural count (``args.frames``), and every value given, in order
+    (``args.frames_given``, None when the flag is absent), for the clips of ``--drawing``."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        setattr(namespace, "frames", values)
+        given = getattr(namespace, "frames_given", None) or []
+        setattr(namespace, "frames_given", [*given, values])
+
+
 def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "synth",
@@ -22,9 +32,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "ground_truth.json with every part's mesh in every frame).",
     )
     p.add_argument("--out", required=True, help="output folder (must be new or empty unless --force)")
-    p.add_argument("--frames", type=int, default=None,
-                   help="number of posed frames (default 64); with --drawing: per clip, evenly over its range "
-                   "(default every 1/30 s)")
+    p.add_argument("--frames", type=int, default=64, action=_FramesAction,
+                   help="number of posed frames (default 64); with --drawing: frames per clip, evenly over its "
+                   "range (default every 1/30 s; once for all clips or once per --bvh)")
     m = p.add_argument_group("a drawing moved by motion capture (AnimatedDrawings' character and config files)")
     m.add_argument("--drawing", metavar="DIR", default=None,
                    help="an AnimatedDrawings character folder (char_cfg.yaml, texture.png, mask.png): move it by "
@@ -50,7 +60,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="each frame of the walk and the wave at a random phase, so that no pose repeats (the "
                    "regular cycles repeat every 12 frames)")
     p.add_argument("--force", action="store_true", help="replace an earlier synth character at --out (never another folder)")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, frames_given=None)
     return p
 
 
@@ -76,9 +86,11 @@ def run_mocap(args: argparse.Namespace) -> int:
         raise InputError("--drawing needs --bvh CLIP and --retarget CFG")
     if args.motion and len(args.motion) != len(args.bvh):
         raise InputError(f"--motion: give it once per --bvh ({len(args.bvh)}), got {len(args.motion)}")
-    specs = [ClipSpec(b, r, m) for b, r, m in zip(args.bvh, _per_clip(args.retarget, len(args.bvh), "--retarget"),
-                                                   _per_clip(args.motion, len(args.bvh), "--motion"))]
-    settings = MocapSettings(frames=args.frames, max_size=args.max_size)
+    n = len(args.bvh)
+    specs = [ClipSpec(b, r, m, f) for b, r, m, f in zip(args.bvh, _per_clip(args.retarget, n, "--retarget"),
+                                                         _per_clip(args.motion, n, "--motion"),
+                                                         _per_clip(args.frames_given, n, "--frames"))]
+    settings = MocapSettings(max_size=args.max_size)
     check_output_folder(args.out, "character", args.force, inputs=[args.drawing, *args.bvh])
     t0 = time.perf_counter()
     mc = synthesize_mocap(args.drawing, specs, settings)
@@ -110,8 +122,8 @@ def run(args: argparse.Namespace) -> int:
         return run_mocap(args)
     if args.bvh or args.retarget or args.motion:
         raise InputError("--bvh, --retarget and --motion move a drawing: give --drawing DIR too")
-    if args.frames is None:
-        args.frames = 64
+    if args.frames_given and len(args.frames_given) > 1:
+        raise InputError("--frames: give it once (several values are for the clips of --drawing)")
     cfg = SynthConfig(frames=args.frames, size=args.size, seed=args.seed, effects=parse_effects(args.effects),
                       background=args.background, global_motion=not args.no_global_motion,
                       random_phases=args.random_phases)

@@ -45,11 +45,12 @@ REST = "rest_000.png"
 class ClipSpec:
     """One clip to move the drawing by: the BVH, its retarget config, and its motion config
     (None: ``config/motion/<bvh stem>.yaml`` above the BVH, as AnimatedDrawings' examples
-    lay them out)."""
+    lay them out), and how many frames to take from it (None: the settings')."""
 
     bvh: str
     retarget: str
     motion: str | None = None
+    frames: int | None = None  # overrides MocapSettings.frames for this clip
 
 
 @dataclass(frozen=True)
@@ -149,7 +150,10 @@ def synthesize_mocap(drawing: str | Path, clips: list[ClipSpec], settings: Mocap
             raise InputError(f"{spec.retarget}: splits {char.folder.name} into other parts ({', '.join(p.names)}) than "
                              f"the first clip's retarget config ({', '.join(parts.names)}); give clips that agree")
         clip = read_bvh(spec.bvh)
-        rt = retarget(clip, mcfg, rcfg, driven, settings.frames)
+        count = spec.frames if spec.frames is not None else settings.frames
+        if count is not None and count < 1:
+            raise InputError(f"--frames must be at least 1, got {count}")
+        rt = retarget(clip, mcfg, rcfg, driven, count)
         rest_pts = {n: char.rest[i] for i, n in enumerate(char.joint_names)}
         c_len = chain_length(rest_pts, rcfg.offset_char_chains)
         scale = c_len / rt.bvh_chain_length if rt.bvh_chain_length > 1e-9 else 0.0
@@ -165,7 +169,7 @@ def synthesize_mocap(drawing: str | Path, clips: list[ClipSpec], settings: Mocap
         group_orders.append(np.argsort(np.argsort(rt.group_depth, axis=1, kind="stable"), axis=1))
         info.append({"animation": name, "bvh": str(spec.bvh), "retarget": str(spec.retarget), "motion": str(motion_path),
                      "motion_config": mcfg.to_dict(), "bvh_frames": [int(rt.bvh_frames[0]), int(rt.bvh_frames[-1])],
-                     "frames": len(rt.times), "fps": FPS if settings.frames is None else None,
+                     "frames": len(rt.times), "fps": FPS if count is None else None,
                      "planes": rt.planes, "driven_joints": list(driven), "root_scale_px_per_bvh_unit": scale})
     piece = main_piece(char.mask, char.rest, char.joint_names, str(char.folder / "char_cfg.yaml"))
     mesh = build_mesh(piece, char.rest, char.parents, parts.bone_part, settings.edge_px)
