@@ -409,6 +409,9 @@ def test_bad_input_one_line(synth, tmp_path, capsys):
     less = {k: v for k, v in BASE.items() if k not in ("right_knee", "right_foot")}
     char = write_character(tmp_path / "less", less)
     _one_line_error(argv(**{"--drawing": str(char)}), capsys, "right_knee", "lacks")
+    # no motion config given and none named after the clip
+    no_motion = [t for t in argv() if t not in ("--motion", str(synth["motion"]))]
+    _one_line_error(no_motion, capsys, "clip.bvh", "--motion")
     # --drawing without a clip
     _one_line_error(["synth", "--drawing", str(synth["char"]), "--out", str(tmp_path / "y")], capsys, "--bvh")
     assert not (tmp_path / "x").exists()
