@@ -160,24 +160,36 @@ def test_the_banner_moves_nothing_under_the_pointer(driver, server):
 # ---- 3, 4: one training job per press, and the form as the job was started ---------------------
 def test_a_double_click_starts_one_job_and_the_form_keeps_its_settings(driver, server):
     d = driver
-    _project(server, "twice")
-    _open(d, server, "twice", "train")
+    _project(server, "twice over")  # a space in every path of the command
+    _open(d, server, "twice over", "train")
     for i, v in (("train-steps", "200"), ("train-batch", "4"), ("train-augment", "0")):
         d.execute_script(f"document.getElementById('{i}').value = '{v}';")
     d.execute_script("document.getElementById('train-search').checked = false;")
     d.execute_script("const b = document.getElementById('train-start'); b.click(); b.click();")
     wait(d, "busy === 0 && document.getElementById('train-text').textContent.startsWith('running')", what="the job")
+    try:
+        _check_one_job_and_its_form(d, server)
+    finally:
+        _api(server, "POST", "api/projects/twice%20over/train/stop")
+        wait(d, "!document.getElementById('train-text').textContent.startsWith('running')", timeout=90, what="the stop")
+
+
+def _check_one_job_and_its_form(d, server):
     time.sleep(0.5)
     assert _banner(d) is None
-    log = (server["workspace"] / "twice" / "train.log").read_text()
+    log = (server["workspace"] / "twice over" / "train.log").read_text()
     assert log.count("$ ") == 1, log
+    # the command in the log is one a shell reads back (quoted paths); no refinement flag for one stage
+    import shlex
+
+    cmd = shlex.split(next(line for line in log.splitlines() if line.startswith("$ "))[2:])
+    assert cmd[cmd.index("--out") + 1] == str(server["workspace"] / "twice over" / "run")
+    assert "--refine-steps" not in cmd
     # reopened (a reload): the form shows what the job runs with, not the defaults
-    _open(d, server, "twice", "train")
+    _open(d, server, "twice over", "train")
     form = d.execute_script("return [document.getElementById('train-steps').value, "
                             "document.getElementById('train-batch').value, document.getElementById('train-search').checked];")
     assert form == ["200", "4", False]
-    _api(server, "POST", "api/projects/twice/train/stop")
-    wait(d, "!document.getElementById('train-text').textContent.startsWith('running')", timeout=90, what="the stop")
 
 
 # ---- 5: a reopened project shows its puppet -----------------------------------------------------
@@ -189,6 +201,8 @@ def test_a_reopened_project_shows_its_built_puppet(driver, server):
     info = by_id(d, "puppet-info").text
     assert "2 parts" in info and f"{built['info']['vertices']} vertices" in info
     assert d.execute_script("return state.puppet.mesh.faces.length;") == built["info"]["triangles"]
+    saved = by_id(d, "build-command").text  # where the template is: the project's folder, not "beside the frames"
+    assert str(server["workspace"] / "built" / "template") in saved and "beside the frames" not in saved
 
 
 # ---- 6: shortcuts, undo, and a field's own Ctrl+Z -------------------------------------------------
@@ -280,11 +294,17 @@ def test_unsaved_template_edits_ask_before_they_are_lost(driver, server):
     assert d.execute_script(leave) is False
 
 
-# ---- 10: a rebuild after training says what the run keeps ----------------------------------------
-def test_a_rebuild_after_training_asks_and_says_the_run_keeps_its_puppet(driver, server):
-    d = driver
+@pytest.fixture(scope="module")
+def trained(server):
+    """A project with a run trained to its end (2 steps)."""
     _project(server, "trained")
     _train_to_end(server, "trained")
+    return "trained"
+
+
+# ---- 10: a rebuild after training says what the run keeps ----------------------------------------
+def test_a_rebuild_after_training_asks_and_says_the_run_keeps_its_puppet(driver, server, trained):
+    d = driver
     _open(d, server, "trained", "template")
     wait(d, "state.ref && state.parts.length === 2", what="the layers")
     d.execute_script("state.parts[0].name = 'hat'; renderParts();")
@@ -296,3 +316,69 @@ def test_a_rebuild_after_training_asks_and_says_the_run_keeps_its_puppet(driver,
     wait(d, "state.puppet && busy === 0", what="the rebuild")
     warnings = by_id(d, "puppet-warnings").text
     assert "trained run" in warnings and "Start over" in warnings, warnings
+
+
+# ---- 11: the smaller ones ---------------------------------------------------------------------------
+def test_a_wrong_size_label_map_is_named_as_the_users_file(driver, server, tmp_path):
+    d = driver
+    _project(server, "small", build=False)
+    _open(d, server, "small", "template")
+    wait(d, "state.ref && state.parts.length === 2", what="the layers")
+    path = tmp_path / "my labels.png"
+    Image.fromarray(np.ones((32, 32), np.uint8)).save(path)
+    _answer_confirms(d, True)
+    by_id(d, "import-upload").send_keys(str(path))
+    wait(d, "!document.getElementById('error').hidden", what="the refusal")
+    msg = _banner(d)
+    assert "my labels.png" in msg and "/tmp" not in msg and "parts.png" not in msg, msg
+
+
+def test_hidden_keypoints_show_on_a_white_canvas(driver, server):
+    d = driver
+    _api(server, "POST", "api/projects", {"name": "points", "canvas_size": 32})
+    _api(server, "POST", "api/projects/points/frames/path", {"path": str(server["frames"])})
+    _open(d, server, "points", "keypoints")
+    wait(d, "state.kp.image && busy === 0", what="the keypoint frame")
+    dark = d.execute_script("""
+        const kp = state.kp; kp.points = ['a', 'b']; kp.selected = 0;
+        kp.frames[frameName()] = {a: [10, 10], b: [4, 60, 0]}; renderKeypoints();
+        const c = document.getElementById('kp-canvas'), k = c.width / kp.image.naturalWidth;
+        const x = Math.round(4 * k), y = Math.round(60 * k);
+        const px = c.getContext('2d').getImageData(x - 8, y - 7, 16, 16).data;
+        let n = 0;
+        for (let i = 0; i < px.length; i += 4) if (px[i + 3] > 200 && px[i] + px[i + 1] + px[i + 2] < 360) n++;
+        return n;""")
+    assert dark >= 12, dark
+
+
+def test_a_frame_uploaded_twice_is_refused_and_frames_can_be_removed(driver, server):
+    d = driver
+    _api(server, "POST", "api/projects", {"name": "dupes", "canvas_size": 32})
+    _open(d, server, "dupes")
+    files = sorted(server["frames"].glob("*.png"))[:3]
+    by_id(d, "frames-upload").send_keys("\n".join(str(p) for p in files))
+    wait(d, "busy === 0 && state.frames && state.frames.count === 3", what="three frames")
+    by_id(d, "frames-upload").send_keys(str(files[0]))
+    wait(d, "busy === 0 && !document.getElementById('error').hidden", what="the refused copy")
+    assert "already in the project" in _banner(d) and files[0].name in _banner(d)
+    assert _api(server, "GET", "api/projects/dupes/frames")["count"] == 3
+    d.execute_script("document.getElementById('reference-select').value = '1';")
+    _answer_confirms(d, True)
+    by_id(d, "frames-remove").click()
+    wait(d, "busy === 0 && state.frames.count === 2", what="the removed frame")
+    assert [f["name"] for f in _api(server, "GET", "api/projects/dupes/frames")["frames"]] == [files[0].name, files[2].name]
+
+
+def test_reset_pose_clears_the_caption(driver, server, trained):
+    d = driver
+    d.get(server["url"] + f"runs/{trained}/")
+    wait(d, "typeof state !== 'undefined' && state.pose && state.images.pose", timeout=90, what="the posing page")
+    S = d.execute_script("return state.S;")
+    p = d.execute_script("""const f = state.info.faces.find(f => state.info.vertex_part[f[0]] === 1);
+        const v = state.pose.vertices; return [0, 1].map(k => (v[f[0]][k] + v[f[1]][k] + v[f[2]][k]) / 3);""")
+    drag_on(d, by_id(d, "pose-canvas"), [(p[0], p[1]), (p[0] + 3, p[1]), (p[0] + 6, p[1])], (S, S))
+    wait(d, "document.getElementById('pose-stats').textContent.includes('px off') && !state.inFlight && "
+            "!state.settleAfter", what="the solved drag")
+    by_id(d, "reset").click()
+    wait(d, "busy === 0 && state.pose.pins.length === 0", what="the reset")
+    assert by_id(d, "pose-stats").text == ""

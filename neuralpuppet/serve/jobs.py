@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -170,7 +171,7 @@ class TrainingJob:
             self.log.parent.mkdir(parents=True, exist_ok=True)
             env = dict(os.environ, PYTHONUNBUFFERED="1")
             with open(self.log, "ab") as log:
-                log.write(f"\n$ {' '.join(self.command)}\n".encode())
+                log.write(f"\n$ {shlex.join(self.command)}\n".encode())  # one a shell reads back
                 log.flush()
                 self.process = subprocess.Popen(self.command, stdout=log, stderr=subprocess.STDOUT,
                                                 stdin=subprocess.DEVNULL, env=env)

@@ -645,7 +645,7 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
     @app.get("/api/projects/{name}")
     def get_project(name: str):
         p = st.project(name)
-        out = {"name": p.name, "canvas_size": p.canvas_size, "reference": p.doc.get("reference"),
+        out = {"name": p.name, "folder": str(p.folder), "canvas_size": p.canvas_size, "reference": p.doc.get("reference"),
                "frames": None, "template": None, "has_puppet": (p.puppet_dir / "puppet.json").is_file(),
                "has_run": is_run(p.run_dir), "train": train_status(p), "train_settings": p.doc.get("train")}
         if p.source is not None:
@@ -680,8 +680,10 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
             return doc
 
     @app.post("/api/projects/{name}/frames/upload")
-    async def frames_upload(name: str, request: Request, kind: str = "image", sheet_grid: str | None = None):
-        """One file as the body: kind=image adds a frame to the project's frames folder;
+    async def frames_upload(name: str, request: Request, kind: str = "image", sheet_grid: str | None = None,
+                            if_new: bool = False):
+        """One file as the body: kind=image adds a frame to the project's frames folder (with
+        if_new, as the page sends it, a frame already there is refused, 409, not added again);
         kind=video (or GIF) and kind=sheet (with sheet_grid) make the file the project's frames."""
         from neuralpuppet.data.frames import VIDEO_SUFFIXES, parse_sheet_grid
 
@@ -713,6 +715,9 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
                 staging = Path(tempfile.mkdtemp(prefix=f".{FRAMES_DIR}-new-", dir=q.folder))
                 try:
                     if kind == "image" and q.source is not None and q.source == folder and folder.is_dir():
+                        same = _same_file(folder, content) if if_new else None
+                        if same is not None:
+                            raise HTTPException(409, f"{label} is already in the project as {same}: not added again")
                         # one more frame: in place under a new name, taken back if the frames no longer load
                         dest = _fresh(folder, Path(label).stem, suffix)
                         (staging / dest.name).write_bytes(content)
@@ -736,6 +741,24 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
                     shutil.rmtree(staging, ignore_errors=True)
 
         return await run_in_threadpool(work)
+
+    @app.delete("/api/projects/{name}/frames/{index}")
+    def remove_frame(name: str, index: int):
+        """Remove an uploaded frame (not the reference, not the last one) from the frames folder."""
+        with st.project_lock(name):
+            p = st.project(name)
+            fs, _ = st.frameset(p)
+            if not 0 <= index < len(fs):
+                raise HTTPException(404, f"no frame {index}: the project has {len(fs)}")
+            frame = fs.names[index]
+            if p.source != p.folder / FRAMES_DIR or not (p.source / frame).is_file():
+                raise HTTPException(409, f"the frames are read from {p.source}: remove {frame} there, then load them again")
+            if frame == p.doc.get("reference"):
+                raise HTTPException(409, f"{frame} is the reference frame: choose another reference first")
+            if len(fs) == 1:
+                raise HTTPException(409, f"{frame} is the project's only frame: add others first")
+            (p.source / frame).unlink()
+            return st.frames_doc(p)
 
     @app.get("/api/projects/{name}/frames")
     def frames_info(name: str):
@@ -940,10 +963,11 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
         cmd = train_command(str(p.source), p.puppet_dir, p.run_dir, steps=body.steps, size=p.canvas_size,
                             batch_size=body.batch_size, sheet_grid=p.doc["frames"].get("sheet_grid"),
                             search=body.search, pose_augment=body.pose_augment, stage=body.stage,
-                            refine_steps=body.refine_steps)
+                            refine_steps=body.refine_steps if body.stage == "all" else None)
         # the settings the job runs with: the page shows them again (a reload, Start over) and resume reads them
         p.doc["train"] = {"steps": body.steps, "batch_size": body.batch_size, "search": body.search,
-                          "pose_augment": body.pose_augment, "stage": body.stage, "refine_steps": body.refine_steps}
+                          "pose_augment": body.pose_augment, "stage": body.stage,
+                          "refine_steps": body.refine_steps if body.stage == "all" else None}
         p.save()
         return start_job(TrainingJob(p.name, p.run_dir, cmd, p.folder / LOG_FILE))
 
@@ -1049,6 +1073,17 @@ def _write_label_map(template: Path, names: list[str], masks: list[np.ndarray]) 
     write_json(template / "labels.json", {"parts": [{"name": n, "label": k + 1} for k, n in enumerate(names)]})
     with atomic_path(template / "order.txt") as t:
         t.write_text("\n".join(names) + "\n")
+
+
+def _same_file(folder: Path, content: bytes) -> str | None:
+    """The name of a file in ``folder`` with exactly these bytes (a frame uploaded again), else None."""
+    for f in sorted(folder.iterdir()):
+        try:
+            if f.is_file() and f.stat().st_size == len(content) and f.read_bytes() == content:
+                return f.name
+        except OSError:  # gone while listed
+            continue
+    return None
 
 
 def _fresh(folder: Path, stem: str, suffix: str) -> Path:

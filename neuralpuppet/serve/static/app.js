@@ -292,6 +292,7 @@ $("reset").onclick = async () => {
   try {
     const d = await api("POST", `api/sessions/${state.pose.id}/reset`);
     Object.assign(state.pose, d, {vertexAt: null});
+    $("pose-stats").textContent = ""; $("vertex-stats").textContent = "";  // the solve they spoke of is gone
     state.images.pose = await loadImage(d.rendered);
     state.images.vertex = null; state.images.generated = null;
     if ($("view").value === "generated") await loadGenerated();

@@ -127,15 +127,21 @@ $("frames-upload").onchange = async (ev) => {
     if (file.size > limit) { refused.push(`${file.name}: ${(file.size / 1048576).toFixed(1)} MiB, the limit is ${limit / 1048576} MiB`); continue; }
     const q = kind === "sheet" ? `&sheet_grid=${enc($("frames-grid").value)}` : "";
     try {
-      fr = await api("POST", P(`/frames/upload?kind=${kind}${q}`), undefined, {raw: file, quiet: true, label: `uploading ${i + 1} of ${files.length}…`,
+      fr = await api("POST", P(`/frames/upload?kind=${kind}${q}&if_new=1`), undefined, {raw: file, quiet: true,
+        label: `uploading ${i + 1} of ${files.length}…`,
         headers: {"Content-Type": "application/octet-stream", "X-Filename": enc(safeName(file.name))}});
-    } catch (e) { refused.push(`${file.name}: ${e.message}`); }
+    } catch (e) { refused.push(e.message.startsWith(safeName(file.name)) ? e.message : `${file.name}: ${e.message}`); }
   }
   const added = files.length - refused.length;
   $("upload-note").textContent = files.length ? `added ${added} of ${files.length} files` : "";
   if (refused.length) showError(`${refused.length} of ${files.length} files not added — ${refused.join("; ")}`);
   if (fr) showFrames(fr);
 };
+onPress("frames-remove", async () => {
+  const f = state.frames && state.frames.frames[Number($("reference-select").value)];
+  if (!f || !confirm(`Remove ${f.name} from the project's frames?`)) return;
+  showFrames(await api("DELETE", P(`/frames/${f.index}`), undefined, {label: "removing the frame…"}));
+});
 $("reference-set").onclick = async () => {
   try {
     const fr = await api("POST", P("/reference"), {frame: Number($("reference-select").value)}, {label: "setting the reference…"});
@@ -428,7 +434,8 @@ function showPuppetInfo() {
   const ul = $("puppet-warnings"); ul.innerHTML = "";
   for (const w of i.warnings) { const li = document.createElement("li"); li.textContent = w; ul.appendChild(li); }
   const cmd = $("build-command"); cmd.hidden = false;
-  cmd.textContent = `saved beside the frames: template/ (reference.png, masks/, joints.json, BUILD.txt)\n`;
+  cmd.textContent = `saved in the project's folder: ${state.project.folder}/template/ (reference.png, masks/, joints.json, ` +
+    "BUILD.txt: the command that rebuilds this puppet)";
 }
 function drawPuppet(ctx, k) {
   const {vertices: v, faces, vertex_part: vp} = state.puppet.mesh;
@@ -496,7 +503,7 @@ function fillTrainDefaults(d) {
 function trainBody(replace) {
   return {steps: Number($("train-steps").value), batch_size: Number($("train-batch").value), search: $("train-search").checked,
           pose_augment: Number($("train-augment").value), stage: $("train-stage").value,
-          refine_steps: Number($("train-refine-steps").value) || null, replace};
+          refine_steps: $("train-stage").value === "all" ? Number($("train-refine-steps").value) || null : null, replace};
 }
 async function startTraining(replace) {
   const st = await api("POST", P("/train"), trainBody(replace), {label: "starting the training job…"});
@@ -611,10 +618,16 @@ function renderKeypoints() {
   ctx.clearRect(0, 0, c.width, c.height); ctx.drawImage(kp.image, 0, 0, c.width, c.height);
   kp.points.forEach((n, j) => {
     const v = row[n]; if (!v) return;
-    const hidden = v.length === 3 && v[2] === 0;
-    ctx.fillStyle = hidden ? "rgba(255,255,255,0.6)" : ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd"][j % 5];
-    ctx.strokeStyle = j === kp.selected ? "#000" : "#fff"; ctx.lineWidth = 2;
-    ctx.beginPath(); ctx.arc(v[0] * k, v[1] * k, 6, 0, 2 * Math.PI); ctx.fill(); ctx.stroke();
+    const hidden = v.length === 3 && v[2] === 0, colour = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd"][j % 5];
+    ctx.beginPath(); ctx.arc(v[0] * k, v[1] * k, 6, 0, 2 * Math.PI);
+    if (hidden) {  // hollow and dashed, in the point's colour on a dark ring: seen on white and on dark
+      ctx.strokeStyle = "#222"; ctx.lineWidth = 4; ctx.stroke();
+      ctx.strokeStyle = colour; ctx.lineWidth = 2; ctx.setLineDash([3, 2]); ctx.stroke(); ctx.setLineDash([]);
+      if (j === kp.selected) { ctx.beginPath(); ctx.arc(v[0] * k, v[1] * k, 9, 0, 2 * Math.PI); ctx.strokeStyle = "#000"; ctx.lineWidth = 1.5; ctx.stroke(); }
+    } else {
+      ctx.fillStyle = colour; ctx.strokeStyle = j === kp.selected ? "#000" : "#fff"; ctx.lineWidth = 2;
+      ctx.fill(); ctx.stroke();
+    }
     ctx.fillStyle = "#000"; ctx.font = "12px system-ui"; ctx.fillText(n + (hidden ? " (hidden)" : ""), v[0] * k + 8, v[1] * k - 8);
   });
   const ol = $("kp-list"); ol.innerHTML = "";
