@@ -257,6 +257,8 @@ def test_an_import_asks_before_replacing_painted_layers(driver, server, tmp_path
     wait(d, "state.parts.length === 3 && busy === 0", what="the imported layers")
     assert "2 parts" not in by_id(d, "puppet-info").text and not by_id(d, "puppet-warnings").text
     assert d.execute_script("return state.puppet;") is None
+    d.execute_script("undo();")  # the painted layers come back
+    assert d.execute_script("return state.parts.map(p => p.name);") == ["body", "arm"]
 
 
 # ---- 8: a multi-file upload goes on past a bad file and names it ---------------------------------
@@ -382,3 +384,76 @@ def test_reset_pose_clears_the_caption(driver, server, trained):
     by_id(d, "reset").click()
     wait(d, "busy === 0 && state.pose.pins.length === 0", what="the reset")
     assert by_id(d, "pose-stats").text == ""
+
+
+# ---- what a user of animation tools expects ---------------------------------------------------------
+def test_zoom_and_pan_keep_painting_where_the_pointer_is(driver, server):
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.actions.wheel_input import ScrollOrigin
+    from selenium.webdriver.common.keys import Keys
+
+    d = driver
+    _project(server, "zoom", build=False)
+    _open(d, server, "zoom", "template")
+    wait(d, "state.ref && state.parts.length === 2", what="the layers")
+    canvas = by_id(d, "paint-canvas")
+    w, h = d.execute_script("const r = arguments[0].getBoundingClientRect(); return [r.width, r.height];", canvas)
+    # the wheel zooms about the pointer: the reference pixel under it stays there
+    ActionChains(d).scroll_from_origin(ScrollOrigin.from_element(canvas, int(w / 4), int(h / 4)), 0, -400).perform()
+    wait(d, "state.view.zoom > 1.5", what="the zoom")
+    v = d.execute_script("return state.view;")
+    under = d.execute_script("""const r = arguments[0].getBoundingClientRect();
+        return refPoint({clientX: r.left + r.width * 3 / 4, clientY: r.top + r.height * 3 / 4});""", canvas)
+    np.testing.assert_allclose(under, [48, 48], atol=0.6)
+    assert "%" in by_id(d, "zoom-note").text and by_id(d, "zoom-note").text != "100 %"
+    # a dab at the pointer lands on the reference pixel under it
+    d.execute_script("state.active = 1; renderParts();")
+    ActionChains(d).move_to_element_with_offset(canvas, int(w / 4) - 10, int(h / 4) - 10).click().perform()
+    x, y = [int(round(c)) for c in under]
+    assert d.execute_script(f"return state.parts[1].ctx.getImageData({x - 1}, {y - 1}, 1, 1).data[3];") > 0
+    # space-drag pans and paints nothing
+    painted = _painted(d, 1)
+    d.execute_script("document.activeElement.blur();")
+    ActionChains(d).key_down(Keys.SPACE).perform()
+    drag_on(d, canvas, [(40, 40), (30, 30), (20, 20)], (64, 64))
+    ActionChains(d).key_up(Keys.SPACE).perform()
+    v2 = d.execute_script("return state.view;")
+    assert v2["x"] > v["x"] and v2["zoom"] == v["zoom"]
+    assert _painted(d, 1) == painted
+    ActionChains(d).send_keys("0").perform()
+    assert d.execute_script("return state.view;") == {"zoom": 1, "x": 0, "y": 0}
+
+
+def test_layers_hide_lock_and_undo(driver, server):
+    d = driver
+    _project(server, "layers", build=False)
+    _open(d, server, "layers", "template")
+    wait(d, "state.ref && state.parts.length === 2", what="the layers")
+    rows = lambda: by_id(d, "part-list").find_elements("css selector", "li")  # noqa: E731
+    # lock: the part is not painted, and the banner says why
+    rows()[1].find_element("css selector", ".part-lock").click()
+    before = _painted(d, 1)
+    drag_on(d, by_id(d, "paint-canvas"), [(5, 50), (60, 50)], (64, 64))
+    assert _painted(d, 1) == before and "locked" in _banner(d)
+    rows()[1].find_element("css selector", ".part-lock").click()
+    # hidden: not drawn on the canvas
+    shown = d.execute_script("return document.getElementById('paint-canvas').toDataURL();")
+    rows()[1].find_element("css selector", ".part-visible").click()
+    assert d.execute_script("return state.parts[1].hidden;") is True
+    assert d.execute_script("return document.getElementById('paint-canvas').toDataURL();") != shown
+    # layer edits are undone and redone: add, rename, move, delete
+    by_id(d, "part-name").send_keys("hat")
+    by_id(d, "part-add").click()
+    d.execute_script("document.activeElement.blur();")
+    names = "return state.parts.map(p => p.name);"
+    assert d.execute_script(names) == ["body", "arm", "hat"]
+    rows()[2].find_elements("css selector", "button")[0].click()  # hat one step back
+    assert d.execute_script(names) == ["body", "hat", "arm"]
+    rows()[0].find_elements("css selector", "button")[2].click()  # delete body
+    assert d.execute_script(names) == ["hat", "arm"]
+    for expected in (["body", "hat", "arm"], ["body", "arm", "hat"], ["body", "arm"]):
+        d.execute_script("undo();")
+        assert d.execute_script(names) == expected
+    d.execute_script("redo(); redo(); redo();")
+    assert d.execute_script(names) == ["hat", "arm"]
+    assert d.execute_script("return undo() && state.parts.length === 3;")

@@ -163,6 +163,7 @@ async function loadReference(savedParts) {
   const pc = $("paint-canvas");
   const scale = Math.min(640 / state.W, 640 / state.H, 4);
   pc.width = Math.round(state.W * scale); pc.height = Math.round(state.H * scale);
+  resetView();
   state.parts = [];
   for (const [k, name] of savedParts.entries()) {  // the saved masks come back as layers to edit
     const part = newPart(name);
@@ -210,7 +211,13 @@ function renderParts() {
       e.stopPropagation(); recordLayers();
       state.parts.splice(i, 1); state.active = Math.min(state.active, state.parts.length - 1); renderParts(); redrawPaint();
     };
-    li.append(sw, name, up, down, del);
+    const vis = document.createElement("button"); vis.className = "part-visible";
+    vis.textContent = p.hidden ? "◌" : "◉"; vis.title = p.hidden ? "hidden while painting: show it" : "hide it while painting";
+    vis.onclick = (e) => { e.stopPropagation(); p.hidden = !p.hidden; renderParts(); redrawPaint(); };
+    const lock = document.createElement("button"); lock.className = "part-lock";
+    lock.textContent = p.locked ? "🔒" : "🔓"; lock.title = p.locked ? "locked (not painted): unlock it" : "lock it (no painting on it)";
+    lock.onclick = (e) => { e.stopPropagation(); p.locked = !p.locked; renderParts(); };
+    li.append(sw, name, up, down, del, vis, lock);
     li.onclick = () => { state.active = i; renderParts(); redrawPaint(); };
     li.ondragstart = (e) => { e.dataTransfer.setData("text/plain", String(i)); };
     li.ondragover = (e) => e.preventDefault();
@@ -257,32 +264,41 @@ function templateChanged() {
 }
 $("show-others").onchange = () => redrawPaint();
 
+// the view of the template canvas: zoom 1 shows the whole reference; (x, y) is the reference
+// pixel at the canvas's top-left corner (studio-edit.js zooms and pans it)
+state.view = {zoom: 1, x: 0, y: 0};
+function viewScale() { return $("paint-canvas").width / state.W * state.view.zoom; }  // canvas px per reference px
 function redrawPaint() {
   const pc = $("paint-canvas"), ctx = pc.getContext("2d");
-  if (!state.ref) { ctx.clearRect(0, 0, pc.width, pc.height); return; }
+  ctx.setTransform(1, 0, 0, 1, 0, 0);
   ctx.clearRect(0, 0, pc.width, pc.height);
-  ctx.globalAlpha = 1; ctx.drawImage(state.ref, 0, 0, pc.width, pc.height);
+  if (!state.ref) return;
+  const k = viewScale(), w = state.W * k, h = state.H * k;
+  ctx.setTransform(1, 0, 0, 1, -state.view.x * k, -state.view.y * k);  // reference px * k, panned
+  ctx.imageSmoothingEnabled = state.view.zoom < 2;  // zoomed in: the pixels as they are
+  ctx.globalAlpha = 1; ctx.drawImage(state.ref, 0, 0, w, h);
   const others = $("show-others").checked;
   state.parts.forEach((p, i) => {  // back to front
-    if (i !== state.active && !others) return;
+    if (p.hidden || (i !== state.active && !others)) return;
     ctx.globalAlpha = i === state.active ? 0.6 : 0.35;
-    ctx.drawImage(p.canvas, 0, 0, pc.width, pc.height);
+    ctx.drawImage(p.canvas, 0, 0, w, h);
   });
   ctx.globalAlpha = 1;
   if (state.lasso && state.lasso.length > 1) {
-    const k = pc.width / state.W;
     ctx.strokeStyle = "#000"; ctx.setLineDash([4, 3]); ctx.beginPath();
     state.lasso.forEach(([x, y], j) => (j ? ctx.lineTo(x * k, y * k) : ctx.moveTo(x * k, y * k)));
     ctx.stroke(); ctx.setLineDash([]);
   }
-  if (state.puppet) drawPuppet(ctx, pc.width / state.W);
+  if (state.puppet) drawPuppet(ctx, k);
+  ctx.setTransform(1, 0, 0, 1, 0, 0);
 }
+// a pointer event -> reference pixels, through the zoom and pan
 function refPoint(ev) {
-  const r = $("paint-canvas").getBoundingClientRect();
-  return [(ev.clientX - r.left) / r.width * state.W, (ev.clientY - r.top) / r.height * state.H];
+  const pc = $("paint-canvas"), r = pc.getBoundingClientRect(), k = viewScale();
+  return [(ev.clientX - r.left) / r.width * pc.width / k + state.view.x, (ev.clientY - r.top) / r.height * pc.height / k + state.view.y];
 }
 function dab(part, a, b, erase) {
-  const ctx = part.ctx, size = Number($("brush-size").value) * state.W / $("paint-canvas").width;
+  const ctx = part.ctx, size = Number($("brush-size").value) / viewScale();  // the size is in screen pixels
   ctx.globalCompositeOperation = erase ? "destination-out" : "source-over";
   ctx.strokeStyle = ctx.fillStyle = `rgb(${part.colour.join(",")})`;
   ctx.lineWidth = size; ctx.lineCap = ctx.lineJoin = "round";
@@ -337,6 +353,7 @@ function timed(t0) {
 }
 const paintCanvas = $("paint-canvas");
 paintCanvas.addEventListener("pointerdown", (ev) => {
+  if (startPan(ev)) return;  // space-drag or the middle button: the view moves, nothing is painted
   if (ev.button !== 0 || !state.ref) return;
   const t0 = performance.now();
   const pt = refPoint(ev);
@@ -351,12 +368,14 @@ paintCanvas.addEventListener("pointerdown", (ev) => {
   state.stroke = pt; dab(part, pt, pt, state.tool === "eraser"); timed(t0);
 });
 paintCanvas.addEventListener("pointermove", (ev) => {
+  if (movePan(ev)) return;
   if (!state.stroke && !state.lasso) return;
   const t0 = performance.now(), pt = refPoint(ev);
   if (state.lasso) { state.lasso.push(pt); timed(t0); return; }
   dab(state.parts[state.active], state.stroke, pt, state.tool === "eraser"); state.stroke = pt; timed(t0);
 });
 const endStroke = () => {
+  endPan();
   if (state.lasso) {
     const part = state.parts[state.active];
     if (state.lasso.length > 2 && part) { recordPixels(part); fillLasso(part, state.lasso); }
@@ -466,7 +485,7 @@ function drawPuppet(ctx, k) {
 // Returns true when the press hit a joint (and so paints nothing).
 function toggleJointAt(pt) {
   if (!state.puppet) return false;
-  const tol = 10 * state.W / paintCanvas.getBoundingClientRect().width;
+  const tol = 10 * state.W / paintCanvas.getBoundingClientRect().width / state.view.zoom;
   const same = (a, b) => (a[0] === b[0] && a[1] === b[1]) || (a[0] === b[1] && a[1] === b[0]);
   for (const [a, b, x, y] of state.puppet.info.joints) {
     if (Math.hypot(x - pt[0], y - pt[1]) < tol) {
