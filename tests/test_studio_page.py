@@ -457,3 +457,19 @@ def test_layers_hide_lock_and_undo(driver, server):
     d.execute_script("redo(); redo(); redo();")
     assert d.execute_script(names) == ["hat", "arm"]
     assert d.execute_script("return undo() && state.parts.length === 3;")
+
+
+def test_a_project_is_deleted_after_a_question(driver, server):
+    d = driver
+    _api(server, "POST", "api/projects", {"name": "doomed", "canvas_size": 32})
+    d.get(server["url"])
+    wait(d, "state.studio && busy === 0", what="the start screen")
+    delete = lambda: next(li for li in by_id(d, "project-list").find_elements("css selector", "li")  # noqa: E731
+                          if li.text.startswith("doomed")).find_element("css selector", ".project-delete")
+    _answer_confirms(d, False)
+    delete().click()
+    assert d.execute_script("return window.asked.length;") == 1 and (server["workspace"] / "doomed").is_dir()
+    _answer_confirms(d, True)
+    delete().click()
+    wait(d, "busy === 0 && !state.studio.projects.some(p => p.name === 'doomed')", what="the deleted project")
+    assert not (server["workspace"] / "doomed").exists() and _banner(d) is None

@@ -642,6 +642,22 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
         p = st.create(body.name, body.canvas_size)
         return {"name": p.name}
 
+    @app.delete("/api/projects/{name}")
+    def delete_project(name: str):
+        """Delete a project's folder (its uploaded frames, template, puppet, run); frames read
+        from elsewhere on this machine stay where they are. Refused while it trains."""
+        with st.train_lock, st.project_lock(name):
+            p = st.project(name)
+            job = st.jobs.get(p.name)
+            if (job is not None and job.running) or lock_holder(p.run_dir) is not None:
+                raise HTTPException(409, f"{p.name} is training: stop its job first, then delete it")
+            trash = p.folder.with_name(f".{p.name}-deleted-{uuid.uuid4().hex[:8]}")
+            os.replace(p.folder, trash)  # gone from the listing at once; then deleted
+            st._frames.pop(p.name, None)
+            st.run_apps.pop(p.name, None)
+            shutil.rmtree(trash, ignore_errors=True)
+            return {"deleted": p.name}
+
     @app.get("/api/projects/{name}")
     def get_project(name: str):
         p = st.project(name)

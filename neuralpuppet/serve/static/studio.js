@@ -32,7 +32,10 @@ async function showStart() {
     const b = document.createElement("button"); b.textContent = p.name; b.className = "link";
     b.onclick = () => openProject(p.name);
     const steps = [p.has_frames && "frames", p.reference && "reference", p.has_puppet && "puppet", p.has_run && "run"].filter(Boolean);
-    li.append(b, ` ${steps.length ? steps.join(" · ") : "empty"}`);
+    const del = document.createElement("button"); del.textContent = "delete"; del.className = "link project-delete";
+    del.title = "delete this project's folder";
+    del.onclick = pressed(del, () => deleteProject(p.name));
+    li.append(b, ` ${steps.length ? steps.join(" · ") : "empty"} `, del);
     pl.appendChild(li);
   }
   if (!s.projects.length) pl.innerHTML = "<li class='hint'>none yet: create one below</li>";
@@ -43,6 +46,12 @@ async function showStart() {
     a.href = `runs/${enc(r)}/`; a.textContent = r; li.appendChild(a); rl.appendChild(li);
   }
   if (!runs.length) rl.innerHTML = "<li class='hint'>none yet</li>";
+}
+async function deleteProject(name) {
+  if (!confirm(`Delete the project ${name} and its folder (uploaded frames, template, puppet, trained run)? ` +
+               "Frames loaded from elsewhere on this machine stay. This cannot be undone.")) return;
+  await api("DELETE", `api/projects/${enc(name)}`, undefined, {label: "deleting…"});
+  await showStart();
 }
 $("new-project").onsubmit = async (ev) => {
   ev.preventDefault();
