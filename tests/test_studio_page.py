@@ -473,3 +473,17 @@ def test_a_project_is_deleted_after_a_question(driver, server):
     delete().click()
     wait(d, "busy === 0 && !state.studio.projects.some(p => p.name === 'doomed')", what="the deleted project")
     assert not (server["workspace"] / "doomed").exists() and _banner(d) is None
+
+
+def test_joints_are_named_by_their_parts_and_dragged(driver, server):
+    d = driver
+    built = _project(server, "joints")
+    _open(d, server, "joints", "template")
+    wait(d, "state.puppet && state.ref", what="the puppet")
+    (a, b, x, y), = built["info"]["joints"]
+    assert by_id(d, "joint-list").text.startswith(f"{a} – {b} at")
+    drag_on(d, by_id(d, "paint-canvas"), [(x, y), (x + 2, y + 1), (x + 4, y + 2)], (64, 64))
+    wait(d, "busy === 0 && state.puppet && state.puppet.info.joints.length === 1 && "
+            f"Math.abs(state.puppet.info.joints[0][2] - {x}) > 1", what="the moved joint")
+    edits = json.loads((server["workspace"] / "joints" / "template" / "joints.json").read_text())["joints"]
+    assert edits[0]["parts"] == [a, b] and abs(edits[0]["at"][0] - (x + 4)) < 1.5, edits

@@ -83,7 +83,7 @@ async function showProject(name) {
   state.parts = []; state.active = -1; state.puppet = null; state.ref = null; state.dirty = false;
   showFrames(doc.frames);
   if (doc.reference) await loadReference(doc.template ? doc.template.parts : []);
-  $("puppet-info").textContent = ""; $("puppet-warnings").innerHTML = ""; $("build-command").hidden = true;
+  $("puppet-info").textContent = ""; $("puppet-warnings").innerHTML = ""; $("joint-list").innerHTML = ""; $("build-command").hidden = true;
   if (doc.has_puppet && state.ref) showBuilt(await api("GET", P("/puppet"), undefined, {label: "loading the puppet…"}));
   updatePoseLink(doc.has_run && doc.train.state !== "running");
   showTrainSettings(doc.train_settings || (state.studio && state.studio.train_defaults));
@@ -269,7 +269,7 @@ function templateChanged() {
   if (!state.puppet) return;
   state.puppet = null;
   $("puppet-info").textContent = "The template changed since the last build: Build puppet again to see the puppet.";
-  $("puppet-warnings").innerHTML = "";
+  $("puppet-warnings").innerHTML = ""; $("joint-list").innerHTML = "";
 }
 $("show-others").onchange = () => redrawPaint();
 
@@ -366,6 +366,8 @@ paintCanvas.addEventListener("pointerdown", (ev) => {
   if (ev.button !== 0 || !state.ref) return;
   const t0 = performance.now();
   const pt = refPoint(ev);
+  const joint = jointUnder(pt);
+  if (joint) { state.jointDrag = joint; paintCanvas.setPointerCapture(ev.pointerId); return; }
   if (toggleJointAt(pt)) return;
   const part = state.parts[state.active];
   if (!part) { showError("add a part first (right), then paint it"); return; }
@@ -378,6 +380,7 @@ paintCanvas.addEventListener("pointerdown", (ev) => {
 });
 paintCanvas.addEventListener("pointermove", (ev) => {
   if (movePan(ev)) return;
+  if (state.jointDrag) { moveJointDrag(refPoint(ev)); return; }
   if (!state.stroke && !state.lasso) return;
   const t0 = performance.now(), pt = refPoint(ev);
   if (state.lasso) { state.lasso.push(pt); timed(t0); return; }
@@ -385,6 +388,7 @@ paintCanvas.addEventListener("pointermove", (ev) => {
 });
 const endStroke = () => {
   endPan();
+  if (state.jointDrag) { endJointDrag(); return; }
   if (state.lasso) {
     const part = state.parts[state.active];
     if (state.lasso.length > 2 && part) { recordPixels(part); fillLasso(part, state.lasso); }
@@ -458,9 +462,13 @@ function showPuppetInfo() {
   $("puppet-info").innerHTML = "";
   $("puppet-info").append(`${i.parts.length} parts, ${i.vertices} vertices, ${i.triangles} triangles, ${i.joints.length} joints` +
     (i.suggested_joints.length ? `, ${i.suggested_joints.length} suggested (hollow: click to make a joint)` : "") +
-    ". Click a joint to release it" + (state.released.length ? ", a dashed one to make it again." : "."));
+    ". Click a joint to release it, drag it to move it" + (state.released.length ? ", click a dashed one to make it again." : "."));
   const ul = $("puppet-warnings"); ul.innerHTML = "";
   for (const w of i.warnings) { const li = document.createElement("li"); li.textContent = w; ul.appendChild(li); }
+  const jl = $("joint-list"); jl.innerHTML = "";  // each joint by its two parts (drag one on the canvas to move it)
+  for (const [a, b, x, y] of i.joints) {
+    const li = document.createElement("li"); li.textContent = `${a} – ${b} at (${x.toFixed(0)}, ${y.toFixed(0)})`; jl.appendChild(li);
+  }
   const cmd = $("build-command"); cmd.hidden = false;
   cmd.textContent = `saved in the project's folder: ${state.project.folder}/template/ (reference.png, masks/, joints.json, ` +
     "BUILD.txt: the command that rebuilds this puppet)";
@@ -477,9 +485,13 @@ function drawPuppet(ctx, k) {
     }
     ctx.stroke();
   }
-  for (const [, , x, y] of state.puppet.info.joints) {
-    ctx.fillStyle = "#0a0"; ctx.strokeStyle = "#fff"; ctx.lineWidth = 2;
+  const drag = state.jointDrag && state.jointDrag.moved ? state.jointDrag : null;
+  for (const [a, b, x0, y0] of state.puppet.info.joints) {
+    const dragged = drag && drag.parts[0] === a && drag.parts[1] === b;
+    const [x, y] = dragged ? drag.at : [x0, y0];
+    ctx.fillStyle = dragged ? "#7c7" : "#0a0"; ctx.strokeStyle = "#fff"; ctx.lineWidth = 2;
     ctx.beginPath(); ctx.arc(x * k, y * k, 7, 0, 2 * Math.PI); ctx.fill(); ctx.stroke();
+    label(ctx, `${a}–${b}`, x * k + 10, y * k - 8);
   }
   for (const s of state.puppet.info.suggested_joints) {
     ctx.strokeStyle = "#e67e00"; ctx.lineWidth = 2.5;
@@ -489,6 +501,31 @@ function drawPuppet(ctx, k) {
     ctx.strokeStyle = "#c81e1e"; ctx.lineWidth = 2; ctx.setLineDash([3, 2]);
     ctx.beginPath(); ctx.arc(r.at[0] * k, r.at[1] * k, 7, 0, 2 * Math.PI); ctx.stroke(); ctx.setLineDash([]);
   }
+}
+// a joint's name on the canvas, dark on a light halo (read on any drawing)
+function label(ctx, text, x, y) {
+  ctx.font = "12px system-ui"; ctx.lineWidth = 3; ctx.strokeStyle = "rgba(255,255,255,0.9)"; ctx.strokeText(text, x, y);
+  ctx.fillStyle = "#063"; ctx.fillText(text, x, y);
+}
+// a joint under a press: a drag moves it (an edit "at" the new place), a click releases it
+function jointUnder(pt) {
+  if (!state.puppet) return null;
+  const tol = 10 * state.W / paintCanvas.getBoundingClientRect().width / state.view.zoom;
+  const j = state.puppet.info.joints.find(([, , x, y]) => Math.hypot(x - pt[0], y - pt[1]) < tol);
+  return j ? {parts: [j[0], j[1]], from: [j[2], j[3]], at: [j[2], j[3]], moved: false, tol} : null;
+}
+function moveJointDrag(pt) {
+  const g = state.jointDrag;
+  g.at = pt; g.moved = g.moved || Math.hypot(pt[0] - g.from[0], pt[1] - g.from[1]) > g.tol / 3;
+  redrawPaint();
+}
+function endJointDrag() {
+  const g = state.jointDrag; state.jointDrag = null;
+  if (!g.moved) { toggleJointAt(g.from); return; }
+  const same = (a, b) => (a[0] === b[0] && a[1] === b[1]) || (a[0] === b[1] && a[1] === b[0]);
+  const edits = state.jointEdits.filter((e) => !same(e.parts, g.parts));
+  edits.push({parts: g.parts, at: [Math.round(g.at[0] * 10) / 10, Math.round(g.at[1] * 10) / 10]});
+  saveAndBuild(edits).catch(() => {});
 }
 // clicking a joint releases it, clicking a suggestion makes it: the edits go to template/joints.json.
 // Returns true when the press hit a joint (and so paints nothing).
