@@ -13,6 +13,9 @@ from neuralpuppet.deform.fit_settings import add_fit_options
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
+    from neuralpuppet.eval.evaluate import EvalSettings
+
+    d = EvalSettings()  # the defaults, written once there
     p = sub.add_parser("evaluate", help="reconstruction (Table 1) and correspondence (Table 2) against baselines",
                        description="Evaluate RUN on its test split: L2 / MSE / PSNR of the test frames' "
                        "reconstructions (ours rendered and generated, the unwarped reference frame, the reference "
@@ -30,23 +33,36 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--dae-steps", type=int, default=None, help="DAE training steps (default: the run's deformation steps)")
     p.add_argument("--dae-seconds", type=float, default=None, help="cap on DAE training time in seconds")
     p.add_argument("--no-dae", action="store_true", help="skip the deforming-autoencoder baseline")
-    p.add_argument("--flow", default="dis,tvl1", help="flow baselines, comma-separated: dis, tvl1 (default both)")
-    p.add_argument("--pair-limit", type=int, default=100, help="at most this many test-frame pairs for Table 2 (default 100)")
+    p.add_argument("--flow", default=",".join(d.flow_methods),
+                   help=f"flow baselines, comma-separated: dis, tvl1 (default {','.join(d.flow_methods)})")
+    p.add_argument("--pair-limit", type=int, default=d.pair_limit,
+                   help=f"at most this many test-frame pairs for Table 2 (default {d.pair_limit})")
     add_fit_options(p)
     p.add_argument("--keep-duplicates", action="store_true",
                    help="also score test frames that copy a training frame or another test frame (left out by default)")
-    p.add_argument("--template-points", type=int, default=300,
-                   help="rigs: about this many template points on the reference frame (default 300)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the DAE and of the pair sample (default 0)")
+    p.add_argument("--template-points", type=int, default=d.template_points,
+                   help=f"rigs: about this many template points on the reference frame (default {d.template_points})")
+    p.add_argument("--seed", type=int, default=d.seed, help=f"seed of the DAE and of the pair sample (default {d.seed})")
     add_device_option(p)
     p.add_argument("--quiet", action="store_true", help="no progress messages")
     p.set_defaults(func=run)
     return p
 
 
+def eval_settings(args):
+    """The :class:`~neuralpuppet.eval.evaluate.EvalSettings` of the parsed flags."""
+    from neuralpuppet.eval.evaluate import EvalSettings
+
+    flows = tuple(m.strip() for m in args.flow.split(",") if m.strip())
+    return EvalSettings(flow_methods=flows, dae=not args.no_dae, dae_steps=args.dae_steps,
+                        dae_seconds=args.dae_seconds, pair_limit=args.pair_limit, pair_seed=args.seed,
+                        refine=args.fit_mode, refine_steps=args.fit_steps, keep_duplicates=args.keep_duplicates,
+                        template_points=args.template_points, seed=args.seed, device=args.device)
+
+
 def run(args) -> int:
     from neuralpuppet.cli.train import _check_device
-    from neuralpuppet.eval.report import EvalSettings, evaluate_run, write_report
+    from neuralpuppet.eval.report import evaluate_run, write_report
 
     _check_device(args.device)
     from neuralpuppet.deform.fit_settings import fit_settings
@@ -58,12 +74,7 @@ def run(args) -> int:
         if value is not None and not value > 0:  # NaN fails too
             raise InputError(f"{flag} must be positive, got {value}")
     claim_out_folder(args, "report", [*run_inputs(args.run), args.frames, args.ground_truth])
-    flows = tuple(m.strip() for m in args.flow.split(",") if m.strip())
-    settings = EvalSettings(flow_methods=flows, dae=not args.no_dae, dae_steps=args.dae_steps,
-                            dae_seconds=args.dae_seconds, pair_limit=args.pair_limit, pair_seed=args.seed,
-                            refine=args.fit_mode, refine_steps=args.fit_steps, keep_duplicates=args.keep_duplicates,
-                            template_points=args.template_points, seed=args.seed, device=args.device)
-    ev = evaluate_run(args.run, frames=args.frames, ground_truth=args.ground_truth, settings=settings,
+    ev = evaluate_run(args.run, frames=args.frames, ground_truth=args.ground_truth, settings=eval_settings(args),
                       progress=not args.quiet)
     paths = write_report(ev, args.out)
     if args.json:

@@ -17,6 +17,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser("puppet", help="build, show and inspect a layered puppet (paper section 3.1)",
                               description="Build, show and inspect a layered deformable puppet.")
     sub = p.add_subparsers(dest="puppet_command", metavar="ACTION", required=True)
+    from neuralpuppet.puppet.build import BuildSettings
+
+    d = BuildSettings()  # the defaults, written once there
 
     b = sub.add_parser(
         "build", help="build a puppet folder from a segmented reference frame",
@@ -34,30 +37,33 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     size.add_argument("--edge-length", metavar="PX", type=float, default=None,
                       help="target triangle edge length in reference pixels (default: --canvas-edge pixels of the "
                       "training canvas)")
-    size.add_argument("--canvas-edge", metavar="PX", type=float, default=8.0,
+    size.add_argument("--canvas-edge", metavar="PX", type=float, default=d.canvas_edge_px,
                       help="target edge length in pixels of the --canvas-size training canvas that the character fills "
-                      "(default 8: the mesh density follows what the network sees, whatever the reference's resolution)")
+                      f"(default {d.canvas_edge_px:g}: the mesh density follows what the network sees, whatever the "
+                      "reference's resolution)")
     size.add_argument("--target-vertices", metavar="N", type=int, help="choose the edge length for about N vertices in all")
-    b.add_argument("--canvas-size", metavar="S", type=int, default=128,
-                   help="the training canvas the mesh density is chosen for (train --size; default 128)")
-    b.add_argument("--joint-rule", choices=("tree", "overlaps"), default="tree",
+    b.add_argument("--canvas-size", metavar="S", type=int, default=d.canvas_size,
+                   help=f"the training canvas the mesh density is chosen for (train --size; default {d.canvas_size})")
+    b.add_argument("--joint-rule", choices=("tree", "overlaps"), default=d.joint_rule,
                    help="tree (default): each part hinges to one parent, the overlapping part nearest the torso, and "
                    "the other overlaps are listed as suggestions; overlaps: every overlap of two parts is a hinge")
-    b.add_argument("--subdivide", metavar="N", type=int, default=0, help="midpoint subdivision steps (default 0)")
-    b.add_argument("--triangulator", choices=("delaunay", "triangle"), default="delaunay",
+    b.add_argument("--subdivide", metavar="N", type=int, default=d.subdivide,
+                   help=f"midpoint subdivision steps (default {d.subdivide})")
+    b.add_argument("--triangulator", choices=("delaunay", "triangle"), default=d.triangulator,
                    help="delaunay: built in (default); triangle: Shewchuk's Triangle (pip install 'neuralpuppet[triangle]', non-commercial licence)")
-    b.add_argument("--min-angle", metavar="DEG", type=float, default=25.0, help="smallest triangle angle, 20..30 (default 25)")
-    b.add_argument("--simplify", metavar="PX", type=float, default=0.5,
+    b.add_argument("--min-angle", metavar="DEG", type=float, default=d.min_angle_deg,
+                   help=f"smallest triangle angle, 20..30 (default {d.min_angle_deg:g})")
+    b.add_argument("--simplify", metavar="PX", type=float, default=d.simplify_px,
                    help="outline simplification tolerance, in canvas pixels (reference pixels with --edge-length); "
-                   "default 0.5")
+                   f"default {d.simplify_px:g}")
     b.add_argument("--grow-under", metavar="PX", type=int,
                    help="grow parts under the parts in front so touching parts overlap (default: 3 for label maps, else 0)")
     b.add_argument("--complete-under", action=argparse.BooleanOptionalAction, default=None,
                    help="a label-map part continues under the parts hung from it that are drawn in front of it, "
                    "to its convex hull (a body under its hand has no hand-shaped bite when the hand moves away); "
                    "default: on for label maps, off for amodal inputs (mask folders, PSD, ORA)")
-    b.add_argument("--complete-max", metavar="PX", type=float, default=16.0,
-                   help="how far that reaches under a front part, canvas pixels (default 16)")
+    b.add_argument("--complete-max", metavar="PX", type=float, default=d.complete_max_px,
+                   help=f"how far that reaches under a front part, canvas pixels (default {d.complete_max_px:g})")
     b.set_defaults(func=cmd_build)
 
     s = sub.add_parser("show", help="draw the wireframe, joints, draw order and atlas into a PNG")
@@ -78,15 +84,11 @@ def _print_warnings(caught) -> None:
         print(f"warning: {w.message}", file=sys.stderr)
 
 
-def cmd_build(args: argparse.Namespace) -> int:
-    from neuralpuppet.puppet.build import BuildSettings, build_puppet, read_joints_file
-    from neuralpuppet.puppet.model import save_puppet
-    from neuralpuppet.puppet.sources import parse_order, read_parts
-    from neuralpuppet.utils.io import atomic_dir, check_output_folder
+def build_settings(args: argparse.Namespace):
+    """The :class:`~neuralpuppet.puppet.build.BuildSettings` of parsed ``puppet build`` flags, validated."""
+    from neuralpuppet.puppet.build import BuildSettings
 
-    out = Path(args.out)
-    check_output_folder(out, "puppet", args.force, [args.image, args.parts, args.joints])
-    settings = BuildSettings(
+    return BuildSettings(
         target_edge_px=args.edge_length,
         canvas_edge_px=args.canvas_edge,
         canvas_size=args.canvas_size,
@@ -100,6 +102,17 @@ def cmd_build(args: argparse.Namespace) -> int:
         complete_under=args.complete_under,
         complete_max_px=args.complete_max,
     ).validate()
+
+
+def cmd_build(args: argparse.Namespace) -> int:
+    from neuralpuppet.puppet.build import build_puppet, read_joints_file
+    from neuralpuppet.puppet.model import save_puppet
+    from neuralpuppet.puppet.sources import parse_order, read_parts
+    from neuralpuppet.utils.io import atomic_dir, check_output_folder
+
+    out = Path(args.out)
+    check_output_folder(out, "puppet", args.force, [args.image, args.parts, args.joints])
+    settings = build_settings(args)
     t0 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

@@ -19,14 +19,21 @@ if TYPE_CHECKING:
     from neuralpuppet.deform.stage import DeformationModel
 
 
-def _refine_default(name: str):
-    """A field's default in the refinement settings (the help text states it)."""
+def _defaults():
+    """The dataclasses' defaults, the one place they are written: the flags' defaults and help
+    texts read them (no torch imported for that)."""
+    from neuralpuppet.deform.config import DeformConfig, LossWeights, TrainConfig
     from neuralpuppet.refine.config import RefineConfig
 
-    return getattr(RefineConfig(), name)
+    return DeformConfig(), LossWeights(), TrainConfig(), RefineConfig()
+
+
+def _fractions_text(fractions) -> str:
+    return ",".join(f"{f:g}" for f in fractions) or "none"
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
+    model, loss, train, refine = _defaults()
     p = sub.add_parser("train", help="train the deformation (and refinement) networks on a character's frames",
                        description="Train the deformation network (paper 3.2) through the differentiable renderer "
                        "on the training split of FRAMES; --stage refine trains the appearance refinement "
@@ -36,24 +43,31 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="run folder (new or empty; an existing run with --resume or --stage refine)")
     p.add_argument("--stage", choices=("deform", "refine", "all"), default="deform",
                    help="which network to train: deform (default), refine, or all (both in order)")
-    p.add_argument("--size", type=int, default=128, help="square training canvas S (power of two, default 128)")
-    p.add_argument("--steps", type=int, default=None, help="optimisation steps of the deformation stage (default 3000)")
+    p.add_argument("--size", type=int, default=model.canvas_size,
+                   help=f"square training canvas S (power of two, default {model.canvas_size})")
+    p.add_argument("--steps", type=int, default=None,
+                   help=f"optimisation steps of the deformation stage (default {train.steps})")
     p.add_argument("--refine-steps", type=int, default=None,
-                   help=f"generator steps of the refinement stage (default {_refine_default('steps')})")
+                   help=f"generator steps of the refinement stage (default {refine.steps})")
     p.add_argument("--critic-steps", type=int, default=None,
                    help=f"critic updates per generator step of the refinement stage, WGAN-GP's n_critic "
-                        f"(default {_refine_default('critic_steps')})")
-    p.add_argument("--batch-size", type=int, default=16, help="frames per optimisation step (default 16)")
-    p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate after warm-up (default 1e-3)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the weights, batches and split (default 0)")
-    p.add_argument("--latent-dim", type=int, default=64, help="size of the latent z (default 64)")
+                        f"(default {refine.critic_steps})")
+    p.add_argument("--batch-size", type=int, default=train.batch_size,
+                   help=f"frames per optimisation step (default {train.batch_size})")
+    p.add_argument("--lr", type=float, default=train.lr, help=f"Adam learning rate after warm-up (default {train.lr:g})")
+    p.add_argument("--seed", type=int, default=train.seed,
+                   help=f"seed of the weights, batches and split (default {train.seed})")
+    p.add_argument("--latent-dim", type=int, default=model.latent_dim, help=f"size of the latent z (default {model.latent_dim})")
     p.add_argument("--no-part-rigid", action="store_true", help="decoder of free vertex offsets only, as in the paper")
-    p.add_argument("--mask-weight", type=float, default=1.0, help="weight of the coverage-mask term (default 1; 0: off, as in the paper)")
-    p.add_argument("--preview-every", type=int, default=250, help="steps between preview PNGs (default 250)")
+    p.add_argument("--mask-weight", type=float, default=loss.mask,
+                   help=f"weight of the coverage-mask term (default {loss.mask:g}; 0: off, as in the paper)")
+    p.add_argument("--preview-every", type=int, default=train.preview_every,
+                   help=f"steps between preview PNGs (default {train.preview_every})")
     p.add_argument("--preview-seconds", type=float, default=None, metavar="SEC",
                    help="also write the latest preview and progress.json (RUN/, RUN/refine/) at least every SEC "
                    "seconds (a live view; default: at the preview steps only)")
-    p.add_argument("--checkpoint-every", type=int, default=250, help="steps between checkpoints (default 250)")
+    p.add_argument("--checkpoint-every", type=int, default=train.checkpoint_every,
+                   help=f"steps between checkpoints (default {train.checkpoint_every})")
     p.add_argument("--sheet-grid", default=None, help="cut FRAMES as a sprite sheet: ROWSxCOLS or cell:WxH")
     p.add_argument("--max-frames", type=int, default=None, metavar="N",
                    help="train on the first N frames of FRAMES only (a long video; default all, up to the "
@@ -61,18 +75,20 @@ def add_parser(sub) -> argparse.ArgumentParser:
     add_device_option(p)
     p.add_argument("--resume", action="store_true", help="continue the run at --out from its last checkpoint (--out must be a run)")
     p.add_argument("--tensorboard", action="store_true", help="also log to RUN/tensorboard")
-    p.add_argument("--search-at", default="0.3,0.5,0.7", metavar="F,F,...",
+    p.add_argument("--search-at", default=_fractions_text(train.search_at), metavar="F,F,...",
                    help="fractions of training at which the limb search (rotations of each part about its hinge) "
-                   "gives frames stuck in a wrong pose pseudo-targets (default 0.3,0.5,0.7; 'none' for the "
-                   "paper's training alone)")
-    p.add_argument("--pose-augment", type=int, default=8, metavar="N",
+                   f"gives frames stuck in a wrong pose pseudo-targets (default {_fractions_text(train.search_at)}; "
+                   "'none' for the paper's training alone)")
+    p.add_argument("--pose-augment", type=int, default=train.pose_augment, metavar="N",
                    help="per step, N training poses with each limb turned at random (up to --pose-degrees), "
-                   "rendered, and the encoder taught to recover them (default 8; 0 for the paper's training "
-                   "alone; not used --in-the-wild)")
-    p.add_argument("--pose-degrees", type=float, default=40.0, help="largest random limb turn of --pose-augment, degrees (default 40)")
+                   f"rendered, and the encoder taught to recover them (default {train.pose_augment}; 0 for the "
+                   "paper's training alone; not used --in-the-wild)")
+    p.add_argument("--pose-degrees", type=float, default=train.pose_limb_degrees,
+                   help=f"largest random limb turn of --pose-augment, degrees (default {train.pose_limb_degrees:g})")
     p.add_argument("--keep-joints", action="store_true",
-                   help="keep every joint of the puppet (default: at 30 %% of training the frames review them, and a "
-                   "joint whose parts the fits show apart in more than 10 %% of the frames is released; RUN/joints.json)")
+                   help=f"keep every joint of the puppet (default: at {100 * train.release_at:g} %% of training the "
+                   "frames review them, and a joint whose parts the fits show apart in more than "
+                   f"{100 * train.release_fraction:g} %% of the frames is released; RUN/joints.json)")
     p.add_argument("--test-frames", default=None, metavar="NAMES",
                    help="the test frames: comma-separated names or patterns, e.g. 'run_*,jump_*' to hold out whole "
                    "animations (default: a random 70/30 split; identical frames stay on one side, and the frames "
@@ -109,33 +125,19 @@ def _check_device(device: str) -> str:
 
 
 def _check_options(args) -> None:
-    """Every numeric option, by its flag, before anything is loaded."""
-    import math
-
+    """Every numeric option, by its flag, before anything is loaded: the settings are built now
+    (their dataclasses validate them, naming the flags); what no dataclass holds is checked here."""
+    from neuralpuppet.deform.config import LossWeights
     from neuralpuppet.errors import InputError
 
-    S = args.size
-    if S < 32 or S > 512 or S & (S - 1):
-        raise InputError(f"--size must be a power of two from 32 to 512, got {S}")
-    at_least_one = {"--steps": args.steps, "--refine-steps": args.refine_steps, "--critic-steps": args.critic_steps,
-                    "--batch-size": args.batch_size,
-                    "--latent-dim": args.latent_dim, "--preview-every": args.preview_every,
-                    "--checkpoint-every": args.checkpoint_every, "--max-frames": args.max_frames}
-    for flag, value in at_least_one.items():
+    _model_and_train_config(args, args.size)
+    LossWeights(mask=args.mask_weight)
+    for flag, value in {"--refine-steps": args.refine_steps, "--critic-steps": args.critic_steps,
+                        "--max-frames": args.max_frames}.items():  # RefineConfig's messages name its fields
         if value is not None and value < 1:
             raise InputError(f"{flag} must be at least 1, got {value}")
-    for flag, value in {"--pose-augment": args.pose_augment, "--pose-degrees": args.pose_degrees,
-                        "--mask-weight": args.mask_weight}.items():
-        if not (math.isfinite(value) and value >= 0):
-            raise InputError(f"{flag} must be >= 0, got {value}")
-    if args.preview_seconds is not None and not (math.isfinite(args.preview_seconds) and args.preview_seconds > 0):
-        raise InputError(f"--preview-seconds must be a positive number, got {args.preview_seconds}")
-    if not (math.isfinite(args.lr) and args.lr > 0):
-        raise InputError(f"--lr must be a positive number, got {args.lr}")
     if not 0 <= args.crop_margin < 0.5:
         raise InputError(f"--crop-margin must lie in [0, 0.5), got {args.crop_margin}")
-    if any(not 0.0 < f < 1.0 for f in _fractions(args.search_at)):
-        raise InputError(f"--search-at: fractions of training strictly between 0 and 1, got {args.search_at!r}")
 
 
 def _same_frames(run_dir: Path, frames) -> None:
@@ -162,18 +164,18 @@ def _model_and_train_config(args, size: int):
 
     On --resume without --steps the TrainConfig is None: the run's saved settings apply.
     """
-    from neuralpuppet.deform.config import TrainConfig
-    from neuralpuppet.deform.model import DeformConfig
+    from neuralpuppet.deform.config import DeformConfig, TrainConfig
 
     mc = DeformConfig(canvas_size=size, latent_dim=args.latent_dim, part_rigid=not args.no_part_rigid)
     if args.resume and args.steps is None:
         return mc, None
-    tc = TrainConfig(steps=args.steps if args.steps is not None else 3000, batch_size=args.batch_size, lr=args.lr,
-                     seed=args.seed, preview_every=args.preview_every,
-                     preview_seconds=args.preview_seconds, checkpoint_every=args.checkpoint_every,
-                     tensorboard=args.tensorboard, search_at=_fractions(args.search_at),
-                     pose_augment=args.pose_augment, pose_limb_degrees=args.pose_degrees,
-                     test_frames=args.test_frames, release_at=None if args.keep_joints else 0.3)
+    steps = {} if args.steps is None else {"steps": args.steps}
+    keep = {"release_at": None} if args.keep_joints else {}
+    tc = TrainConfig(**steps, **keep, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
+                     preview_every=args.preview_every, preview_seconds=args.preview_seconds,
+                     checkpoint_every=args.checkpoint_every, tensorboard=args.tensorboard,
+                     search_at=_fractions(args.search_at), pose_augment=args.pose_augment,
+                     pose_limb_degrees=args.pose_degrees, test_frames=args.test_frames)
     return mc, tc
 
 

@@ -1,15 +1,98 @@
-"""Settings of the deformation stage's training (paper section 3.2 and what goes beyond it).
+"""Settings of the deformation stage (paper section 3.2 and what goes beyond it), no torch here.
 
-One frozen dataclass, saved in ``RUN/config.json`` (section ``train``) and read back by
-:func:`neuralpuppet.deform.stage.read_run_config`.
+Three frozen dataclasses, the one home of their defaults (the command line's flags and the
+studio's training fields read them from here): the network's architecture
+(:class:`DeformConfig`), the loss weights (:class:`LossWeights`) and the training
+(:class:`TrainConfig`). Saved in ``RUN/config.json`` (sections ``model``, ``loss``, ``train``)
+and read back by :func:`neuralpuppet.deform.stage.read_run_config`. Their messages name the
+``train`` flag that sets each field.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 from neuralpuppet.errors import InputError
+
+
+@dataclass(frozen=True)
+class DeformConfig:
+    """Architecture of the deformation network.
+
+    Attributes:
+        canvas_size: S, the side of the square input frames (a power of two, 32 to 512).
+        latent_dim: Z, size of the bottleneck z. 64 by default: enough for a few dozen
+            joints' angles, small enough that in-betweening by interpolation stays smooth.
+        encoder_base_channels: channels of the first conv; doubles each stride-2 level.
+            16 keeps a batch of 16 frames at 128 x 128 near 50 ms forward plus backward on
+            2 CPU cores (32 costs about three times that).
+        encoder_max_channels: cap on channels.
+        decoder_hidden: widths of the fully connected decoder's hidden layers.
+        part_rigid: add the per-part rotation and translation head (see module doc).
+        coordconv: append x, y coordinate channels to the input image.
+    """
+
+    canvas_size: int = 128
+    latent_dim: int = 64
+    encoder_base_channels: int = 16
+    encoder_max_channels: int = 256
+    decoder_hidden: tuple[int, ...] = (256, 512)
+    part_rigid: bool = True
+    coordconv: bool = True
+
+    def __post_init__(self) -> None:
+        S = self.canvas_size
+        if S < 32 or S > 512 or S & (S - 1):
+            raise InputError(f"--size must be a power of two from 32 to 512 (the canvas size), got {S}")
+        if self.latent_dim < 1:
+            raise InputError(f"--latent-dim must be at least 1, got {self.latent_dim}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["decoder_hidden"] = list(self.decoder_hidden)
+        return d
+
+    @staticmethod
+    def from_dict(d: dict) -> "DeformConfig":
+        d = dict(d)
+        d["decoder_hidden"] = tuple(d.get("decoder_hidden", (256, 512)))
+        return DeformConfig(**d)
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """Weights of Eq. 4 and of the extra terms.
+
+    Attributes:
+        reg: lambda_1 of Eq. 4 (ARAP), 2500 as in the paper.
+        joints: lambda_2 of Eq. 4, 1e4 as in the paper.
+        mask: weight of the coverage-mask term (0 turns it off; not in the paper).
+        pyramid_levels: number of coarser levels besides the full-resolution one (each halves
+            the size and is blurred with a 1-pixel Gaussian at its own scale).
+        coarse_fraction: fraction of training during which the weight moves from the
+            coarsest level to full resolution; afterwards only full resolution counts.
+        masked: characters in the wild (section 4.4): Eq. 10 instead of Eq. 1, plus Eq. 11.
+        area: weight of the area loss (Eq. 11), 2e-3 as in the paper; used only when masked.
+    """
+
+    reg: float = 2500.0
+    joints: float = 1e4
+    mask: float = 1.0
+    pyramid_levels: int = 3
+    coarse_fraction: float = 0.4
+    masked: bool = False
+    area: float = 2e-3
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.mask) and self.mask >= 0):
+            raise InputError(f"--mask-weight must be >= 0, got {self.mask}")
+        if self.masked and self.mask > 0:
+            raise InputError("masked (in-the-wild) loss: the frames' foreground masks are unknown there, "
+                             f"so the mask term must be off (mask=0, got {self.mask})")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
 
 
 @dataclass(frozen=True)
@@ -98,23 +181,25 @@ class TrainConfig:
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "preview_every", "checkpoint_every"):
             if getattr(self, name) < 1:
-                raise InputError(f"{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
-        if self.preview_seconds is not None and not self.preview_seconds > 0:
-            raise InputError(f"preview-seconds must be positive, got {self.preview_seconds}")
-        if not self.lr > 0:
-            raise InputError(f"lr must be positive, got {self.lr}")
+                raise InputError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
+        if self.preview_seconds is not None and not (math.isfinite(self.preview_seconds) and self.preview_seconds > 0):
+            raise InputError(f"--preview-seconds must be a positive number, got {self.preview_seconds}")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise InputError(f"--lr must be a positive number, got {self.lr}")
         object.__setattr__(self, "search_at", tuple(float(f) for f in self.search_at))
         if any(not 0.0 < f < 1.0 for f in self.search_at):
-            raise InputError(f"search_at: fractions of training strictly between 0 and 1, got {list(self.search_at)}")
+            raise InputError(f"--search-at: fractions of training strictly between 0 and 1, got {list(self.search_at)}")
         if self.search_steps < 0 or self.pseudo_weight < 0 or self.search_min_gain < 0 or self.search_min_steps < 0:
             raise InputError("search_steps, search_min_steps, search_min_gain and pseudo_weight must be >= 0")
         if self.release_at is not None and not 0.0 < self.release_at < 1.0:
             raise InputError(f"release_at: a fraction of training strictly between 0 and 1, got {self.release_at}")
         if self.release_gap_px <= 0 or not 0.0 <= self.release_fraction < 1.0:
             raise InputError("release_gap_px must be > 0 and release_fraction in [0, 1)")
+        flags = {"pose_augment": "--pose-augment", "pose_limb_degrees": "--pose-degrees"}
         for name in ("pose_augment", "pose_limb_degrees", "pose_global_degrees", "pose_shift", "pose_weight"):
-            if getattr(self, name) < 0:
-                raise InputError(f"{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise InputError(f"{flags.get(name, name)} must be >= 0, got {value}")
 
     def release_step(self) -> int | None:
         """The optimisation step (0-based) before which the joints are reviewed, or None

@@ -32,49 +32,17 @@ area penalty of Eq. 11 is added (:func:`masked_reconstruction_loss`, :func:`area
 from __future__ import annotations
 
 import functools
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 
 from neuralpuppet.deform.arap import ArapTerms, arap_energy, joints_energy
+from neuralpuppet.deform.config import LossWeights  # noqa: F401 (its home is deform.config; imported from here too)
 from neuralpuppet.errors import InputError
 
 REFERENCE_SIDE = 128  # the reference canvas: L_rec is a sum over a 128 x 128 image (see module doc)
 REFERENCE_PIXELS = REFERENCE_SIDE * REFERENCE_SIDE
-
-
-@dataclass(frozen=True)
-class LossWeights:
-    """Weights of Eq. 4 and of the extra terms.
-
-    Attributes:
-        reg: lambda_1 of Eq. 4 (ARAP), 2500 as in the paper.
-        joints: lambda_2 of Eq. 4, 1e4 as in the paper.
-        mask: weight of the coverage-mask term (0 turns it off; not in the paper).
-        pyramid_levels: number of coarser levels besides the full-resolution one (each halves
-            the size and is blurred with a 1-pixel Gaussian at its own scale).
-        coarse_fraction: fraction of training during which the weight moves from the
-            coarsest level to full resolution; afterwards only full resolution counts.
-        masked: characters in the wild (section 4.4): Eq. 10 instead of Eq. 1, plus Eq. 11.
-        area: weight of the area loss (Eq. 11), 2e-3 as in the paper; used only when masked.
-    """
-
-    reg: float = 2500.0
-    joints: float = 1e4
-    mask: float = 1.0
-    pyramid_levels: int = 3
-    coarse_fraction: float = 0.4
-    masked: bool = False
-    area: float = 2e-3
-
-    def __post_init__(self) -> None:
-        if self.masked and self.mask > 0:
-            raise InputError("masked (in-the-wild) loss: the frames' foreground masks are unknown there, "
-                             f"so the mask term must be off (mask=0, got {self.mask})")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def nmr_coordinates(vertices: torch.Tensor) -> torch.Tensor:

@@ -22,58 +22,14 @@ from __future__ import annotations
 
 import contextlib
 import math
-from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
 from torch import nn
 
 from neuralpuppet.deform.arap import rotate2d
+from neuralpuppet.deform.config import DeformConfig  # noqa: F401 (its home is deform.config; imported from here too)
 from neuralpuppet.errors import InputError
-
-
-@dataclass(frozen=True)
-class DeformConfig:
-    """Architecture of the deformation network.
-
-    Attributes:
-        canvas_size: S, the side of the square input frames (a power of two, 32 to 512).
-        latent_dim: Z, size of the bottleneck z. 64 by default: enough for a few dozen
-            joints' angles, small enough that in-betweening by interpolation stays smooth.
-        encoder_base_channels: channels of the first conv; doubles each stride-2 level.
-            16 keeps a batch of 16 frames at 128 x 128 near 50 ms forward plus backward on
-            2 CPU cores (32 costs about three times that).
-        encoder_max_channels: cap on channels.
-        decoder_hidden: widths of the fully connected decoder's hidden layers.
-        part_rigid: add the per-part rotation and translation head (see module doc).
-        coordconv: append x, y coordinate channels to the input image.
-    """
-
-    canvas_size: int = 128
-    latent_dim: int = 64
-    encoder_base_channels: int = 16
-    encoder_max_channels: int = 256
-    decoder_hidden: tuple[int, ...] = (256, 512)
-    part_rigid: bool = True
-    coordconv: bool = True
-
-    def __post_init__(self) -> None:
-        S = self.canvas_size
-        if S < 32 or S > 512 or S & (S - 1):
-            raise InputError(f"canvas_size must be a power of two from 32 to 512, got {S}")
-        if self.latent_dim < 1:
-            raise InputError(f"latent_dim must be positive, got {self.latent_dim}")
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["decoder_hidden"] = list(self.decoder_hidden)
-        return d
-
-    @staticmethod
-    def from_dict(d: dict) -> "DeformConfig":
-        d = dict(d)
-        d["decoder_hidden"] = tuple(d.get("decoder_hidden", (256, 512)))
-        return DeformConfig(**d)
 
 
 class Encoder(nn.Module):
