@@ -22,6 +22,14 @@ drawings, each held two frames). ``--train-frames N --seed S`` trains on N of th
 frames drawn at random with seed S (the test frames stay the same): the frames are copied into
 ``WORK/NAME/frames`` and the others left out; the reference frame is always one of the N.
 
+``--characters suite`` (or ``char1`` ... ``char4``): the AnimatedDrawings drawings moved by
+motion capture (issue 35). Per drawing, ``neuralpuppet synth --drawing`` makes one character
+folder in ``WORK/NAME_frames`` from two training clips and one clip it never trains on
+(:data:`SUITE`; each clip with the retarget config AnimatedDrawings pairs it with), 48 frames
+per training clip and 16 of the unseen one (``--suite-frames``), all on one canvas; the test
+frames are the unseen clip's (``--test-frames '<clip>_*'``), the reference frame is the rest
+pose (``rest_000``), the ground truth the generator's own meshes.
+
     .venv/bin/python benchmarks/real.py [--characters gbot,brawler] [--work DIR] [--json]
 
 Runs on ``--threads`` torch / OpenCV threads (default 2, the whole machine: run it alone).
@@ -41,6 +49,42 @@ DATASETS = Path(__file__).resolve().parents[1].parent / "shared" / "datasets"
 #: grant's held-out frames (issue 29): both frames of 9 drawings the keypoints annotate
 GRANT_TEST_FRAMES = ("run_004,run_005,run_008,run_009,run_012,run_013,run_018,run_019,jump_004,jump_005,"
                      "jump_012,jump_013,jump_020,jump_021,jump_028,jump_029,jump_036,jump_037")
+
+
+#: the suite (issue 35): drawing -> (training clips, the unseen test clip)
+SUITE = {"char1": (("dab", "zombie"), "jumping_jacks"), "char2": (("wave_hello", "jumping"), "jesse_dance"),
+         "char3": (("dab", "wave_hello"), "jumping_jacks"), "char4": (("zombie", "jumping"), "jesse_dance")}
+#: clip -> (BVH under animated-drawings/bvh/, its retarget config under config/retarget/)
+MOCAP_CLIPS = {"dab": ("fair1/dab.bvh", "fair1_ppf.yaml"), "jumping": ("fair1/jumping.bvh", "fair1_ppf.yaml"),
+               "wave_hello": ("fair1/wave_hello.bvh", "fair1_ppf.yaml"), "zombie": ("fair1/zombie.bvh", "fair1_ppf.yaml"),
+               "jumping_jacks": ("cmu1/jumping_jacks.bvh", "cmu1_pfp.yaml"),
+               "jesse_dance": ("rokoko/jesse_dance.bvh", "mixamo_fff.yaml")}
+
+
+def character_names(text: str) -> list[str]:
+    """``--characters``: comma-separated names, ``suite`` standing for char1 ... char4."""
+    names = []
+    for n in (c.strip() for c in text.split(",")):
+        names += list(SUITE) if n == "suite" else [n] if n else []
+    return names
+
+
+def suite_character(cli, name: str, datasets: Path, work: Path, args) -> tuple[Path, str]:
+    """Generate a suite drawing's frames (``neuralpuppet synth --drawing``) into
+    ``WORK/NAME_frames``; returns that folder and the test frames' pattern."""
+    ad = datasets / "animated-drawings"
+    train, test = SUITE[name]
+    n_train, n_test = (int(v) for v in args.suite_frames.split(","))
+    folder = work / f"{name}_frames"
+    if args.evaluate_only and (folder / "ground_truth.json").is_file():
+        return folder, f"{test}_*"
+    argv = ["synth", "--drawing", str(ad / "characters" / name)]
+    for clip, n in [(c, n_train) for c in train] + [(test, n_test)]:
+        bvh, retarget = MOCAP_CLIPS[clip]
+        argv += ["--bvh", str(ad / "bvh" / bvh), "--retarget", str(ad / "config" / "retarget" / retarget),
+                 "--frames", str(n)]
+    _call(cli, argv + ["--out", str(folder), "--force"])
+    return folder, f"{test}_*"
 
 
 def character_files(folder: Path) -> dict:
@@ -161,10 +205,10 @@ def table(name: str, f: dict) -> str:
     return "\n".join(rows)
 
 
-def run_character(cli, name: str, folder: Path, work: Path, args) -> dict:
+def run_character(cli, name: str, folder: Path, work: Path, args, test: str | None = None) -> dict:
     files = character_files(folder)
     order = ",".join(files["order"])
-    test_frames = args.test_frames or files["test"]
+    test_frames = args.test_frames or test or files["test"]
     out = work / name
     timing = {}
     if args.evaluate_only:  # the run is there: its stages' times come from its records
@@ -234,7 +278,11 @@ def _evaluate(cli, name: str, out: Path, args, timing: dict, truth: Path) -> dic
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--characters", default="gbot,brawler")
+    ap.add_argument("--characters", default="gbot,brawler",
+                    help="comma-separated: gbot, brawler, grant, and char1 ... char4 or suite (the drawings moved "
+                    "by motion capture)")
+    ap.add_argument("--suite-frames", default="48,16", metavar="TRAIN,TEST",
+                    help="suite drawings: frames per training clip and of the unseen test clip (default 48,16)")
     ap.add_argument("--datasets", type=Path, default=DATASETS)
     ap.add_argument("--work", type=Path, default=None, help="keep everything here (default: a temporary folder)")
     ap.add_argument("--steps", type=int, default=None, help="deformation steps (default: train's default)")
@@ -268,10 +316,11 @@ def main(argv=None) -> int:
     work = args.work or Path(tempfile.mkdtemp(prefix="np-real-"))
     work.mkdir(parents=True, exist_ok=True)
     out, names = {}, []
-    for name in [c.strip() for c in args.characters.split(",") if c.strip()]:
-        folder = args.datasets / name
+    for name in character_names(args.characters):
+        folder, test = (suite_character(cli, name, args.datasets, work, args) if name in SUITE
+                        else (args.datasets / name, None))
         character_files(folder)  # a clear stop before any work if it is not a character folder
-        out[name] = run_character(cli, name, folder, work, args)
+        out[name] = run_character(cli, name, folder, work, args, test)
         names.append(name)
         print(table(name, out[name]), file=sys.stderr, flush=True)
     out["settings"] = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
