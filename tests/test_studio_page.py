@@ -384,6 +384,27 @@ def test_reset_pose_clears_the_caption(driver, server, trained):
     by_id(d, "reset").click()
     wait(d, "busy === 0 && state.pose.pins.length === 0", what="the reset")
     assert by_id(d, "pose-stats").text == ""
+    assert "undertrained: 2 of" in by_id(d, "run-name").text  # 2 steps of train's default
+
+
+def test_training_presets_the_undertrained_badge_and_the_loss_note(driver, server, trained):
+    d = driver
+    d.get(server["url"])
+    wait(d, "state.studio && busy === 0", what="the start screen")
+    default_steps = d.execute_script("return state.studio.train_defaults.steps;")
+    row = next(li for li in by_id(d, "run-list").find_elements("css selector", "li") if li.text.startswith(trained))
+    assert f"undertrained: 2 of {default_steps} steps" in row.text
+    _open(d, server, trained, "train")
+    d.execute_script("const s = document.getElementById('train-preset'); s.value = 'quick'; s.onchange();")
+    assert by_id(d, "train-steps").get_attribute("value") == str(max(50, round(default_steps / 10)))
+    assert "quick look" in by_id(d, "preset-help").text
+    d.execute_script("const s = document.getElementById('train-preset'); s.value = 'best'; s.onchange();")
+    assert by_id(d, "train-steps").get_attribute("value") == str(default_steps * 3)
+    rising = [[s, 1.0 + (0.8 if 5 <= s <= 15 else 0.0) - s / 200, 0.5] for s in range(1, 100)]
+    falling = [[s, 1.0 - s / 200, 0.5] for s in range(1, 100)]
+    note = "drawLosses({steps: 100, keys: ['total', 'rec'], losses: %s}); return document.getElementById('loss-note').textContent;"
+    assert "rose early" in d.execute_script(note % json.dumps(rising))
+    assert d.execute_script(note % json.dumps(falling)) == ""
 
 
 # ---- what a user of animation tools expects ---------------------------------------------------------

@@ -315,6 +315,7 @@ def _run_routes(app: FastAPI, srv: Server, max_upload_bytes: int, title: str | N
     @app.get("/api/info")
     def info():
         from neuralpuppet.apps.export import ffmpeg_available
+        from neuralpuppet.serve.jobs import undertrained
         from neuralpuppet.utils.images import part_colours
 
         pz = model.puppet
@@ -329,6 +330,7 @@ def _run_routes(app: FastAPI, srv: Server, max_upload_bytes: int, title: str | N
                 "joints": np.asarray(pz.joints).tolist(), "has_generator": srv.pipe.generator is not None,
                 "frames": frames, "frames_error": srv.frames_error, "max_upload_bytes": max_upload_bytes,
                 "upload_formats": list(UPLOAD_FORMATS), "ffmpeg": ffmpeg_available(),
+                "undertrained": undertrained(srv.run_dir),
                 "defaults": {"drag_steps": DRAG_STEPS, "settle_steps": 50, "vertex_steps": DRAG_VERTEX_STEPS,
                              "alpha_reg": 25.0, "alpha_joints": 50.0}}
 

@@ -263,6 +263,19 @@ def read_progress(run_dir: Path) -> dict | None:
     return refine if refine is not None else deform
 
 
+def undertrained(run_dir: Path) -> dict | None:
+    """``{"step": N, "of": M}`` when the run's deformation stage trained fewer steps N than
+    train's default M (:class:`~neuralpuppet.deform.config.TrainConfig`), else None: the
+    page's "undertrained: N of M steps" badge."""
+    from neuralpuppet.deform.config import TrainConfig
+
+    progress = _read(Path(run_dir) / run_folder.PROGRESS)
+    if not progress or not isinstance(progress.get("step"), int):
+        return None
+    recommended = TrainConfig().steps
+    return {"step": progress["step"], "of": recommended} if progress["step"] < recommended else None
+
+
 def preview_path(run_dir: Path) -> Path:
     """The latest preview of the stage :func:`read_progress` reports."""
     p = read_progress(run_dir)

@@ -56,7 +56,7 @@ from neuralpuppet.serve.http import json_response as _json
 from neuralpuppet.serve.http import png as _png
 from neuralpuppet.serve.http import safe_label as _safe_label
 from neuralpuppet.serve.jobs import (JobBusy, JobRunner, TrainingJob, lock_holder, locked_message,
-                                     preview_path, read_progress, resume_command, train_command)
+                                     preview_path, read_progress, resume_command, train_command, undertrained)
 from neuralpuppet.utils import run_folder
 from neuralpuppet.utils.io import atomic_dir, atomic_path, read_json, write_json
 
@@ -321,9 +321,10 @@ class Studio:
                     continue
                 projects.append({"name": p.name, "has_frames": p.source is not None,
                                  "has_puppet": (p.puppet_dir / "puppet.json").is_file(),
-                                 "has_run": is_run(p.run_dir), "reference": p.doc.get("reference")})
+                                 "has_run": is_run(p.run_dir), "reference": p.doc.get("reference"),
+                                 "undertrained": undertrained(p.run_dir) if is_run(p.run_dir) else None})
             elif is_run(sub) or is_run(sub / RUN_DIR):  # a run, or a folder holding one as run/
-                runs.append({"name": sub.name})
+                runs.append({"name": sub.name, "undertrained": undertrained(sub if is_run(sub) else sub / RUN_DIR)})
         job = self.jobs.active()
         return {"workspace": str(self.workspace), "local_paths": self.local_paths, "projects": projects,
                 "runs": runs, "job": None if job is None else job.status(),

@@ -429,7 +429,9 @@ for (const b of document.querySelectorAll("#tabs button")) {
   try {
     const info = await api("GET", "api/info", undefined, {label: "loading the run…"});
     state.info = info; state.S = info.canvas_size;
-    $("run-name").textContent = `— ${info.run} (${info.canvas_size} px, ${info.num_vertices} vertices)`;
+    $("run-name").textContent = `— ${info.run} (${info.canvas_size} px, ${info.num_vertices} vertices) `;
+    const badge = undertrainedBadge(info.undertrained);
+    if (badge) $("run-name").append(badge);
     $("upload-hint").textContent = `${info.upload_formats.join(", ")}, up to ${info.max_upload_bytes / 1048576} MiB`;
     if (!info.has_generator) {
       for (const sel of [$("view"), $("ib-view")]) { const o = sel.querySelector('option[value="generated"]'); o.disabled = true; o.textContent += " — not trained"; }

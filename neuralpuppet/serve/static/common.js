@@ -75,3 +75,12 @@ function loadImage(src) {
 // a display name for an upload: letters and digits of any script (the u flag), ._-() and spaces;
 // the server cleans the name again
 function safeName(name) { return name.replace(/[^\p{L}\p{N} ._()-]/gu, "_"); }
+
+// "undertrained: N of M steps" (a run that trained fewer steps than train's default), or null
+function undertrainedBadge(u) {
+  if (!u) return null;
+  const b = document.createElement("span"); b.className = "badge undertrained";
+  b.textContent = `undertrained: ${u.step} of ${u.of} steps`;
+  b.title = "this run trained fewer steps than train's default: its poses may be rough; resume or train again for more";
+  return b;
+}

@@ -40,10 +40,13 @@ async function showStart() {
   }
   if (!s.projects.length) pl.innerHTML = "<li class='hint'>none yet: create one below</li>";
   const rl = $("run-list"); rl.innerHTML = "";
-  const runs = [...s.runs.map((r) => r.name), ...s.projects.filter((p) => p.has_run).map((p) => p.name)];
+  const runs = [...s.runs, ...s.projects.filter((p) => p.has_run)];
   for (const r of runs) {
     const li = document.createElement("li"); const a = document.createElement("a");
-    a.href = `runs/${enc(r)}/`; a.textContent = r; li.appendChild(a); rl.appendChild(li);
+    a.href = `runs/${enc(r.name)}/`; a.textContent = r.name; li.append(a, " ");
+    const badge = undertrainedBadge(r.undertrained);
+    if (badge) li.append(badge);
+    rl.appendChild(li);
   }
   if (!runs.length) rl.innerHTML = "<li class='hint'>none yet</li>";
 }
@@ -581,6 +584,30 @@ onPress("train-restart", async () => {
 });
 onPress("train-stop", async () => showTrain(await api("POST", P("/train/stop"), undefined, {label: "stopping after this step…"})));
 onPress("train-resume", async () => { showTrain(await api("POST", P("/train/resume"), undefined, {label: "resuming…"})); startPolling(); });
+// presets: train's defaults, a quick look (a tenth of the steps, no limb search) and the best
+// (three times the steps); each says what it is for
+const PRESET_HELP = {
+  "": "the settings below as they are",
+  quick: "a quick look: a tenth of the default steps, no limb search — minutes; the poses are rough (undertrained)",
+  default: "train's defaults: what `neuralpuppet train` does",
+  best: "the best: three times the default steps, with the limb search — about three times as long",
+};
+function presetSettings(name) {
+  const d = state.studio && state.studio.train_defaults;
+  if (!d || !name) return null;
+  if (name === "quick") return {...d, steps: Math.max(50, Math.round(d.steps / 10)), search: false};
+  if (name === "best") return {...d, steps: d.steps * 3, search: true};
+  return {...d};
+}
+$("train-preset").onchange = () => {
+  const name = $("train-preset").value;
+  $("preset-help").textContent = PRESET_HELP[name];
+  const s = presetSettings(name);
+  if (s) showTrainSettings({...s, stage: $("train-stage").value});
+};
+for (const id of ["train-steps", "train-batch", "train-search", "train-augment"]) {
+  $(id).addEventListener("input", () => { $("train-preset").value = ""; $("preset-help").textContent = PRESET_HELP[""]; });
+}
 // the fields as a job was started (project.json "train"), or train's defaults for a project without one
 function showTrainSettings(s) {
   if (!s) return;
@@ -632,7 +659,18 @@ function showTrain(st) {
     if (state.project) { state.project.has_run = hasRun || state.project.has_run; updatePoseLink(hasRun); }
   } else updatePoseLink(false);
 }
+// a note when the total loss rises in the first third of training (by a fifth or more over its start)
+function lossRiseNote(p) {
+  const L = (p.losses || []).filter((r) => r[1] != null && r[1] > 0);
+  if (L.length < 4) return "";
+  const start = L[0][1], early = L.filter((r) => r[0] <= p.steps / 3);
+  const peak = early.reduce((m, r) => (r[1] > m[1] ? r : m), L[0]);
+  if (peak[1] < start * 1.2) return "";
+  return `The loss rose early (step ${peak[0]}): that is usual at the start, while the learning rate warms up and ` +
+    "the poses of the limbs are searched; judge the run by where the loss goes later, and by the preview.";
+}
 function drawLosses(p) {
+  $("loss-note").textContent = lossRiseNote(p);
   const c = $("loss-canvas"), ctx = c.getContext("2d"), L = p.losses;
   ctx.clearRect(0, 0, c.width, c.height);
   ctx.fillStyle = "#fff"; ctx.fillRect(0, 0, c.width, c.height);
