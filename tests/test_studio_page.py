@@ -508,3 +508,15 @@ def test_joints_are_named_by_their_parts_and_dragged(driver, server):
             f"Math.abs(state.puppet.info.joints[0][2] - {x}) > 1", what="the moved joint")
     edits = json.loads((server["workspace"] / "joints" / "template" / "joints.json").read_text())["joints"]
     assert edits[0]["parts"] == [a, b] and abs(edits[0]["at"][0] - (x + 4)) < 1.5, edits
+
+
+def test_build_warnings_are_in_the_pages_words(driver, server):
+    d = driver
+    built = _project(server, "loose", parts=("body", "arm", "hat"))
+    assert any("hat" in w for w in built["info"]["warnings"]), built["info"]["warnings"]
+    _open(d, server, "loose", "template")
+    wait(d, "state.puppet && state.ref", what="the puppet")
+    shown = [li.text for li in by_id(d, "puppet-warnings").find_elements("css selector", "li")]
+    hat = next(w for w in shown if "'hat'" in w)
+    assert "move freely" in hat and "/" not in hat and ".png" not in hat, hat
+    assert not any("--" in w for w in shown), shown

@@ -461,7 +461,8 @@ class Studio:
             save_puppet(puppet, tmp)
         self._write_build_txt(p, target_vertices, "labels.png" if source.modal else "masks")
         # the build's own warnings, kept so that a reopened project shows them again
-        p.doc["build"] = {"warnings": sorted({str(w.message) for w in caught}), "target_vertices": target_vertices}
+        p.doc["build"] = {"warnings": sorted({page_words(str(w.message), p) for w in caught}),
+                          "target_vertices": target_vertices}
         p.save()
         return self.puppet_doc(p, puppet)
 
@@ -477,7 +478,7 @@ class Studio:
             puppet = load_puppet(p.puppet_dir)
         info = describe(puppet)
         built = p.doc.get("build") or {}
-        info["warnings"] = sorted(set(built.get("warnings", [])) | set(info.get("warnings", [])))
+        info["warnings"] = sorted(set(built.get("warnings", [])) | {page_words(w, p) for w in info.get("warnings", [])})
         stale = self.run_puppet_note(p)
         if stale:
             info["warnings"].append(stale)
@@ -1074,6 +1075,22 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
         return {"saved": str(path), "points": len(names), "frames": len(frames)}
 
     return app
+
+
+#: the command line's words in build notes -> the page's
+_PAGE_WORDS = (("(try a smaller --edge-length)", "(try more vertices: a larger 'vertices about')"),
+               ("after the joints file", "after your joint edits"))
+
+
+def page_words(message: str, p: Project) -> str:
+    """A build note in the page's words: without the template file it came from (the page shows
+    the parts by name) and without command-line flags."""
+    template = str(p.template)
+    if message.startswith(template) and ": " in message:
+        message = message.split(": ", 1)[1]
+    for cli, page in _PAGE_WORDS:
+        message = message.replace(cli, page)
+    return message[:1].upper() + message[1:]
 
 
 def _write_label_map(template: Path, names: list[str], masks: list[np.ndarray]) -> None:
