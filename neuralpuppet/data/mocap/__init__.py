@@ -205,7 +205,8 @@ def ground_truth(mc: MocapCharacter) -> dict:
         local.append((used, np.searchsorted(used, fk)))
     doc = {
         "format": "neuralpuppet.mocap_ground_truth", "version": 1, "generator": GENERATOR,
-        "size": list(mc.canvas.size), "scale": mc.canvas.scale, "origin": list(mc.canvas.origin), "fps": FPS,
+        "size": list(mc.canvas.size), "scale": mc.canvas.scale, "origin": list(mc.canvas.origin),
+        "fps": FPS if all(c["fps"] for c in mc.clips) else None,  # None: --frames spaced them over the clips
         "coordinates": "frame pixels, x right, y down, top-left image corner at (0, 0); frame = (texture - origin) * scale",
         "texture": "texture.png",
         "deformation": "linear-blend skinning of the mask's triangle mesh by the posed skeleton's bone maps",
