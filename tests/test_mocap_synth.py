@@ -435,6 +435,29 @@ def test_joints_match_a_slow_reference(synth):
     assert moved > 5  # the root's motion is kept: the figure moves across the frame
 
 
+@pytest.mark.parametrize("char,bvh,retarget", [("char1", "fair1/dab.bvh", "fair1_ppf.yaml"),
+                                               ("char3", "cmu1/jumping_jacks.bvh", "cmu1_pfp.yaml")])
+def test_real_clips_match_the_slow_reference(tmp_path, char, bvh, retarget):
+    """The same check on shared clips: a +z clip (fair1, XYZ channels) and a CMU skeleton (ZYX)."""
+    needs_ad()
+    out = tmp_path / "o"
+    assert main(["synth", "--drawing", str(AD / "characters" / char), "--bvh", str(AD / "bvh" / bvh),
+                 "--retarget", str(AD / "config/retarget" / retarget), "--frames", "4", "--out", str(out)]) == 0
+    gt = json.loads((out / "ground_truth.json").read_text())
+    rcfg = _yaml(AD / "config/retarget" / retarget)
+    assert gt["clips"][0]["driven_joints"] and set(gt["clips"][0]["driven_joints"]) == set(rcfg["char_joint_bvh_joints_mapping"])
+    cfg = _yaml(AD / "characters" / char / "char_cfg.yaml")
+    joints = {j["name"]: (*j["loc"], j["parent"]) for j in cfg["skeleton"]}
+    mcfg = _yaml(AD / "config/motion" / (Path(bvh).stem + ".yaml"))
+    frames = _frames(gt, Path(bvh).stem)
+    start = mcfg.get("start_frame_idx", 0)
+    ref, _ = ref_joints(AD / "bvh" / bvh, mcfg, rcfg, joints, [f["bvh_frame"] - start for f in frames])
+    origin, s = np.array(gt["origin"]), gt["scale"]
+    err = max(np.abs((np.array(ref[i][n]) - origin) * s - np.array(f["joints"][n])).max()
+              for i, f in enumerate(frames) for n in joints)
+    assert err < 2e-3
+
+
 def test_bone_lengths_kept(synth):
     gt = synth["gt"]
     for f in _frames(gt, "clip"):
