@@ -520,3 +520,17 @@ def test_build_warnings_are_in_the_pages_words(driver, server):
     hat = next(w for w in shown if "'hat'" in w)
     assert "move freely" in hat and "/" not in hat and ".png" not in hat, hat
     assert not any("--" in w for w in shown), shown
+
+
+def test_the_training_time_is_estimated_by_timed_steps(driver, server):
+    d = driver
+    _project(server, "timed")
+    _open(d, server, "timed", "train")
+    d.execute_script("document.getElementById('train-steps').value = '1000';"
+                     "document.getElementById('train-batch').value = '2';")
+    by_id(d, "train-estimate").click()
+    wait(d, "busy === 0 && document.getElementById('estimate-note').textContent.startsWith('about')", timeout=120,
+         what="the estimate")
+    note = by_id(d, "estimate-note").text
+    assert "for 1000 steps at 32 px, batch 2" in note and "measured: 4 steps" in note, note
+    assert not (server["workspace"] / "timed" / "run").exists()

@@ -71,6 +71,8 @@ MAX_PARTS = 32
 #: a project name: letters or digits of any script, then also space . _ -
 PROJECT_NAME = re.compile(r"^[^\W_][\w .-]{0,59}$")
 PROJECT_VERSION = 1
+#: training steps timed for the estimate of a job's time (the first, slower, among them)
+ESTIMATE_STEPS = 4
 
 
 # ---------------------------------------------------------------------------------------------
@@ -988,6 +990,45 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
                           "refine_steps": body.refine_steps if body.stage == "all" else None}
         p.save()
         return start_job(TrainingJob(p.name, p.run_dir, cmd, p.folder / LOG_FILE))
+
+    @app.post("/api/projects/{name}/train/estimate")
+    def estimate_training(name: str, body: TrainRequest):
+        """How long ``body`` would train on this machine, measured: a few deformation steps of
+        the same canvas, batch and frames, timed in a trainer of their own (nothing is kept)."""
+        with st.train_lock:  # not beside a job (it would slow both, and the figure would be wrong)
+            p = st.project(name)
+            if not (p.puppet_dir / "puppet.json").is_file():
+                raise HTTPException(409, "build the puppet first")
+            try:
+                st.jobs.check_free()
+            except JobBusy as exc:
+                raise HTTPException(409, f"{exc}: estimate when no job runs") from None
+            return _measure_steps(p, body)
+
+    def _measure_steps(p: Project, body: TrainRequest, steps: int = ESTIMATE_STEPS) -> dict:
+        import subprocess
+        import time
+
+        out = Path(tempfile.mkdtemp(prefix="estimate-", dir=st.tmp)) / RUN_DIR
+        cmd = train_command(str(p.source), p.puppet_dir, out, steps=steps, size=p.canvas_size,
+                            batch_size=body.batch_size, sheet_grid=p.doc["frames"].get("sheet_grid"), search=False,
+                            pose_augment=body.pose_augment, preview_seconds=1e6)
+        try:
+            t0 = time.monotonic()
+            done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, stdin=subprocess.DEVNULL)
+            wall = time.monotonic() - t0
+            progress = read_progress(out)
+            if done.returncode != 0 or not progress or not progress.get("step"):
+                last = (done.stderr or done.stdout or "").strip().splitlines()[-1:] or ["no output"]
+                raise HTTPException(500, f"the timed steps failed: {last[0]}")
+        finally:
+            shutil.rmtree(out.parent, ignore_errors=True)
+        per_step = progress["seconds"] / progress["step"]
+        start = max(0.0, wall - progress["seconds"])
+        return {"measured_steps": int(progress["step"]), "seconds_per_step": round(per_step, 4),
+                "start_seconds": round(start, 1), "steps": body.steps, "batch_size": body.batch_size,
+                "canvas_size": p.canvas_size, "search": body.search,
+                "estimate_seconds": round(start + per_step * body.steps, 1)}
 
     @app.post("/api/projects/{name}/train/resume")
     def resume_training(name: str):

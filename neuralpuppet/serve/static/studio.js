@@ -578,6 +578,17 @@ async function startTraining(replace) {
   showTrain(st); startPolling();
 }
 onPress("train-start", () => startTraining(false));
+// the time a job would take here: a few steps timed by the server (not guessed)
+onPress("train-estimate", async () => {
+  $("estimate-note").textContent = "timing a few steps on this machine…";
+  try {
+    const e = await api("POST", P("/train/estimate"), trainBody(false), {label: "timing a few training steps…"});
+    $("estimate-note").textContent = `about ${fmtTime(e.estimate_seconds)} for ${e.steps} steps at ${e.canvas_size} px, ` +
+      `batch ${e.batch_size}, on this machine (measured: ${e.measured_steps} steps at ${e.seconds_per_step.toFixed(2)} s each, ` +
+      `${fmtTime(e.start_seconds)} to start)` + (e.search ? "; the limb search adds to it" : "") +
+      ". Another job on the machine slows it.";
+  } catch (err) { $("estimate-note").textContent = ""; throw err; }
+});
 onPress("train-restart", async () => {
   if (!confirm("Delete this project's run and train from the start (with the settings above)?")) return;
   await startTraining(true);
