@@ -145,9 +145,10 @@ def synthesize_mocap(drawing: str | Path, clips: list[ClipSpec], settings: Mocap
         driven = driven_joints(char, rcfg)
         p = body_parts(char, rcfg, driven)
         if parts is None:
-            parts = p
-        elif p.names != parts.names or not np.array_equal(p.bone_part, parts.bone_part):
-            raise InputError(f"{spec.retarget}: splits {char.folder.name} into other parts ({', '.join(p.names)}) than "
+            parts, n_groups = p, len(rcfg.depth_groups)
+        elif (p.names != parts.names or not np.array_equal(p.bone_part, parts.bone_part)
+              or not np.array_equal(p.part_group, parts.part_group) or len(rcfg.depth_groups) != n_groups):
+            raise InputError(f"{spec.retarget}: splits {char.folder.name} into other parts or depth groups ({', '.join(p.names)}) than "
                              f"the first clip's retarget config ({', '.join(parts.names)}); give clips that agree")
         clip = read_bvh(spec.bvh)
         count = spec.frames if spec.frames is not None else settings.frames
@@ -173,14 +174,12 @@ def synthesize_mocap(drawing: str | Path, clips: list[ClipSpec], settings: Mocap
                      "planes": rt.planes, "driven_joints": list(driven), "root_scale_px_per_bvh_unit": scale})
     piece = main_piece(char.mask, char.rest, char.joint_names, str(char.folder / "char_cfg.yaml"))
     mesh = build_mesh(piece, char.rest, char.parents, parts.bone_part, settings.edge_px)
-    G = int(parts.part_group.max()) + 1
     rest_pose = np.eye(2, 3)[None, None].repeat(len(char.joint_names), 1)  # (1, J, 2, 3) identity maps
     bones = np.concatenate([rest_pose] + [p.bones for p in posed])  # (N, J, 2, 3)
     joints = np.concatenate([char.rest[None]] + [p.joints for p in posed])  # (N, J, 2)
     verts = skin(mesh, bones)  # (N, V, 2) texture pixels
     canvas = fit_canvas(np.concatenate([verts.reshape(-1, 2), joints.reshape(-1, 2)]), settings.max_size)
-    rest_groups = np.arange(G)[None]
-    orders = np.concatenate([rest_groups] + [o[:, :G] for o in group_orders])  # (N, G)
+    orders = np.concatenate([np.arange(n_groups)[None]] + group_orders)  # (N, G) rank of each group, back to front
     layers = np.stack([parts.layers(o) for o in orders])  # (N, K)
     vpx = canvas.to_frame(verts)
     uv = mesh.vertices / np.array(char.size, float)

@@ -175,7 +175,7 @@ def load_character(folder: str | Path) -> Character:
         raise InputError(f"{d}: texture.png is {tex.shape[1]} x {tex.shape[0]}, mask.png {mask.shape[1]} x {mask.shape[0]}")
     for key, val in (("width", mask.shape[1]), ("height", mask.shape[0])):
         if key in doc and doc[key] != val:
-            raise InputError(f"{cfg_path}: '{key}' is {_short(doc[key])} but the images are {val} pixels {key.replace('height', 'high').replace('width', 'wide')}")
+            raise InputError(f"{cfg_path}: '{key}' is {_short(doc[key])} but the images' {key} is {val} pixels")
     if not mask.any():
         raise InputError(f"{d / 'mask.png'}: the mask is empty")
     rest = np.asarray(locs, np.float64)
