@@ -14,7 +14,7 @@ with the paper's 70/30 split. Reported on the test frames, against the ground tr
 
 and the same for the rest pose (``rest_``, no deformation), for direct per-frame optimisation
 of the vertices with the same losses and schedule (``direct_``, no network), and for the
-network followed by test-time refinement of z (``ttr_``), of the vertices (``ttrv_``) and by
+network followed by the test-time fit of z (``ttr_``), of the vertices (``ttrv_``) and by
 the limb search with vertex steps (``search_``, :mod:`neuralpuppet.deform.search`).
 
     .venv/bin/python benchmarks/deform_synth.py [--json] [--steps 3000] [--frames 80] [--out DIR]
@@ -124,11 +124,11 @@ def main(argv=None) -> int:
     rows["rest_"] = measure(model, rest, truth, m, S)
     rows[""] = measure(model, fit_frames(model, x, m).vertices, truth, m, S)
     t = time.perf_counter()
-    rows["ttr_"] = measure(model, fit_frames(model, x, m, refine_steps=args.ttr_steps, refine="z").vertices, truth, m, S)
+    rows["ttr_"] = measure(model, fit_frames(model, x, m, fit_steps=args.ttr_steps, fit_mode="z").vertices, truth, m, S)
     out["ttr_seconds_per_frame"] = (time.perf_counter() - t) / len(x)
-    rows["ttrv_"] = measure(model, fit_frames(model, x, m, refine_steps=args.ttr_steps, refine="vertices").vertices, truth, m, S)
+    rows["ttrv_"] = measure(model, fit_frames(model, x, m, fit_steps=args.ttr_steps, fit_mode="vertices").vertices, truth, m, S)
     t = time.perf_counter()
-    rows["search_"] = measure(model, fit_frames(model, x, m, refine_steps=args.ttr_steps, refine="search").vertices,
+    rows["search_"] = measure(model, fit_frames(model, x, m, fit_steps=args.ttr_steps, fit_mode="search").vertices,
                               truth, m, S)
     out["search_seconds_per_frame"] = (time.perf_counter() - t) / len(x)
     t = time.perf_counter()

@@ -48,6 +48,7 @@ from neuralpuppet.data.frames import load_frames, to_tensor
 from neuralpuppet.data.split import read_manifest
 from neuralpuppet.data.synth import SynthConfig, parse_effects, synthesize, write_character
 from neuralpuppet.deform.losses import LossWeights
+from neuralpuppet.deform.fit_settings import FitSettings
 from neuralpuppet.deform.model import DeformConfig
 from neuralpuppet.utils.images import to_uint8
 from neuralpuppet.deform.train import TrainConfig, train_deformation
@@ -94,8 +95,8 @@ def run_character(name: str, args, out_root: Path) -> dict:
     truth = to_uint8(x)  # (N, S, S, 3) uint8, the unit of evaluate's Table 1
     figures = {}
     for prefix, how in (("network_", "network"), ("", args.fit)):
-        rendered, _ = render_fits(deform.model, x, m, refine_steps=0 if how == "network" else args.search_steps,
-                                  refine="z" if how == "network" else how)
+        rendered, _ = render_fits(deform.model, x, m, fit=FitSettings("none", 0) if how == "network"
+                                  else FitSettings(how, args.search_steps))
         generated = refine_images(refine.generator, rendered)
         l2_r = l2_metrics(to_uint8(rendered), truth)
         l2_g = l2_metrics(to_uint8(generated), truth)
@@ -143,7 +144,7 @@ def main(argv=None) -> int:
     ap.add_argument("--refine-steps", type=int, default=600)
     ap.add_argument("--fit", choices=("search", "vertices", "z", "network"), default="search",
                     help="how the test frames are fitted for the headline figures (network figures are always added)")
-    ap.add_argument("--search-steps", type=int, default=30, help="test-time refinement steps of --fit")
+    ap.add_argument("--search-steps", type=int, default=30, help="test-time fit steps of --fit")
     ap.add_argument("--sheet-rows", type=int, default=8)
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--out", type=Path, default=None, help="keep runs and sheets here (default: a temporary folder)")

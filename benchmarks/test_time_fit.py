@@ -44,7 +44,7 @@ def main(argv=None) -> int:
     for mode in [m.strip() for m in args.modes.split(",") if m.strip()]:
         kind, _, steps = mode.partition(":")
         st = EvalSettings(flow_methods=(), dae=False, pair_limit=args.pair_limit,
-                          refine="none" if kind == "net" else kind, refine_steps=int(steps or 0))
+                          fit_mode="none" if kind == "net" else kind, fit_steps=int(steps or 0))
         ev = evaluate_run(args.run, ground_truth=args.ground_truth, settings=st)
         r = ev.results
         tf = r.get("template_fit") or {}

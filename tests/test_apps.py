@@ -80,7 +80,7 @@ def test_inbetween_ends_are_the_keyframe_fits_and_nearest_neighbours(run):
     from neuralpuppet.deform.fit_settings import FitSettings
 
     net = inbetween(run["pipe"], keys, steps=3, fit=FitSettings("none", 0))
-    torch.testing.assert_close(net.vertices[[0, -1]], fit_frames(model, keys, refine="none").vertices, atol=1e-5, rtol=0)
+    torch.testing.assert_close(net.vertices[[0, -1]], fit_frames(model, keys, fit_mode="none").vertices, atol=1e-5, rtol=0)
     assert res.key_index.tolist() == [0, -1, -1, -1, 1]
     assert set(res.nearest_train_index.tolist()) <= set(train.tolist())
     # the distance is the true minimum over the candidates

@@ -1,4 +1,4 @@
-"""Look-alike parts (neuralpuppet.deform.twins): which pairs are found, the traded pose as a
+"""Look-alike parts (neuralpuppet.puppet.skeleton, neuralpuppet.deform.look_alike): which pairs are found, the traded pose as a
 known rigid map, and a pair fitted the wrong way round put right where the limb search alone
 cannot."""
 
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from neuralpuppet.deform.search import rotate_about, search_and_refine
-from neuralpuppet.deform.twins import trade_places
+from neuralpuppet.deform.search import rotate_about, search_and_fit
+from neuralpuppet.deform.look_alike import trade_places
 from neuralpuppet.puppet.skeleton import kinematic_tree, look_alike_pairs
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -115,8 +115,8 @@ def test_search_puts_legs_fitted_the_wrong_way_round_right(legs_model):
     def leg_error(v):
         return float(((v - truth).norm(dim=-1)[0] * S)[legs].mean())
 
-    alone = search_and_refine(model, rest, x, m, refine_steps=10, twins=False)
-    traded = search_and_refine(model, rest, x, m, refine_steps=10)
+    alone = search_and_fit(model, rest, x, m, fit_steps=10, look_alikes=False)
+    traded = search_and_fit(model, rest, x, m, fit_steps=10)
     assert leg_error(alone) > 4.0, leg_error(alone)  # still the wrong way round
     assert leg_error(traded) < 1.0, leg_error(traded)
     assert float(model.frame_losses(traded, x, m)[0]) < float(model.frame_losses(alone, x, m)[0])

@@ -58,7 +58,7 @@ def test_frame_losses_are_the_loss_of_each_frame_alone(model, tiny_run):
 
     x, m = to_tensor(load_frames(tiny_run["frames"], canvas_size=model.canvas_size))
     x, m = x[:3], m[:3]
-    v = fit_frames(model, x, m, refine="none").vertices
+    v = fit_frames(model, x, m, fit_mode="none").vertices
     got = model.frame_losses(v, x, m)
     want = torch.stack([model.loss(v[i:i + 1], x[i:i + 1], m[i:i + 1], progress=1.0).total for i in range(3)])
     torch.testing.assert_close(got, want.detach(), rtol=1e-5, atol=1e-4)
@@ -89,15 +89,15 @@ def test_fit_with_search_never_raises_the_loss(model, tiny_run):
 
     x, m = to_tensor(load_frames(tiny_run["frames"], canvas_size=model.canvas_size))
     x, m = x[:4], m[:4]
-    net = fit_frames(model, x, m, refine="none").vertices
-    found = fit_frames(model, x, m, refine_steps=0, refine="search").vertices
+    net = fit_frames(model, x, m, fit_mode="none").vertices
+    found = fit_frames(model, x, m, fit_steps=0, fit_mode="search").vertices
     assert found.shape == net.shape
     assert bool((model.frame_losses(found, x, m) <= model.frame_losses(net, x, m) + 1e-4).all())
-    from neuralpuppet.deform.search import search_and_refine
+    from neuralpuppet.deform.search import search_and_fit
 
-    both = search_and_refine(model, net, x, m, refine_steps=0, rigid_start=True)
+    both = search_and_fit(model, net, x, m, fit_steps=0, rigid_start=True)
     assert bool((model.frame_losses(both, x, m) <= model.frame_losses(net, x, m) + 1e-4).all())
-    refined = fit_frames(model, x, m, refine_steps=5, refine="search").vertices
+    refined = fit_frames(model, x, m, fit_steps=5, fit_mode="search").vertices
     assert torch.isfinite(refined).all()
     assert all(p.requires_grad for p in model.network.parameters())  # left as it was
 

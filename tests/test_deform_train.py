@@ -32,7 +32,7 @@ def small_model():
 
 def vertex_error(model, char, puppet, frames):
     x, m = to_tensor(frames)
-    v = fit_frames(model, x, m, refine="none").vertices.numpy() * S
+    v = fit_frames(model, x, m, fit_mode="none").vertices.numpy() * S
     truth = gt_vertices(puppet.vertices, puppet.vertex_part, char.affines)
     return float(np.linalg.norm(v - truth, axis=-1).mean())
 
@@ -47,7 +47,7 @@ def test_tiny_training_lowers_loss_and_vertex_error(character, tmp_path):
     x, m = to_tensor(frames)
     with torch.no_grad():
         rest_loss = model.loss(rest, x, m).rec.item()
-        fit = fit_frames(model, x, m, refine="none")  # the network itself
+        fit = fit_frames(model, x, m, fit_mode="none")  # the network itself
         fit_loss = model.loss(fit.vertices, x, m).rec.item()
     truth = gt_vertices(puppet.vertices, puppet.vertex_part, char.affines)
     rest_err = np.linalg.norm(rest.numpy() * S - truth, axis=-1).mean()
@@ -62,7 +62,7 @@ def test_tiny_training_lowers_loss_and_vertex_error(character, tmp_path):
     with torch.no_grad():
         np.testing.assert_allclose(loaded.network(x).numpy(), model.network(x).numpy(), atol=1e-6)
     # test-time refinement of z starts from the prediction and lowers the loss further
-    refined = fit_frames(model, x, m, refine_steps=10, refine="z")
+    refined = fit_frames(model, x, m, fit_steps=10, fit_mode="z")
     with torch.no_grad():
         assert model.loss(refined.vertices, x, m).total.item() < model.loss(fit.vertices, x, m).total.item()
 

@@ -56,7 +56,7 @@ def eval_settings(args):
     flows = tuple(m.strip() for m in args.flow.split(",") if m.strip())
     return EvalSettings(flow_methods=flows, dae=not args.no_dae, dae_steps=args.dae_steps,
                         dae_seconds=args.dae_seconds, pair_limit=args.pair_limit, pair_seed=args.seed,
-                        refine=args.fit_mode, refine_steps=args.fit_steps, keep_duplicates=args.keep_duplicates,
+                        fit_mode=args.fit_mode, fit_steps=args.fit_steps, keep_duplicates=args.keep_duplicates,
                         template_points=args.template_points, seed=args.seed, device=args.device)
 
 

@@ -133,7 +133,7 @@ def run(args) -> int:
             "transform": transform.to_dict(),
             "explained": explained,
         })
-    write_json(args.out / "fit.json", {"run": str(args.run), "refine_steps": fit.steps, "refine": fit.refine,
+    write_json(args.out / "fit.json", {"run": str(args.run), "fit_mode": fit.mode, "fit_steps": fit.steps,
                                        "frames": records})
     write_image(args.out / "sheet.png", contact_sheet(tiles, columns=3, labels=labels))
     print(f"fitted {len(records)} frame(s): {args.out / 'fit.json'}, {args.out / 'sheet.png'}", file=sys.stderr)
@@ -188,7 +188,7 @@ def _run_wild(args, pipe) -> int:
             "canvas_size": S,
             "transform": transforms[i].to_dict(),
         })
-    write_json(args.out / "fit.json", {"run": str(args.run), "refine_steps": args.fit_steps, "refine": args.fit_mode,
+    write_json(args.out / "fit.json", {"run": str(args.run), "fit_mode": args.fit_mode, "fit_steps": args.fit_steps,
                                        "in_the_wild": True,
                                        "frames": records})
     write_image(args.out / "sheet.png", contact_sheet(tiles, columns=len(tiles) // len(args.images), labels=labels))

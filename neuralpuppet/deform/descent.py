@@ -1,6 +1,6 @@
 """Gradient descent of the training loss (Eq. 4, full resolution) on fitted vertices or latents.
 
-Test-time refinement (:mod:`neuralpuppet.deform.fit`) and the limb search
+The test-time fit (:mod:`neuralpuppet.deform.fit`) and the limb search
 (:mod:`neuralpuppet.deform.search`) both end in a few of these steps; they live here, below
 both, so that neither imports the other's module for them.
 """
@@ -17,7 +17,7 @@ if TYPE_CHECKING:  # for annotations only: the model's module needs nothing from
 VERTEX_LR = 2e-3  # Adam step on vertices (normalised): about 1/4 pixel at 128 px
 
 
-def refine_adam(model: DeformationModel, var: torch.Tensor, images: torch.Tensor, masks: torch.Tensor | None, steps: int, lr: float,
+def fit_adam(model: DeformationModel, var: torch.Tensor, images: torch.Tensor, masks: torch.Tensor | None, steps: int, lr: float,
                 to_vertices=None) -> torch.Tensor:
     """``steps`` Adam steps of the training loss (Eq. 4, full resolution) on ``var``.
 

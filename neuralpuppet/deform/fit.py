@@ -1,11 +1,11 @@
-"""Applying a trained deformation network to frames, with optional test-time refinement.
+"""Applying a trained deformation network to frames, with an optional test-time fit.
 
-Test-time refinement (beyond the paper): starting from the network's prediction
+The test-time fit (beyond the paper): starting from the network's prediction
 v = D(E(x)), a few Adam steps on the latent z (the fit stays on the learned pose manifold)
 or on the vertices directly (freer, can fix what the network missed), with the same loss
-as training (Eq. 4, full resolution); or ``refine="search"``: two rounds of the limb search
+as training (Eq. 4, full resolution); or ``fit_mode="search"``: two rounds of the limb search
 (:mod:`neuralpuppet.deform.search`: discrete rotations of each part about its hinge, kept where
-they lower the loss) each followed by ``refine_steps`` vertex steps, which gets limbs out of
+they lower the loss) each followed by ``fit_steps`` vertex steps, which gets limbs out of
 the minima that gradients cannot leave (an arm fitted down by the side that is drawn raised).
 """
 
@@ -16,10 +16,10 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from neuralpuppet.deform.descent import VERTEX_LR, refine_adam
-from neuralpuppet.deform.fit_settings import DEFAULT_FIT, REFINE_CHOICES, FitSettings  # noqa: F401 (re-exported)
+from neuralpuppet.deform.descent import VERTEX_LR, fit_adam
+from neuralpuppet.deform.fit_settings import DEFAULT_FIT, FIT_MODES, FitSettings  # noqa: F401 (re-exported)
 from neuralpuppet.deform.model import frozen
-from neuralpuppet.deform.search import search_and_refine
+from neuralpuppet.deform.search import search_and_fit
 
 if TYPE_CHECKING:
     from neuralpuppet.deform.stage import DeformationModel
@@ -28,28 +28,28 @@ if TYPE_CHECKING:
 @dataclass
 class FitResult:
     """vertices: (B, V, 2) normalised canvas coordinates; z: (B, Z) the latent code of the fit:
-    E(x), the refined latent, or for vertex and search fits the latent whose decoding is nearest
+    E(x), the fitted latent, or for vertex and search fits the latent whose decoding is nearest
     to the fitted vertices (:func:`project_to_latent`)."""
 
     vertices: torch.Tensor
     z: torch.Tensor
 
 
-def fit_frames(model: DeformationModel, images: torch.Tensor, masks: torch.Tensor | None = None, refine_steps: int | None = None,
-               refine: str | None = None, lr: float | None = None, settings: FitSettings | None = None) -> FitResult:
+def fit_frames(model: DeformationModel, images: torch.Tensor, masks: torch.Tensor | None = None, fit_steps: int | None = None,
+               fit_mode: str | None = None, lr: float | None = None, settings: FitSettings | None = None) -> FitResult:
     """Fit the puppet to frames.
 
     Args:
         model: a :class:`~neuralpuppet.deform.stage.DeformationModel`.
         images: (B, 3, S, S) float in [0, 1] on the model's device.
         masks: (B, 1, S, S) foreground masks or None (the mask term is then skipped).
-        refine_steps, refine: as :class:`FitSettings` (``refine_steps`` 0 with "z" or "vertices"
+        fit_steps, fit_mode: as :class:`FitSettings` ``steps`` and ``mode`` (``fit_steps`` 0 with "z" or "vertices"
             is the network's prediction alone); either one left None comes from ``settings``.
         lr: Adam step size; default 1e-2 for z, 2e-3 (about 1/4 pixel at 128 px) for vertices.
         settings: the fit (default :data:`DEFAULT_FIT`).
     """
     st = settings or DEFAULT_FIT
-    st = FitSettings(st.refine if refine is None else refine, st.steps if refine_steps is None else int(refine_steps))
+    st = FitSettings(st.mode if fit_mode is None else fit_mode, st.steps if fit_steps is None else int(fit_steps))
     net = model.network
     net.eval()
     with torch.no_grad():
@@ -57,16 +57,16 @@ def fit_frames(model: DeformationModel, images: torch.Tensor, masks: torch.Tenso
         verts = net.decode(z)
     if st.network_only:
         return FitResult(verts, z)
-    if st.refine == "search":
-        verts = search_and_refine(model, verts, images, masks, refine_steps=st.steps)
+    if st.mode == "search":
+        verts = search_and_fit(model, verts, images, masks, fit_steps=st.steps)
         return FitResult(verts, project_to_latent(model, verts, z))
     with frozen(net):
-        if st.refine == "z":
-            z = refine_adam(model, z, images, masks, st.steps, lr or 1e-2, net.decode)
+        if st.mode == "z":
+            z = fit_adam(model, z, images, masks, st.steps, lr or 1e-2, net.decode)
             with torch.no_grad():
                 verts = net.decode(z)
             return FitResult(verts, z)
-        verts = refine_adam(model, verts, images, masks, st.steps, lr or VERTEX_LR)
+        verts = fit_adam(model, verts, images, masks, st.steps, lr or VERTEX_LR)
     return FitResult(verts, project_to_latent(model, verts, z))
 
 

@@ -7,8 +7,8 @@ from dataclasses import dataclass
 
 from neuralpuppet.errors import InputError
 
-#: what the test-time fit may refine: nothing, the latent, the vertices, or the limb search + vertices
-REFINE_CHOICES = ("none", "z", "vertices", "search")
+#: what the test-time fit moves: nothing, the latent, the vertices, or the limb search + vertices
+FIT_MODES = ("none", "z", "vertices", "search")
 
 
 @dataclass(frozen=True)
@@ -19,32 +19,32 @@ class FitSettings:
     all fit a frame this way unless told otherwise (``--fit-mode``, ``--fit-steps``):
 
     Attributes:
-        refine: "none" (the paper: v = D(E(x))), "z" (Adam steps on the latent), "vertices"
+        mode: "none" (the paper: v = D(E(x))), "z" (Adam steps on the latent), "vertices"
             (Adam steps on the vertices) or "search" (:mod:`~neuralpuppet.deform.search`: two
             rounds of the whole-character, free-part and limb search, each followed by
             ``steps`` vertex steps).
-        steps: the refinement steps (for "search": after each round).
+        steps: the fit's Adam steps (for "search": after each round).
     """
 
-    refine: str = "search"
+    mode: str = "search"
     steps: int = 30
 
     def __post_init__(self) -> None:
-        if self.refine not in REFINE_CHOICES:
-            raise InputError(f"--fit-mode must be one of {', '.join(REFINE_CHOICES)}, got {self.refine!r}")
+        if self.mode not in FIT_MODES:
+            raise InputError(f"--fit-mode must be one of {', '.join(FIT_MODES)}, got {self.mode!r}")
         if not isinstance(self.steps, int) or self.steps < 0:
             raise InputError(f"--fit-steps must be an integer >= 0, got {self.steps!r}")
 
     @property
     def network_only(self) -> bool:
-        return self.refine == "none" or (self.refine in ("z", "vertices") and self.steps == 0)
+        return self.mode == "none" or (self.mode in ("z", "vertices") and self.steps == 0)
 
     def describe(self) -> str:
         if self.network_only:
             return "the network alone"
-        if self.refine == "search":
+        if self.mode == "search":
             return f"the limb search, two rounds of {self.steps} vertex steps"
-        return f"{self.steps} steps on {'the latent' if self.refine == 'z' else 'the vertices'}"
+        return f"{self.steps} steps on {'the latent' if self.mode == 'z' else 'the vertices'}"
 
 
 #: the default test-time fit, chosen from benchmarks/test_time_fit.py on gbot and brawler
@@ -77,13 +77,13 @@ def add_fit_options(parser, default: FitSettings = DEFAULT_FIT) -> None:
     The old spellings ``--refine`` / ``--refine-steps`` still work, with a note."""
     import argparse
 
-    parser.add_argument("--fit-mode", choices=REFINE_CHOICES, default=default.refine, dest="fit_mode",
+    parser.add_argument("--fit-mode", choices=FIT_MODES, default=default.mode, dest="fit_mode",
                         help=f"test-time fit: none (the network alone, as the paper), z (steps on the latent), "
                         f"vertices (steps on the vertices) or search (whole-character, free-part and limb turns, then "
-                        f"vertex steps); default {default.refine}")
+                        f"vertex steps); default {default.mode}")
     parser.add_argument("--fit-steps", type=int, default=default.steps, dest="fit_steps",
                         help=f"steps of the test-time fit (for search: after each of its two rounds); default {default.steps}")
-    parser.add_argument("--refine", choices=REFINE_CHOICES, dest="fit_mode", help=argparse.SUPPRESS,
+    parser.add_argument("--refine", choices=FIT_MODES, dest="fit_mode", help=argparse.SUPPRESS,
                         action=_deprecated("--fit-mode"))
     parser.add_argument("--refine-steps", type=int, dest="fit_steps", help=argparse.SUPPRESS,
                         action=_deprecated("--fit-steps"))

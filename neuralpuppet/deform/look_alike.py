@@ -13,7 +13,7 @@ one to the other: the legs would have to pass through each other.
 other's place in rest shape (its centroid where the other's fitted centroid is, turned as the
 other is turned from its rest), with what hangs from it moved along; each is then turned about
 its own centre on a fine grid (the pair's rest drawings seldom point the same way: gbot's legs
-differ by 10-34 degrees) and the pose settles with vertex steps. :func:`twin_pass` keeps it
+differ by 10-34 degrees) and the pose settles with vertex steps. :func:`look_alike_trade` keeps it
 for a frame only where it ends with a lower loss than the fit it started from after the same
 number of steps, so a frame fitted right stays right (on two gbot frames fitted right, the
 traded pose ends 145-215 above their own after 60 steps; on four fitted the wrong way round,
@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from neuralpuppet.deform.arap import rotate2d
-from neuralpuppet.deform.descent import VERTEX_LR, refine_adam
+from neuralpuppet.deform.descent import VERTEX_LR, fit_adam
 from neuralpuppet.deform.rigid import part_centres, rigid_pose, rotate_about
 from neuralpuppet.puppet.skeleton import KinematicTree
 
@@ -92,7 +92,7 @@ def _turn_each(model: DeformationModel, vertices: torch.Tensor, images, masks, p
     return v
 
 
-def twin_pass(model: DeformationModel, vertices: torch.Tensor, images: torch.Tensor, masks: torch.Tensor | None,
+def look_alike_trade(model: DeformationModel, vertices: torch.Tensor, images: torch.Tensor, masks: torch.Tensor | None,
               pairs, tree: KinematicTree, steps: int, batch_size: int = 32) -> torch.Tensor:
     """The fits, or for each frame the look-alike pair traded (:func:`trade_places`, turned,
     ``steps`` vertex steps) where that ends lower than the fit after the same ``steps``.
@@ -109,12 +109,12 @@ def twin_pass(model: DeformationModel, vertices: torch.Tensor, images: torch.Ten
         v = vertices[i:i + batch_size].detach()
         x = images[i:i + batch_size]
         m = None if masks is None else masks[i:i + batch_size]
-        best_v = refine_adam(model, v, x, m, steps, VERTEX_LR)
+        best_v = fit_adam(model, v, x, m, steps, VERTEX_LR)
         with torch.no_grad():
             best = model.frame_losses(best_v, x, m)
         for a, b, turn in pairs:
             cand = _turn_each(model, trade_places(model, v, a, b, tree, turn), x, m, (a, b), tree)
-            cand = refine_adam(model, cand, x, m, steps, VERTEX_LR)
+            cand = fit_adam(model, cand, x, m, steps, VERTEX_LR)
             with torch.no_grad():
                 cost = model.frame_losses(cand, x, m)
             better = cost < best

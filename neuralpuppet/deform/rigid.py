@@ -1,7 +1,7 @@
 """Rigid motions of a part and what hangs from it, on (B, V, 2) poses.
 
 The limb search (:mod:`neuralpuppet.deform.search`), the look-alike trade
-(:mod:`neuralpuppet.deform.twins`) and the pose augmentation turn parts about a point and
+(:mod:`neuralpuppet.deform.look_alike`) and the pose augmentation turn parts about a point and
 read a part's rigid pose off a fit; this module holds those pieces below all of them.
 """
 

@@ -31,12 +31,12 @@ hinge joint that ties it to its parent, and keeps a rotation where it lowers the
    L_joints (Eq. 3) do not change and the comparison is of the full loss of Eq. 4 per frame
    (:meth:`~neuralpuppet.deform.stage.DeformationModel.frame_losses`).
 
-:func:`search_and_refine` alternates the search with a few gradient steps on the vertices,
+:func:`search_and_fit` alternates the search with a few gradient steps on the vertices,
 which settle the rotated parts (the elbow of an arm turned about the shoulder). It is used by
-:func:`~neuralpuppet.deform.fit.fit_frames` (``refine="search"``) at test time and by
+:func:`~neuralpuppet.deform.fit.fit_frames` (``fit_mode="search"``) at test time and by
 training (``TrainConfig.search_at``) to give the network pseudo-targets for frames it fits
 into such a minimum. After its rounds it also tries each pair of look-alike parts traded
-(:mod:`neuralpuppet.deform.twins`: two legs fitted on each other's drawing).
+(:mod:`neuralpuppet.deform.look_alike`: two legs fitted on each other's drawing).
 """
 
 from __future__ import annotations
@@ -47,10 +47,10 @@ import numpy as np
 import torch
 
 from neuralpuppet.deform.arap import rotate2d
-from neuralpuppet.deform.descent import VERTEX_LR, refine_adam
+from neuralpuppet.deform.descent import VERTEX_LR, fit_adam
 from neuralpuppet.deform.model import frozen
 from neuralpuppet.deform.rigid import part_centres, rigid_pose, rotate_about
-from neuralpuppet.deform.twins import twin_pass
+from neuralpuppet.deform.look_alike import look_alike_trade
 from neuralpuppet.puppet.skeleton import KinematicTree
 
 if TYPE_CHECKING:
@@ -267,15 +267,15 @@ def rigidify(model: DeformationModel, vertices: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def search_and_refine(model: DeformationModel, vertices: torch.Tensor, images: torch.Tensor, masks: torch.Tensor | None = None,
-                      rounds: int = 2, refine_steps: int = 30, angles=DEFAULT_ANGLES,
-                      rigid_start: bool = False, twins: bool = True) -> torch.Tensor:
-    """``rounds`` times: :func:`limb_search`, then ``refine_steps`` vertex steps; then, where
-    the puppet has look-alike parts (``twins``, :func:`~neuralpuppet.deform.twins.look_alike_pairs`),
-    each frame also tries them traded (:func:`~neuralpuppet.deform.twins.twin_pass`,
-    ``2 * refine_steps`` vertex steps, kept where that ends lower).
+def search_and_fit(model: DeformationModel, vertices: torch.Tensor, images: torch.Tensor, masks: torch.Tensor | None = None,
+                      rounds: int = 2, fit_steps: int = 30, angles=DEFAULT_ANGLES,
+                      rigid_start: bool = False, look_alikes: bool = True) -> torch.Tensor:
+    """``rounds`` times: :func:`limb_search`, then ``fit_steps`` vertex steps; then, where
+    the puppet has look-alike parts (``look_alikes``, :func:`~neuralpuppet.puppet.skeleton.look_alike_pairs`),
+    each frame also tries them traded (:func:`~neuralpuppet.deform.look_alike.look_alike_trade`,
+    ``2 * fit_steps`` vertex steps, kept where that ends lower).
 
-    The twin pass, measured on gbot by ``benchmarks/real.py`` (a default run's 44 honest test
+    The look-alike trade, measured on gbot by ``benchmarks/real.py`` (a default run's 44 honest test
     frames at 128 px, the same network): PCK@0.05 from the reference 95.2 -> 98.3 %, between test pairs 91.5 ->
     95.6 %, rendered L2 2220 -> 2073 (its legs were fitted the wrong way round on whole
     stretches of the side-on animations).
@@ -298,17 +298,17 @@ def search_and_refine(model: DeformationModel, vertices: torch.Tensor, images: t
         v = vertices.detach()
         for r in range(rounds):
             cand, _ = limb_search(model, v, images, masks, angles, tree)
-            if refine_steps:
-                cand = refine_adam(model, cand, images, masks, refine_steps, VERTEX_LR)
+            if fit_steps:
+                cand = fit_adam(model, cand, images, masks, fit_steps, VERTEX_LR)
             if r == 0 and rigid_start:  # also search from the rigidified fit; keep the better per frame
                 alt, _ = limb_search(model, rigidify(model, v), images, masks, angles, tree)
-                if refine_steps:
-                    alt = refine_adam(model, alt, images, masks, refine_steps, VERTEX_LR)
+                if fit_steps:
+                    alt = fit_adam(model, alt, images, masks, fit_steps, VERTEX_LR)
                 better = model.frame_losses(alt, images, masks) < model.frame_losses(cand, images, masks)
                 cand = torch.where(better[:, None, None], alt, cand)
             v = cand
-        if twins and refine_steps:
+        if look_alikes and fit_steps:
             pairs = model.look_alike_pairs()
             if pairs:
-                v = twin_pass(model, v, images, masks, pairs, tree, 2 * refine_steps)
+                v = look_alike_trade(model, v, images, masks, pairs, tree, 2 * fit_steps)
     return v

@@ -99,13 +99,13 @@ def _search_pseudo_targets(model: DeformationModel, images: torch.Tensor, masks:
     """Run the limb search from the network's fits of the training frames (see TrainConfig)."""
     import time
 
-    from neuralpuppet.deform.search import search_and_refine
+    from neuralpuppet.deform.search import search_and_fit
 
     t0 = time.perf_counter()
     with torch.no_grad():
         start = torch.cat([model.network(images[i:i + 32]) for i in range(0, len(images), 32)])
     before = model.frame_losses(start, images, masks)
-    found = search_and_refine(model, start, images, masks, refine_steps=config.search_steps)
+    found = search_and_fit(model, start, images, masks, fit_steps=config.search_steps)
     after = model.frame_losses(found, images, masks)
     active = after < before * (1.0 - config.search_min_gain)
     return {"targets": found.detach(), "active": active, "improved": int(active.sum()),
@@ -135,11 +135,32 @@ def _honest_split(puppet: Puppet, frames: FrameSet, config: TrainConfig, source_
 
 
 @dataclass
+class PseudoTargets:
+    """The limb search's pseudo-targets (:attr:`TrainConfig.search_at`) and where they apply.
+
+    Attributes:
+        targets: (N_train, V, 2) normalised vertices found for the training frames, or None
+            before the first search.
+        active: (N_train,) bool, the frames whose search result is a target.
+        start, stop: the steps over which their weight decays from 1 to 0 (the search's step
+            and the next search's, or the end of training).
+    """
+
+    targets: torch.Tensor | None = None
+    active: torch.Tensor | None = None
+    start: int = 0
+    stop: int = 0
+
+    def apply_at(self, step: int) -> bool:
+        """Whether the targets weigh in at ``step``."""
+        return self.targets is not None and step < self.stop
+
+
+@dataclass
 class _Run:
     """A training run between two steps: what a checkpoint holds, and the frames on the device.
 
-    ``pseudo``: the limb search's pseudo-targets ((N_train, V, 2) normalised vertices), which
-    training frames have one, and the step range over which their weight decays to 0.
+    ``pseudo``: the limb search's pseudo-targets (:class:`PseudoTargets`).
     """
 
     model: DeformationModel
@@ -152,7 +173,7 @@ class _Run:
     history: list[dict] = field(default_factory=list)
     start: int = 0
     reviewed: bool = False
-    pseudo: dict = field(default_factory=lambda: {"targets": None, "active": None, "from": 0, "to": 0})
+    pseudo: PseudoTargets = field(default_factory=PseudoTargets)
     train_t: torch.Tensor | None = None  # (N_train,) the training frames' indices, from set_split
     row_of: torch.Tensor | None = None  # (N,) each frame's row among the training frames, -1 for test frames
 
@@ -164,11 +185,11 @@ class _Run:
         self.row_of[self.train_t] = torch.arange(len(train_idx))
 
     def save(self, run_dir: Path, done: int) -> None:
-        extra = {"pseudo_span": [self.pseudo["from"], self.pseudo["to"]], "joints_reviewed": self.reviewed,
+        extra = {"pseudo_span": [self.pseudo.start, self.pseudo.stop], "joints_reviewed": self.reviewed,
                  "released_joints": list(self.model.released)}
         tensors = None
-        if self.pseudo["targets"] is not None:
-            tensors = {"pseudo_targets": self.pseudo["targets"].cpu(), "pseudo_active": self.pseudo["active"].cpu()}
+        if self.pseudo.targets is not None:
+            tensors = {"pseudo_targets": self.pseudo.targets.cpu(), "pseudo_active": self.pseudo.active.cpu()}
         save_checkpoint(run_dir, self.model, self.optimizer, done, self.history, self.gen, extra=extra,
                         tensors=tensors)
 
@@ -240,8 +261,8 @@ def _restore(run: _Run, run_dir: Path, device) -> None:
     run.reviewed = bool(extra_state.get("joints_reviewed", False))
     if state.get("pseudo_targets") is not None:
         p_from, p_to = extra_state.get("pseudo_span", [0, 0])
-        run.pseudo = {"targets": state["pseudo_targets"].to(device), "active": state["pseudo_active"].to(device),
-                      "from": int(p_from), "to": int(p_to)}
+        run.pseudo = PseudoTargets(state["pseudo_targets"].to(device), state["pseudo_active"].to(device),
+                                   int(p_from), int(p_to))
 
 
 def _create_run_folder(run_dir: Path, puppet: Puppet, frames: FrameSet, split, configs, frames_source: str,
@@ -280,8 +301,7 @@ def _search_step(run: _Run, step: int, search_steps: list[int], config: TrainCon
     found = _search_pseudo_targets(run.model, run.images[train_t], run.masks[train_t], config)
     net.train()
     nxt = [s_ for s_ in search_steps if s_ > step]
-    run.pseudo = {"targets": found["targets"], "active": found["active"], "from": step,
-                  "to": nxt[0] if nxt else config.steps}
+    run.pseudo = PseudoTargets(found["targets"], found["active"], step, nxt[0] if nxt else config.steps)
     say(f"limb search at step {step}: {found['improved']} of {len(train_t)} training frames improved "
         f"(mean loss {found['before']:.1f} -> {found['after']:.1f}) in {found['seconds']:.0f} s")
     note = {"search_step": step, "search_improved": found["improved"], "search_loss_before": found["before"],
@@ -318,10 +338,10 @@ def _optimisation_step(run: _Run, step: int, config: TrainConfig, run_dir: Path,
     pseudo = run.pseudo
     pick = train_t[torch.randint(len(train_t), (min(config.batch_size, len(train_t)),), generator=gen)]
     x, m = run.images[pick], run.masks[pick]
-    has_pseudo = pseudo["targets"] is not None and step < pseudo["to"]
+    has_pseudo = pseudo.apply_at(step)
     if has_pseudo:
-        rows = run.row_of[pick].to(pseudo["targets"].device)
-        act = pseudo["active"][rows]  # (B,)
+        rows = run.row_of[pick].to(pseudo.targets.device)
+        act = pseudo.active[rows]  # (B,)
     verts = net(x)
     if n_pose:
         # pose augmentation: the first n_pose frames' poses (their pseudo-target where they
@@ -329,7 +349,7 @@ def _optimisation_step(run: _Run, step: int, config: TrainConfig, run_dir: Path,
         with torch.no_grad():
             base = verts[:n_pose].detach()
             if has_pseudo:
-                base = torch.where(act[:n_pose, None, None], pseudo["targets"][rows[:n_pose]], base)
+                base = torch.where(act[:n_pose, None, None], pseudo.targets[rows[:n_pose]], base)
             pose_v = random_poses(base, model.kinematic_tree(), config.pose_limb_degrees, config.pose_global_degrees,
                                   config.pose_shift, gen, vertex_part=model.puppet.vertex_part)
             pose_x = model.render(pose_v).rgba[:, :3].clamp(0, 1)
@@ -339,8 +359,8 @@ def _optimisation_step(run: _Run, step: int, config: TrainConfig, run_dir: Path,
     terms = model.loss(verts, x, m, progress=step / config.steps)
     pseudo_term = pose_term = None
     if has_pseudo:
-        decay = 1.0 - (step - pseudo["from"]) / max(1, pseudo["to"] - pseudo["from"])
-        pseudo_term = pseudo_target_term(verts, pseudo["targets"][rows], act, config.pseudo_weight, decay)
+        decay = 1.0 - (step - pseudo.start) / max(1, pseudo.stop - pseudo.start)
+        pseudo_term = pseudo_target_term(verts, pseudo.targets[rows], act, config.pseudo_weight, decay)
     if n_pose:
         pose_term = pose_augmentation_term(pose_pred, pose_v, config.pose_weight)
     terms = with_training_terms(terms, pseudo_term, pose_term)

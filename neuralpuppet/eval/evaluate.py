@@ -18,8 +18,8 @@ The protocol (honest by default):
   alpha = 0.1, 0.05, 0.025 (:mod:`neuralpuppet.eval.correspondence`), for ours, the point
   left where it is (rest pose / no motion), the flows and the DAE.
 
-Ours is fitted with the run's default test-time fit (``EvalSettings.refine`` and
-``refine_steps``); when that is more than the network alone, the network alone is reported
+Ours is fitted with the run's default test-time fit (``EvalSettings.fit_mode`` and
+``fit_steps``); when that is more than the network alone, the network alone is reported
 beside it (keys ending ``_net``).
 """
 
@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from neuralpuppet.deform.config import TrainConfig
 from neuralpuppet.deform.fit_settings import DEFAULT_FIT, FitSettings
 from neuralpuppet.errors import InputError
 from neuralpuppet.eval import correspondence as C
@@ -84,7 +85,7 @@ class EvalSettings:
         dae_batch_size: None = the run's batch size.
         pair_limit: at most this many ordered test-frame pairs for Table 2.
         pair_seed: which pairs, when there are more.
-        refine, refine_steps: the test-time fit of ours
+        fit_mode, fit_steps: the test-time fit of ours
             (:class:`~neuralpuppet.deform.fit_settings.FitSettings`; default the one every
             command uses, :data:`~neuralpuppet.deform.fit_settings.DEFAULT_FIT`).
         keep_duplicates: keep test frames that copy a training frame (or each other).
@@ -101,8 +102,8 @@ class EvalSettings:
     dae_batch_size: int | None = None
     pair_limit: int = 100
     pair_seed: int = 0
-    refine: str = DEFAULT_FIT.refine
-    refine_steps: int = DEFAULT_FIT.steps
+    fit_mode: str = DEFAULT_FIT.mode
+    fit_steps: int = DEFAULT_FIT.steps
     keep_duplicates: bool = False
     template_points: int = TEMPLATE_POINTS
     sheet_frames: int = 8
@@ -121,7 +122,7 @@ class EvalSettings:
             raise InputError(f"--dae-seconds must be positive, got {self.dae_seconds}")
         if self.pair_limit < 1:
             raise InputError(f"--pair-limit must be at least 1, got {self.pair_limit}")
-        FitSettings(self.refine, self.refine_steps)  # validates both
+        FitSettings(self.fit_mode, self.fit_steps)  # validates both
         if self.template_points < 1:
             raise InputError(f"template_points must be at least 1, got {self.template_points}")
         if self.sheet_frames < 1:
@@ -129,7 +130,7 @@ class EvalSettings:
 
     @property
     def fit(self) -> FitSettings:
-        return FitSettings(self.refine, self.refine_steps)
+        return FitSettings(self.fit_mode, self.fit_steps)
 
     @property
     def network_only(self) -> bool:
@@ -224,6 +225,18 @@ def find_truth(manifest, frames: str | Path | None = None, ground_truth: str | P
         warnings.warn(f"{exc}; reporting Table 1 alone", stacklevel=2)
         return None, str(exc)
     return truth, f"{truth.path} ({truth.kind})"
+
+
+#: results.json's names of ours' test-time fit before issue 33 (``refine`` meant the fit there)
+OLD_FIT_KEYS = {"refine": "fit_mode", "refine_steps": "fit_steps"}
+
+
+def results_fit(ours: dict) -> FitSettings:
+    """The test-time fit recorded in a results.json's ``ours`` entry, under its names
+    (``fit_mode``, ``fit_steps``) or those of evaluations written before (``refine``,
+    ``refine_steps``)."""
+    ours = {OLD_FIT_KEYS.get(k, k): v for k, v in ours.items()}
+    return FitSettings(ours.get("fit_mode", DEFAULT_FIT.mode), int(ours.get("fit_steps", DEFAULT_FIT.steps)))
 
 
 def excluded_test_frames(manifest, fs, reference_image: np.ndarray) -> dict[int, str]:
@@ -465,7 +478,7 @@ def evaluate_run(run_dir: str | Path, frames: str | Path | None = None, ground_t
     if st.dae:
         from neuralpuppet.eval.baselines.dae import DAEConfig, reconstruct, train_dae
 
-        steps = st.dae_steps or int(cfg.get("train", {}).get("steps", 3000))
+        steps = st.dae_steps or int(cfg.get("train", {}).get("steps", TrainConfig.steps))
         bs = st.dae_batch_size or int(cfg.get("train", {}).get("batch_size", 16))
         t0 = time.perf_counter()
         _log(f"dae: training {steps} steps (batch {bs}) on {len(train)} training frames", progress)
@@ -510,7 +523,7 @@ def evaluate_run(run_dir: str | Path, frames: str | Path | None = None, ground_t
                   "excluded": [{"frame": fs.names[t], "why": w} for t, w in sorted(excluded.items())],
                   "kept_duplicates": st.keep_duplicates,
                   "reference_frames": [fs.names[i] for i in manifest.reference_frames]},
-        "ours": {"refine": st.refine, "refine_steps": st.refine_steps, "network_only": st.network_only,
+        "ours": {"fit_mode": st.fit_mode, "fit_steps": st.fit_steps, "network_only": st.network_only,
                  "has_generated": "generated" in recon,
                  "deform_steps": int(cfg.get("train", {}).get("steps", 0)),
                  "deform_train_seconds": train_seconds},

@@ -216,10 +216,10 @@ def _explained_md(results: dict) -> list[str]:
 
 
 def _notes(results: dict) -> list[str]:
-    ours = results["ours"]
-    from neuralpuppet.deform.fit_settings import FitSettings
+    from neuralpuppet.eval.evaluate import results_fit
 
-    fit = FitSettings(ours["refine"], ours["refine_steps"]).describe()
+    ours = results["ours"]
+    fit = results_fit(ours).describe()
     notes = [
         "**L2 and SSE** (Table 1): " + results["l2_definition"],
         "**Reconstructions.** Ours, rendered: the puppet posed by the deformation network "
