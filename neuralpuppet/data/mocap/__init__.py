@@ -115,6 +115,23 @@ class MocapCharacter:
         return [self.parts.names[k] for k in np.argsort(self.layers[n], kind="stable")]
 
 
+#: share of a limb's first bone (an upper arm, a thigh) left out at the joint it hangs from when
+#: measuring which bone a vertex is nearest: the drawn shoulder or hip around that joint stays
+#: with the body instead of rising with the limb
+LIMB_ROOT_TRIM = 0.3
+
+
+def limb_root_trim(char: Character, parts: Parts) -> np.ndarray:
+    """(J,) :data:`LIMB_ROOT_TRIM` for the bones whose depth group differs from their parent
+    bone's (the first bone of each limb), 0 elsewhere."""
+    trim = np.zeros(len(char.joint_names))
+    for j, p in enumerate(char.parents):
+        if p >= 0 and char.parents[p] >= 0 and \
+                parts.part_group[parts.bone_part[j]] != parts.part_group[parts.bone_part[p]]:
+            trim[j] = LIMB_ROOT_TRIM
+    return trim
+
+
 def chain_length(points: dict, chains) -> float:
     """Summed length of consecutive joints along each chain."""
     return float(sum(np.linalg.norm(np.asarray(points[b]) - np.asarray(points[a]))
@@ -173,7 +190,7 @@ def synthesize_mocap(drawing: str | Path, clips: list[ClipSpec], settings: Mocap
                      "frames": len(rt.times), "fps": FPS if count is None else None,
                      "planes": rt.planes, "driven_joints": list(driven), "root_scale_px_per_bvh_unit": scale})
     piece = main_piece(char.mask, char.rest, char.joint_names, str(char.folder / "char_cfg.yaml"))
-    mesh = build_mesh(piece, char.rest, char.parents, parts.bone_part, settings.edge_px)
+    mesh = build_mesh(piece, char.rest, char.parents, parts.bone_part, settings.edge_px, trim=limb_root_trim(char, parts))
     rest_pose = np.eye(2, 3)[None, None].repeat(len(char.joint_names), 1)  # (1, J, 2, 3) identity maps
     bones = np.concatenate([rest_pose] + [p.bones for p in posed])  # (N, J, 2, 3)
     joints = np.concatenate([char.rest[None]] + [p.joints for p in posed])  # (N, J, 2)

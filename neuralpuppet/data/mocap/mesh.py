@@ -106,7 +106,7 @@ def main_piece(mask: np.ndarray, rest: np.ndarray, names, where: str) -> np.ndar
 
 
 def build_mesh(mask: np.ndarray, rest: np.ndarray, parents: np.ndarray, bone_part: np.ndarray,
-               edge_px: float | None = None, blend: float = 0.35) -> SkinnedMesh:
+               edge_px: float | None = None, blend: float = 0.35, trim: np.ndarray | None = None) -> SkinnedMesh:
     """Triangulate the mask (the project's conforming Delaunay refinement) and skin it.
 
     Args:
@@ -115,6 +115,8 @@ def build_mesh(mask: np.ndarray, rest: np.ndarray, parents: np.ndarray, bone_par
         bone_part: (J,) the part of each bone (by distal joint).
         edge_px: target edge length (default: about :data:`TARGET_FACES` triangles over the mask).
         blend: width of the blend at a joint, as a share of the mean bone length.
+        trim: (J,) share of each bone (by distal joint) left out at its proximal end when
+            measuring distances to it (default none).
     """
     from neuralpuppet.geometry.polygon import mask_to_polygon
     from neuralpuppet.geometry.triangulate import triangulate_polygon
@@ -133,7 +135,8 @@ def build_mesh(mask: np.ndarray, rest: np.ndarray, parents: np.ndarray, bone_par
     if len(bones) == 0:
         raise InputError("the skeleton has no bone of non-zero length")
     a, b = rest[parents[bones]], rest[bones]
-    g = bone_distances(V, F, a, b, seed_px=0.75 * h)  # (V, B) inside the drawing
+    t0 = np.zeros(len(bones)) if trim is None else np.asarray(trim, float)[bones]
+    g = bone_distances(V, F, a + t0[:, None] * (b - a), b, seed_px=0.75 * h)  # (V, B) inside the drawing
     face_part = bone_part[bones[np.argmin(g[F].mean(1), 1)]]
 
     # bones that share a joint position (the root and a hip drawn at one point count as one joint)
