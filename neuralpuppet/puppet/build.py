@@ -275,6 +275,12 @@ def build_puppet(
 ) -> Puppet:
     """Build a puppet from a segmented reference frame.
 
+    The stages: the parts checked (:func:`_check_parts`), their masks cleaned
+    (:func:`_clean_masks`), completed under the parts in front and grown under them
+    (:func:`_complete_and_grow`), outlined, jointed (:func:`_joints`), triangulated
+    (:func:`_triangulate_budget`), packed into one mesh (:func:`_pack_meshes`), subdivided,
+    textured (:func:`_textures`) and measured (:func:`_mesh_quality`).
+
     Warnings (a part without joint, dropped specks...) are issued as :class:`PuppetWarning`
     and recorded in ``meta["warnings"]``.
 
@@ -286,115 +292,25 @@ def build_puppet(
     t_start = time.perf_counter()
     settings = (settings or BuildSettings()).validate()
     notes: list[str] = list(source.warnings)
-    ref = source.reference
+    ref, layers, names = _check_parts(source)
     H, W = ref.shape[:2]
-    check_puppet_size(source.path or "the reference frame", W, H)  # before a mask is cut at this size
-    layers = source.parts
-    if not layers:
-        raise PuppetError(f"{source.path or 'parts'}: no parts to build a puppet from")
-    names = [l.name for l in layers]
-    for l in layers:
-        if not l.name or l.name != l.name.strip():
-            raise InputError(f"{l.origin}: part names must be non-empty without surrounding spaces, got {l.name!r}")
-        if names.count(l.name) > 1:
-            raise InputError(f"{l.origin}: part name {l.name!r} is used twice; part names must be unique")
-        if l.mask.shape != (H, W):
-            raise InputError(f"{l.origin}: mask is {l.mask.shape[1]}x{l.mask.shape[0]} but the image is {W}x{H}; they must match")
-        if l.texture is not None and l.texture.shape != (H, W, 4):
-            raise InputError(f"{l.origin}: texture must be {W}x{H} RGBA, got {l.texture.shape}")
 
-    # 1. clean masks
-    masks = []
-    for l in layers:
-        m, n_specks, n_holes = remove_specks(np.asarray(l.mask, dtype=bool), settings.min_speck_px)
-        if n_specks:
-            notes.append(f"{l.origin}: dropped {n_specks} speck(s) smaller than {settings.min_speck_px} px from part {l.name!r}")
-        if n_holes:
-            notes.append(f"{l.origin}: filled {n_holes} hole(s) smaller than {settings.min_speck_px} px in part {l.name!r}")
-        if not m.any():
-            extra = f" (only specks smaller than {settings.min_speck_px} px)" if l.mask.any() else ""
-            raise PuppetError(f"{l.origin}: part {l.name!r} is empty{extra}; draw it or remove it from the order")
-        labels, sizes = mask_pieces(m)
-        if len(sizes) > 1 and source.modal:
-            joined = join_under_front(m, layers, masks_in=[np.asarray(x.mask, dtype=bool) for x in layers], k=len(masks))
-            if joined is not None:
-                notes.append(f"{l.origin}: part {l.name!r} is cut in {len(sizes)} pieces by the parts in front of it; joined them underneath")
-                m = joined
-                labels, sizes = mask_pieces(m)
-        if len(sizes) > 1:  # two eyes on one layer, buttons: meshed piece by piece, moved as one part
-            notes.append(f"{l.origin}: part {l.name!r} is in {len(sizes)} separate pieces "
-                         f"({', '.join(str(int(s)) for s in np.sort(sizes)[::-1][:4])} px); they are meshed separately "
-                         "and move as one part (tied together by the ARAP term)")
-        masks.append(m)
-    complete = settings.complete_under if settings.complete_under is not None else bool(source.modal)
-    grow = settings.grow_under_px if settings.grow_under_px is not None else (3 if source.modal else 0)
-    completed = {}
-    if complete:  # reported in meta["completed_under_px"], not as a warning: it is the default
-        # the parts that hang from each part (the tree of the label map as it is, grown as below)
-        grown = grow_under(masks, grow) if grow else masks
-        under = hung_in_front(kinematic_parents(_find_joints(grown, settings.min_overlap_px), grown), len(masks))
-        reach = settings.complete_max_px * canvas_pixel_size(masks, settings.canvas_size)
-        masks, added = complete_under_front(masks, int(round(reach)), under)
-        completed = {names[k]: n for k, n in enumerate(added) if n}
-    if grow:
-        masks = grow_under(masks, grow)
+    masks = _clean_masks(layers, source.modal, settings, notes)  # 1. clean masks
+    masks, completed, complete, grow = _complete_and_grow(masks, names, source.modal, settings)
 
     # the mesh density follows the training canvas (BuildSettings.canvas_edge_px)
     px_scale = canvas_pixel_size(masks, settings.canvas_size) if settings.target_edge_px is None else 1.0
     h = settings.target_edge_px if settings.target_edge_px is not None else settings.canvas_edge_px * px_scale
-
     if not settings.target_vertices:
         _check_vertex_estimate(masks, h, settings.subdivide)
 
     # 2. polygons and joints
     polys = [_part_polygon(m, settings.simplify_px * px_scale) for m in masks]
-    overlaps = _find_joints(masks, settings.min_overlap_px)
-    overlapping = {k for (a, b, _, _) in overlaps for k in (a, b)}
-    joint_list, suggested = (kinematic_joints(overlaps, masks) if settings.joint_rule == "tree"
-                             else ([(a, b, p) for a, b, p, _ in overlaps], []))
-    joint_list = _edit_joints(joint_list, joints, names, polys, masks, {(a, b) for a, b, _, _ in suggested})
-    made = {(a, b) for a, b, _ in joint_list}
-    suggested = [j for j in suggested if (j[0], j[1]) not in made]
-    joint_list = _place_joints(joint_list, polys, names, notes)
-    has_joint = {k for (a, b, _) in joint_list for k in (a, b)}
-    if len(layers) > 1:
-        for k, n in enumerate(names):
-            if k not in has_joint and k not in overlapping:
-                notes.append(f"{layers[k].origin}: part {n!r} overlaps no other part, so it gets no joint (it will move freely)")
-            elif k not in has_joint:
-                notes.append(f"{layers[k].origin}: part {n!r} has no joint left after the joints file (it will move freely)")
+    joint_list, suggested = _joints(masks, polys, layers, names, joints, settings, notes)
 
-    # 3. triangulate (choosing the edge length for a vertex budget if asked)
-    if settings.target_vertices:
-        budget = settings.target_vertices / 4.0**settings.subdivide
-        area = sum(p.area for p in polys)
-        h = max(math.sqrt(area / (0.75 * budget)), 0.5)
-        for _ in range(3):
-            meshes = _triangulate_all(polys, joint_list, h, settings)
-            n = sum(len(m.vertices) for m in meshes)
-            if abs(n - budget) <= 0.1 * budget:
-                break
-            h = max(h * math.sqrt(n / budget), 0.5)
-    meshes = _triangulate_all(polys, joint_list, h, settings)
-
-    # pack: parts back to front
-    verts, faces, vpart, offsets = [], [], [], []
-    base = 0
-    for k, m in enumerate(meshes):
-        if not m.complete:
-            notes.append(f"{layers[k].origin}: mesh refinement of part {names[k]!r} stopped at its limit; some triangles may be below the size/angle targets")
-        offsets.append(base)
-        verts.append(m.vertices)
-        faces.append(m.faces + base)
-        vpart.append(np.full(len(m.vertices), k, dtype=np.int64))
-        base += len(m.vertices)
-    V = np.concatenate(verts)
-    F = np.concatenate(faces)
-    VP = np.concatenate(vpart)
-    J = np.array(
-        [[offsets[a] + meshes[a].steiner[ia], offsets[b] + meshes[b].steiner[ib]] for (a, b, _), (ia, ib) in zip(joint_list, _steiner_slots(joint_list, len(meshes)))],
-        dtype=np.int64,
-    ).reshape(-1, 2)
+    # 3. triangulate (choosing the edge length for a vertex budget if asked), packed back to front
+    h, meshes = _triangulate_budget(polys, joint_list, h, settings)
+    V, F, VP, J = _pack_meshes(meshes, joint_list, layers, names, notes)
 
     # 4. subdivision
     for _ in range(settings.subdivide):
@@ -402,38 +318,10 @@ def build_puppet(
         VP = VP[parents[:, 0]]
 
     # 5. textures and atlas
-    textures, keep_alpha = [], []
-    for k, l in enumerate(layers):
-        if l.texture is not None:
-            textures.append(l.texture)
-            keep_alpha.append(True)
-            continue
-        front = np.zeros((H, W), dtype=bool)
-        for m in masks[k + 1 :]:
-            front |= m
-        visible = masks[k] & ~front & (ref[..., 3] > 0)
-        if not visible.any():
-            notes.append(f"{l.origin}: part {l.name!r} is hidden everywhere in the reference; its texture is the reference under it")
-        textures.append(fill_hidden(ref, masks[k], visible))
-        keep_alpha.append(False)
-    atlas, tiles = pack_atlas(textures, masks, settings.atlas_pad_px, keep_alpha)
+    atlas, tiles = _textures(layers, masks, ref, settings, notes)
     uvs = vertex_uvs(V, VP, tiles, (atlas.shape[1], atlas.shape[0]))
 
-    # checks and measures
-    quality = []
-    for k in range(len(layers)):
-        sel = np.flatnonzero(VP == k)
-        remap = np.full(len(V), -1, dtype=np.int64)
-        remap[sel] = np.arange(len(sel))
-        fk = remap[F[VP[F[:, 0]] == k]]
-        n_comp, _ = connected_components(len(sel), fk)
-        if n_comp != len(getattr(polys[k], "geoms", [polys[k]])):  # pragma: no cover - one mesh per piece
-            raise PuppetError(f"{layers[k].origin}: the mesh of part {names[k]!r} fell into {n_comp} pieces (internal error)")
-        quality.append(mask_quality(V[sel], fk, masks[k], region=pixel_region(masks[k])))
-    min_ang = min_angle_deg(V, F)
-    if min_ang < 20.0:
-        notes.append(f"smallest triangle angle is {min_ang:.1f} degrees, below 20 (try a smaller --edge-length)")
-
+    quality, min_ang = _mesh_quality(V, F, VP, polys, masks, layers, names, notes)  # checks and measures
     for n in notes:
         warnings.warn(n, PuppetWarning, stacklevel=2)
     resolved = replace(settings, grow_under_px=grow, complete_under=complete)
@@ -469,6 +357,178 @@ def build_puppet(
         image_size=(W, H),
         meta=meta,
     )
+
+
+def _check_parts(source: PartSource):
+    """The reference (H, W, 4), the layers and their names, checked: sizes, names, textures."""
+    ref = source.reference
+    H, W = ref.shape[:2]
+    check_puppet_size(source.path or "the reference frame", W, H)  # before a mask is cut at this size
+    layers = source.parts
+    if not layers:
+        raise PuppetError(f"{source.path or 'parts'}: no parts to build a puppet from")
+    names = [l.name for l in layers]
+    for l in layers:
+        if not l.name or l.name != l.name.strip():
+            raise InputError(f"{l.origin}: part names must be non-empty without surrounding spaces, got {l.name!r}")
+        if names.count(l.name) > 1:
+            raise InputError(f"{l.origin}: part name {l.name!r} is used twice; part names must be unique")
+        if l.mask.shape != (H, W):
+            raise InputError(f"{l.origin}: mask is {l.mask.shape[1]}x{l.mask.shape[0]} but the image is {W}x{H}; they must match")
+        if l.texture is not None and l.texture.shape != (H, W, 4):
+            raise InputError(f"{l.origin}: texture must be {W}x{H} RGBA, got {l.texture.shape}")
+    return ref, layers, names
+
+
+def _clean_masks(layers, modal: bool, settings: BuildSettings, notes: list[str]) -> list[np.ndarray]:
+    """Each part's mask without specks and pinholes; a label-map part that the parts in front
+    cut in pieces joined underneath (:func:`join_under_front`). Appends what it did to ``notes``."""
+    masks = []
+    for l in layers:
+        m, n_specks, n_holes = remove_specks(np.asarray(l.mask, dtype=bool), settings.min_speck_px)
+        if n_specks:
+            notes.append(f"{l.origin}: dropped {n_specks} speck(s) smaller than {settings.min_speck_px} px from part {l.name!r}")
+        if n_holes:
+            notes.append(f"{l.origin}: filled {n_holes} hole(s) smaller than {settings.min_speck_px} px in part {l.name!r}")
+        if not m.any():
+            extra = f" (only specks smaller than {settings.min_speck_px} px)" if l.mask.any() else ""
+            raise PuppetError(f"{l.origin}: part {l.name!r} is empty{extra}; draw it or remove it from the order")
+        labels, sizes = mask_pieces(m)
+        if len(sizes) > 1 and modal:
+            joined = join_under_front(m, layers, masks_in=[np.asarray(x.mask, dtype=bool) for x in layers], k=len(masks))
+            if joined is not None:
+                notes.append(f"{l.origin}: part {l.name!r} is cut in {len(sizes)} pieces by the parts in front of it; joined them underneath")
+                m = joined
+                labels, sizes = mask_pieces(m)
+        if len(sizes) > 1:  # two eyes on one layer, buttons: meshed piece by piece, moved as one part
+            notes.append(f"{l.origin}: part {l.name!r} is in {len(sizes)} separate pieces "
+                         f"({', '.join(str(int(s)) for s in np.sort(sizes)[::-1][:4])} px); they are meshed separately "
+                         "and move as one part (tied together by the ARAP term)")
+        masks.append(m)
+    return masks
+
+
+def _complete_and_grow(masks: list[np.ndarray], names, modal: bool, settings: BuildSettings):
+    """The masks completed under the parts hung in front of them (``complete_under``) and grown
+    under the parts in front (``grow_under_px``); defaults resolved by the source's kind.
+
+    Returns:
+        masks, completed (part name -> pixels added underneath), complete, grow (as resolved).
+    """
+    complete = settings.complete_under if settings.complete_under is not None else bool(modal)
+    grow = settings.grow_under_px if settings.grow_under_px is not None else (3 if modal else 0)
+    completed = {}
+    if complete:  # reported in meta["completed_under_px"], not as a warning: it is the default
+        # the parts that hang from each part (the tree of the label map as it is, grown as below)
+        grown = grow_under(masks, grow) if grow else masks
+        under = hung_in_front(kinematic_parents(_find_joints(grown, settings.min_overlap_px), grown), len(masks))
+        reach = settings.complete_max_px * canvas_pixel_size(masks, settings.canvas_size)
+        masks, added = complete_under_front(masks, int(round(reach)), under)
+        completed = {names[k]: n for k, n in enumerate(added) if n}
+    if grow:
+        masks = grow_under(masks, grow)
+    return masks, completed, complete, grow
+
+
+def _joints(masks, polys, layers, names, joints, settings: BuildSettings, notes: list[str]):
+    """The joints ``[(a, b, (2,) point)]`` by the joint rule, edited by the joints file and
+    placed inside both parts, and the overlaps left as suggestions; notes the parts left
+    without a joint."""
+    overlaps = _find_joints(masks, settings.min_overlap_px)
+    overlapping = {k for (a, b, _, _) in overlaps for k in (a, b)}
+    joint_list, suggested = (kinematic_joints(overlaps, masks) if settings.joint_rule == "tree"
+                             else ([(a, b, p) for a, b, p, _ in overlaps], []))
+    joint_list = _edit_joints(joint_list, joints, names, polys, masks, {(a, b) for a, b, _, _ in suggested})
+    made = {(a, b) for a, b, _ in joint_list}
+    suggested = [j for j in suggested if (j[0], j[1]) not in made]
+    joint_list = _place_joints(joint_list, polys, names, notes)
+    has_joint = {k for (a, b, _) in joint_list for k in (a, b)}
+    if len(layers) > 1:
+        for k, n in enumerate(names):
+            if k not in has_joint and k not in overlapping:
+                notes.append(f"{layers[k].origin}: part {n!r} overlaps no other part, so it gets no joint (it will move freely)")
+            elif k not in has_joint:
+                notes.append(f"{layers[k].origin}: part {n!r} has no joint left after the joints file (it will move freely)")
+    return joint_list, suggested
+
+
+def _triangulate_budget(polys, joint_list, h: float, settings: BuildSettings):
+    """Each part triangulated at edge length ``h``, or, with ``target_vertices``, at the edge
+    length found for that budget (three tries). Returns the edge length used and the meshes."""
+    if settings.target_vertices:
+        budget = settings.target_vertices / 4.0**settings.subdivide
+        area = sum(p.area for p in polys)
+        h = max(math.sqrt(area / (0.75 * budget)), 0.5)
+        for _ in range(3):
+            meshes = _triangulate_all(polys, joint_list, h, settings)
+            n = sum(len(m.vertices) for m in meshes)
+            if abs(n - budget) <= 0.1 * budget:
+                break
+            h = max(h * math.sqrt(n / budget), 0.5)
+    return h, _triangulate_all(polys, joint_list, h, settings)
+
+
+def _pack_meshes(meshes, joint_list, layers, names, notes: list[str]):
+    """The parts' meshes as one, back to front: vertices (V, 2), faces (F, 3), each vertex's part
+    (V,) and the joints (J, 2) as pairs of vertex indices (their Steiner points)."""
+    verts, faces, vpart, offsets = [], [], [], []
+    base = 0
+    for k, m in enumerate(meshes):
+        if not m.complete:
+            notes.append(f"{layers[k].origin}: mesh refinement of part {names[k]!r} stopped at its limit; some triangles may be below the size/angle targets")
+        offsets.append(base)
+        verts.append(m.vertices)
+        faces.append(m.faces + base)
+        vpart.append(np.full(len(m.vertices), k, dtype=np.int64))
+        base += len(m.vertices)
+    V = np.concatenate(verts)
+    F = np.concatenate(faces)
+    VP = np.concatenate(vpart)
+    J = np.array(
+        [[offsets[a] + meshes[a].steiner[ia], offsets[b] + meshes[b].steiner[ib]] for (a, b, _), (ia, ib) in zip(joint_list, _steiner_slots(joint_list, len(meshes)))],
+        dtype=np.int64,
+    ).reshape(-1, 2)
+    return V, F, VP, J
+
+
+def _textures(layers, masks, ref: np.ndarray, settings: BuildSettings, notes: list[str]):
+    """Each part's texture (its own layer's, or the reference with what is hidden filled in,
+    :func:`~neuralpuppet.puppet.inpaint.fill_hidden`) packed into the atlas: (atlas, tiles)."""
+    H, W = ref.shape[:2]
+    textures, keep_alpha = [], []
+    for k, l in enumerate(layers):
+        if l.texture is not None:
+            textures.append(l.texture)
+            keep_alpha.append(True)
+            continue
+        front = np.zeros((H, W), dtype=bool)
+        for m in masks[k + 1 :]:
+            front |= m
+        visible = masks[k] & ~front & (ref[..., 3] > 0)
+        if not visible.any():
+            notes.append(f"{l.origin}: part {l.name!r} is hidden everywhere in the reference; its texture is the reference under it")
+        textures.append(fill_hidden(ref, masks[k], visible))
+        keep_alpha.append(False)
+    return pack_atlas(textures, masks, settings.atlas_pad_px, keep_alpha)
+
+
+def _mesh_quality(V, F, VP, polys, masks, layers, names, notes: list[str]):
+    """Each part's mesh checked (one piece per piece of its outline) and measured against its
+    mask (:func:`~neuralpuppet.geometry.mesh.mask_quality`); the smallest angle of all."""
+    quality = []
+    for k in range(len(layers)):
+        sel = np.flatnonzero(VP == k)
+        remap = np.full(len(V), -1, dtype=np.int64)
+        remap[sel] = np.arange(len(sel))
+        fk = remap[F[VP[F[:, 0]] == k]]
+        n_comp, _ = connected_components(len(sel), fk)
+        if n_comp != len(getattr(polys[k], "geoms", [polys[k]])):  # pragma: no cover - one mesh per piece
+            raise PuppetError(f"{layers[k].origin}: the mesh of part {names[k]!r} fell into {n_comp} pieces (internal error)")
+        quality.append(mask_quality(V[sel], fk, masks[k], region=pixel_region(masks[k])))
+    min_ang = min_angle_deg(V, F)
+    if min_ang < 20.0:
+        notes.append(f"smallest triangle angle is {min_ang:.1f} degrees, below 20 (try a smaller --edge-length)")
+    return quality, min_ang
 
 
 def join_under_front(mask: np.ndarray, layers, masks_in: list[np.ndarray], k: int) -> np.ndarray | None:
