@@ -4,8 +4,11 @@ A frame is drawn part by part, back to front in the frame's order, each part ove
 behind it (premultiplied "over"): the project's rasteriser (:func:`neuralpuppet.render.rasterize`,
 stage 1: the face per pixel centre and its barycentrics) followed by the interpolation of the
 rest positions of the face's corners (the texture coordinates) and a bilinear lookup of the
-premultiplied drawing there, done here in numpy on the covered pixels only (the full-frame stages of :func:`neuralpuppet.render.render` cost ten times more and
-their antialiasing is for gradients, which frames with ground truth do not need). The mesh
+premultiplied drawing there, done here in numpy on the covered pixels only
+(:func:`neuralpuppet.render.render` runs every stage over the whole frame and takes one draw
+order per batch: 100 frames of char1 took 18 s through it against 7.5 s this way, and its
+antialiasing, there for silhouette gradients, is not needed when the drawing's own alpha
+edge is the silhouette). The mesh
 reaches a pixel past the mask, so the silhouette is the drawing's own alpha edge, sampled
 bilinearly: soft, not the staircase of triangle edges.
 
