@@ -6,7 +6,7 @@ stage 1: the face per pixel centre and its barycentrics) followed by the interpo
 rest positions of the face's corners (the texture coordinates) and a bilinear lookup of the
 premultiplied drawing there, done here in numpy on the covered pixels only
 (:func:`neuralpuppet.render.render` runs every stage over the whole frame and takes one draw
-order per batch: 100 frames of char1 took 18 s through it against 7.5 s this way, and its
+order per batch: 100 frames of char1 took 18 s through it against 9 s this way, and its
 antialiasing, there for silhouette gradients, is not needed when the drawing's own alpha
 edge is the silhouette). The mesh
 reaches a pixel past the mask, so the silhouette is the drawing's own alpha edge, sampled
