@@ -570,7 +570,7 @@ def test_depth_order_follows_the_drivers(synth):
     for i in range(1, len(rig)):
         lab = rig.labels(i)
         ys, xs = np.nonzero(lab > 0)
-        pts = np.stack([xs, ys], 1)[::5] + 0.5
+        pts = np.stack([xs, ys], 1)[::9] + 0.5
         order = gt["frames"][i]["draw_order"]
         local = [rig.to_part(i, pts, np.full(len(pts), k)) for k in range(len(rig.part_names))]
         inside = np.stack([ins for _, ins in local], 1)

@@ -61,7 +61,7 @@ class MocapSettings:
         frames: output frames per clip, evenly over its range; None: every 1/30 s.
         max_size: the longest side of the frames in pixels (the drawing is shrunk, never
             enlarged, so the whole motion fits).
-        edge_px: target mesh edge in texture pixels (None: about 1500 triangles).
+        edge_px: target mesh edge in texture pixels (None: about 3000 triangles).
     """
 
     frames: int | None = None

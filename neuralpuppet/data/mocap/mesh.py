@@ -23,8 +23,9 @@ import numpy as np
 from neuralpuppet.errors import InputError
 
 
-#: about this many triangles over the drawing (a few per 10 x 10 pixels of a 500 px figure)
-TARGET_FACES = 1500
+#: about this many triangles over the drawing (part boundaries follow triangle edges: finer
+#: triangles give smoother ones; 3000 cost about 10 % more time than 1500)
+TARGET_FACES = 3000
 
 
 @dataclass(frozen=True, eq=False)
