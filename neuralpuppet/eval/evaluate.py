@@ -375,6 +375,11 @@ def evaluate_run(run_dir: str | Path, frames: str | Path | None = None, ground_t
                  settings: EvalSettings | None = None, progress: bool = False) -> Evaluation:
     """Tables 1 and 2 for a trained run, on its test split.
 
+    The stages: the run and its honest test frames (:func:`_honest_test`), ours fitted and
+    rendered (:func:`_fit_ours`), how well the fits explain the frames, the flow and DAE
+    baselines (:func:`_flow_reconstructions`, :func:`_dae_baseline`), Table 1, the
+    correspondences (Table 2, with ground truth) and the record (:func:`_results_record`).
+
     Args:
         run_dir: a run folder from ``neuralpuppet train``.
         frames: the run's frames, if they moved since training.
@@ -386,14 +391,9 @@ def evaluate_run(run_dir: str | Path, frames: str | Path | None = None, ground_t
         CheckpointError: the run has no trained model.
         InputError: frames or ground truth that do not match the run.
     """
-    import torch
-
-    from neuralpuppet.data.frames import to_tensor
     from neuralpuppet.data.split import read_manifest
-    from neuralpuppet.utils.images import to_uint8
     from neuralpuppet.deform.stage import read_run_config
-    from neuralpuppet.eval.baselines import flow as flowlib
-    from neuralpuppet.pipeline import Pipeline, render_fits
+    from neuralpuppet.pipeline import Pipeline
 
     st = settings or EvalSettings()
     run_dir = Path(run_dir)
@@ -408,25 +408,104 @@ def evaluate_run(run_dir: str | Path, frames: str | Path | None = None, ground_t
     S = fs.canvas_size
     if S != model.canvas_size:
         raise InputError(f"frames load on a {S} canvas but the run's model expects {model.canvas_size}")
-    if len(manifest.test) == 0:
-        raise InputError(f"{run_dir}: the run's test split is empty")
-    cfg = read_run_config(run_dir)
     bg = tuple(int(c) for c in fs.background)
     ref_img = reference_on_canvas(model.puppet, model.transform, model.source_size, bg)
+    test, excluded = _honest_test(run_dir, manifest, fs, ref_img, st, progress)
+    cfg = read_run_config(run_dir)
+    train = manifest.train
+    truth = np.ascontiguousarray(fs.images[test])  # (n, S, S, 3)
+    names = [fs.names[i] for i in test]
+    timing: dict[str, float] = {}
+
+    fits, recon, fit_masks, (images, masks, x, m) = _fit_ours(pipe, fs, test, ref_img, truth, st, timing, progress)
+    verts = fits["ours"][1]
+    explanation = _explain(model, verts, x, m, images, masks, train)
+    if explanation.flagged.any():
+        _log(f"explained: {int(explanation.flagged.sum())} of {len(test)} test frames flagged as not explained by the "
+             f"puppet (more than {100 * explanation.limit:.0f} % of the figure unexplained): "
+             + ", ".join(names[i] for i in np.nonzero(explanation.flagged)[0]), progress)
+    in_frame, in_frame_note = None, None
+    if "wild" in cfg:
+        in_frame, in_frame_note = _composite_in_frames(run_dir, cfg["wild"], model, verts, test, st.sheet_frames)
+        _log(f"in the wild: {in_frame_note}", progress)
+    _flow_reconstructions(recon, ref_img, truth, bg, st, timing, progress)
+    dae_info, dae_model = _dae_baseline(recon, fs.images[train], truth, cfg, S, st, timing, progress)
+
+    # ---- Table 1
+    per_frame = {k: T.l2_metrics(v, truth) for k, v in recon.items()}
+    table1 = T.table1_rows(per_frame, METHOD_LABELS)
+    ours_key = "generated" if "generated" in recon else "rendered"
+    worst = T.worst_frames(per_frame[ours_key]["l2"], 5)
+
+    # ---- correspondences
+    corr, template_fit = None, None
+    if truth_src is not None:
+        vpx = {k: v.detach().cpu().numpy().astype(np.float64) * S for k, (_, v) in fits.items()}
+        corr = _correspondences(truth_src, manifest, fs, model, test, names, truth, ref_img, vpx, dae_model, st,
+                                timing, progress, flagged=explanation.flagged)
+        template_fit = _template_fit(corr, fit_masks, fs.masks[test], "ours")
+        if "ours_net" in fits:
+            template_fit["net"] = _template_fit(corr, fit_masks, fs.masks[test], "ours_net")
+
+    results = _results_record(run_dir, frames, manifest, fs, cfg, st, truth_src, truth_note, names, excluded, recon)
+    results.update({
+        "table1": table1,
+        "correspondence": corr,
+        "template_fit": template_fit,
+        "summary": _summary(table1, corr),
+        "explained": _explained_record(explanation, names),
+        "worst_frames": [{"frame": names[i], "l2": float(per_frame[ours_key]["l2"][i]), "method": ours_key}
+                         for i in worst],
+        "baselines": {"flow": {"methods": list(st.flow_methods),
+                               "reconstruction": "reference[p + flow(frame -> reference)[p]] (backward warp, "
+                                                 "bilinear, outside = background)",
+                               "correspondence": "q + flow(A -> B)(q), flow bilinearly interpolated; from the "
+                                                 "reference: the flow reference -> frame"},
+                      "dae": dae_info, "pwc_net": PWC_NOTE},
+        "paper": {"table1": T.PAPER_TABLE1, "table2": T.PAPER_TABLE2},
+        "in_the_wild": None if "wild" not in cfg else {"note": in_frame_note, "crops": cfg["wild"].get("crops")},
+        "settings": asdict(st),
+        "timing_s": {**timing, "total": time.perf_counter() - t_start},
+    })
+    pup = model.puppet
+    return Evaluation(_clean(results), truth, recon, names, fits=vpx_of(fits, S), in_frame=in_frame,
+                      mesh=(pup.faces, pup.vertex_part, pup.joints), unexplained=explanation.unexplained_map)
+
+
+def _honest_test(run_dir: Path, manifest, fs, ref_img: np.ndarray, st: EvalSettings, progress: bool):
+    """The test frames that count (:func:`excluded_test_frames` left out unless
+    ``keep_duplicates``), as an int64 array, and the excluded ones (frame -> why)."""
+    if len(manifest.test) == 0:
+        raise InputError(f"{run_dir}: the run's test split is empty")
     excluded = excluded_test_frames(manifest, fs, ref_img)
     test = np.asarray([t for t in manifest.test if st.keep_duplicates or int(t) not in excluded], np.int64)
     if len(test) == 0:
         raise InputError(f"{run_dir}: every test frame copies a training frame; nothing honest is left to "
                          "evaluate (pass --keep-duplicates to score them anyway)")
-    train = manifest.train
-    truth = np.ascontiguousarray(fs.images[test])  # (n, S, S, 3)
-    names = [fs.names[i] for i in test]
-    timing: dict[str, float] = {}
     if excluded:
         _log(f"split: {len(excluded)} of {len(manifest.test)} test frames copy another frame "
              + ("(kept: --keep-duplicates)" if st.keep_duplicates else "and are left out"), progress)
+    return test, excluded
 
-    # ---- ours: the default test-time fit, and the network alone when that is more
+
+def _fit_ours(pipe, fs, test: np.ndarray, ref_img: np.ndarray, truth: np.ndarray, st: EvalSettings, timing: dict,
+              progress: bool):
+    """Ours on the test frames: the default test-time fit, and the network alone when that is more.
+
+    Returns:
+        fits: "ours" (and "ours_net") -> (rendered (n, 3, S, S), vertices (n, V, 2));
+        recon: the reconstructions so far, (n, S, S, 3) uint8: the unwarped reference, ours
+            rendered and, with a refinement stage, generated;
+        fit_masks: key of ``fits`` -> (n, S, S) the fits' coverage;
+        (images, masks, x, m): every frame's tensors and the test frames'.
+    """
+    import torch
+
+    from neuralpuppet.data.frames import to_tensor
+    from neuralpuppet.pipeline import render_fits
+    from neuralpuppet.utils.images import to_uint8
+
+    model = pipe.model
     t0 = time.perf_counter()
     images, masks = to_tensor(fs)
     x, m = images[torch.as_tensor(test)], masks[torch.as_tensor(test)]
@@ -455,70 +534,59 @@ def evaluate_run(run_dir: str | Path, frames: str | Path | None = None, ground_t
                     for i in range(0, len(rend), 16)])
     _log(f"ours: fitted {len(test)} test frames in {timing['ours_s']:.1f} s "
          f"({st.fit.describe()})", progress)
-    explanation = _explain(model, verts, x, m, images, masks, train)
-    if explanation.flagged.any():
-        _log(f"explained: {int(explanation.flagged.sum())} of {len(test)} test frames flagged as not explained by the "
-             f"puppet (more than {100 * explanation.limit:.0f} % of the figure unexplained): "
-             + ", ".join(names[i] for i in np.nonzero(explanation.flagged)[0]), progress)
-    in_frame, in_frame_note = None, None
-    if "wild" in cfg:
-        in_frame, in_frame_note = _composite_in_frames(run_dir, cfg["wild"], model, verts, test, st.sheet_frames)
-        _log(f"in the wild: {in_frame_note}", progress)
+    return fits, recon, fit_masks, (images, masks, x, m)
 
-    # ---- flow baselines: warp the reference to each test frame
+
+def _flow_reconstructions(recon: dict, ref_img: np.ndarray, truth: np.ndarray, bg, st: EvalSettings, timing: dict,
+                          progress: bool) -> None:
+    """The flow baselines: the reference warped to each test frame, into ``recon[method]``."""
+    from neuralpuppet.eval.baselines import flow as flowlib
+
     for method in st.flow_methods:
         t0 = time.perf_counter()
         recon[method] = flowlib.reconstruct_from_reference(ref_img, truth, method, background=bg)
         timing[f"{method}_reconstruction_s"] = time.perf_counter() - t0
-        _log(f"{method}: warped the reference to {len(test)} frames in {timing[f'{method}_reconstruction_s']:.1f} s",
+        _log(f"{method}: warped the reference to {len(truth)} frames in {timing[f'{method}_reconstruction_s']:.1f} s",
              progress)
 
-    # ---- DAE
-    dae_info, dae_model = None, None
-    if st.dae:
-        from neuralpuppet.eval.baselines.dae import DAEConfig, reconstruct, train_dae
 
-        steps = st.dae_steps or int(cfg.get("train", {}).get("steps", TrainConfig.steps))
-        bs = st.dae_batch_size or int(cfg.get("train", {}).get("batch_size", 16))
-        t0 = time.perf_counter()
-        _log(f"dae: training {steps} steps (batch {bs}) on {len(train)} training frames", progress)
-        dae_model = train_dae(fs.images[train], steps, seed=st.seed, device=st.device,
-                              config=DAEConfig(size=S, batch_size=bs), seconds=st.dae_seconds, progress=progress)
-        recon["dae"] = reconstruct(dae_model, truth)
-        timing["dae_train_s"] = float(dae_model.train_seconds)
-        last = dae_model.history[-1]
-        dae_info = {"steps": len(dae_model.history), "steps_requested": steps, "batch_size": bs,
-                    "seconds": float(dae_model.train_seconds), "final_train_l1": last["rec_l1"],
-                    "config": asdict(dae_model.config)}
+def _dae_baseline(recon: dict, train_images: np.ndarray, truth: np.ndarray, cfg: dict, S: int, st: EvalSettings,
+                  timing: dict, progress: bool):
+    """The deforming autoencoder trained on the training frames (with the run's steps and batch
+    size unless set), its reconstructions into ``recon["dae"]``: (record, model), or (None, None)."""
+    if not st.dae:
+        return None, None
+    from neuralpuppet.eval.baselines.dae import DAEConfig, reconstruct, train_dae
 
-    # ---- Table 1
-    per_frame = {k: T.l2_metrics(v, truth) for k, v in recon.items()}
-    table1 = T.table1_rows(per_frame, METHOD_LABELS)
-    ours_key = "generated" if "generated" in recon else "rendered"
-    worst = T.worst_frames(per_frame[ours_key]["l2"], 5)
+    steps = st.dae_steps or int(cfg.get("train", {}).get("steps", TrainConfig.steps))
+    bs = st.dae_batch_size or int(cfg.get("train", {}).get("batch_size", TrainConfig.batch_size))
+    _log(f"dae: training {steps} steps (batch {bs}) on {len(train_images)} training frames", progress)
+    dae_model = train_dae(train_images, steps, seed=st.seed, device=st.device,
+                          config=DAEConfig(size=S, batch_size=bs), seconds=st.dae_seconds, progress=progress)
+    recon["dae"] = reconstruct(dae_model, truth)
+    timing["dae_train_s"] = float(dae_model.train_seconds)
+    last = dae_model.history[-1]
+    return {"steps": len(dae_model.history), "steps_requested": steps, "batch_size": bs,
+            "seconds": float(dae_model.train_seconds), "final_train_l1": last["rec_l1"],
+            "config": asdict(dae_model.config)}, dae_model
 
-    # ---- correspondences
-    corr, template_fit = None, None
-    if truth_src is not None:
-        vpx = {k: v.detach().cpu().numpy().astype(np.float64) * S for k, (_, v) in fits.items()}
-        corr = _correspondences(truth_src, manifest, fs, model, test, names, truth, ref_img, vpx, dae_model, st,
-                                timing, progress, flagged=explanation.flagged)
-        template_fit = _template_fit(corr, fit_masks, fs.masks[test], "ours")
-        if "ours_net" in fits:
-            template_fit["net"] = _template_fit(corr, fit_masks, fs.masks[test], "ours_net")
 
+def _results_record(run_dir: Path, frames, manifest, fs, cfg: dict, st: EvalSettings, truth_src, truth_note,
+                    names: list[str], excluded: dict, recon: dict) -> dict:
+    """results.json's head: what was evaluated, on which frames, against what, and ours' settings
+    (:func:`evaluate_run` adds the figures)."""
     hist = _run_history(run_dir)
     train_seconds = hist[-1].get("seconds") if hist else None
-    results = {
+    return {
         "format": RESULTS_FORMAT,
         "version": RESULTS_VERSION,
         "run": str(run_dir),
         "frames_source": str(frames if frames is not None else manifest.source),
         "ground_truth": str(truth_src.path) if truth_src is not None else None,
         "ground_truth_note": truth_note,
-        "canvas_size": S,
+        "canvas_size": fs.canvas_size,
         "test_frames": names,
-        "train_frames": len(train),
+        "train_frames": len(manifest.train),
         "split": {"method": manifest.split_method, "test_frames_in_split": len(manifest.test),
                   "excluded": [{"frame": fs.names[t], "why": w} for t, w in sorted(excluded.items())],
                   "kept_duplicates": st.keep_duplicates,
@@ -532,27 +600,7 @@ def evaluate_run(run_dir: str | Path, frames: str | Path | None = None, ground_t
                           "on values in 0..1 (= L2^2 / 255^2); MSE = the 0..255 sum / (3 S^2); PSNR = "
                           f"10 log10(255^2 / MSE) dB (capped at {T.PSNR_CAP:g}); each averaged over the test frames. "
                           "l2_ratio / sse_ratio = a method's mean / the unwarped reference frame's."),
-        "table1": table1,
-        "correspondence": corr,
-        "template_fit": template_fit,
-        "summary": _summary(table1, corr),
-        "explained": _explained_record(explanation, names),
-        "worst_frames": [{"frame": names[i], "l2": float(per_frame[ours_key]["l2"][i]), "method": ours_key}
-                         for i in worst],
-        "baselines": {"flow": {"methods": list(st.flow_methods),
-                               "reconstruction": "reference[p + flow(frame -> reference)[p]] (backward warp, "
-                                                 "bilinear, outside = background)",
-                               "correspondence": "q + flow(A -> B)(q), flow bilinearly interpolated; from the "
-                                                 "reference: the flow reference -> frame"},
-                      "dae": dae_info, "pwc_net": PWC_NOTE},
-        "paper": {"table1": T.PAPER_TABLE1, "table2": T.PAPER_TABLE2},
-        "in_the_wild": None if "wild" not in cfg else {"note": in_frame_note, "crops": cfg["wild"].get("crops")},
-        "settings": asdict(st),
-        "timing_s": {**timing, "total": time.perf_counter() - t_start},
     }
-    pup = model.puppet
-    return Evaluation(_clean(results), truth, recon, names, fits=vpx_of(fits, S), in_frame=in_frame,
-                      mesh=(pup.faces, pup.vertex_part, pup.joints), unexplained=explanation.unexplained_map)
 
 
 def vpx_of(fits: dict, S: int) -> np.ndarray:
