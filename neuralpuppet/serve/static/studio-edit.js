@@ -17,7 +17,17 @@ function restoreLayers(s) {  // a part's hidden and locked flags are the view's,
   s.parts.forEach((p, i) => { p.name = s.names[i]; });
   state.active = s.active;
 }
-function layerPixels(part) { return part.ctx.getImageData(0, 0, state.W, state.H); }
+// a layer's pixels as a canvas copy (a copy keeps them as they are, premultiplied: faster than
+// getImageData at the start of each stroke, and exact)
+function layerPixels(part) {
+  const c = document.createElement("canvas"); c.width = state.W; c.height = state.H;
+  c.getContext("2d").drawImage(part.canvas, 0, 0);
+  return c;
+}
+function putLayerPixels(part, copy) {
+  const ctx = part.ctx;
+  ctx.save(); ctx.globalCompositeOperation = "copy"; ctx.drawImage(copy, 0, 0); ctx.restore();
+}
 
 function pushEdit(edit) {
   templateEdits.undo.push(edit);
@@ -32,7 +42,7 @@ function clearHistory() { templateEdits.undo = []; templateEdits.redo = []; }
 function applyEdit(edit, which) {
   if (edit.kind === "pixels") {
     if (which === "before") edit.after = layerPixels(edit.part);
-    edit.part.ctx.putImageData(edit[which], 0, 0);
+    putLayerPixels(edit.part, edit[which]);
   } else {
     if (which === "before") edit.after = layersSnapshot();
     restoreLayers(edit[which]);

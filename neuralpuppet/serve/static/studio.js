@@ -323,12 +323,12 @@ function fillRegion(part, x0, y0) {
   const {W, H} = state, d = state.refData.data, tol = fillTolerance();
   const s0 = (Math.floor(y0) * W + Math.floor(x0)) * 4;
   const r0 = d[s0], g0 = d[s0 + 1], b0 = d[s0 + 2], a0 = d[s0 + 3];
-  const inside = new Uint8Array(W * H);  // 1: within tolerance of the seed colour
+  const {inside, seen, stack, paint, paint32, scratch} = fillBuffers(W, H);  // 1: within tolerance of the seed colour
   for (let j = 0, i = 0; j < W * H; j++, i += 4) {
     inside[j] = Math.abs(d[i] - r0) <= tol && Math.abs(d[i + 1] - g0) <= tol && Math.abs(d[i + 2] - b0) <= tol &&
       Math.abs(d[i + 3] - a0) <= tol ? 1 : 0;
   }
-  const seen = new Uint8Array(W * H), stack = new Int32Array(W * H + 1);
+  seen.fill(0);
   let top = 0;
   stack[top++] = Math.floor(y0) * W + Math.floor(x0);
   while (top > 0) {
@@ -344,9 +344,22 @@ function fillRegion(part, x0, y0) {
       if (y < H - 1 && inside[row + W + x] && !seen[row + W + x] && (x === l || !inside[row + W + x - 1])) stack[top++] = row + W + x;
     }
   }
-  const img = part.ctx.getImageData(0, 0, W, H), o = img.data, [cr, cg, cb] = part.colour;
-  for (let j = 0; j < W * H; j++) if (seen[j]) { o[4 * j] = cr; o[4 * j + 1] = cg; o[4 * j + 2] = cb; o[4 * j + 3] = 255; }
-  part.ctx.putImageData(img, 0, 0);
+  // the region in the part's colour on a transparent scratch layer, drawn over the part (no read of the part)
+  const [cr, cg, cb] = part.colour, rgba = new Uint8Array([cr, cg, cb, 255]), colour = new Uint32Array(rgba.buffer)[0];
+  for (let j = 0; j < W * H; j++) paint32[j] = seen[j] ? colour : 0;
+  scratch.getContext("2d").putImageData(paint, 0, 0);
+  part.ctx.drawImage(scratch, 0, 0);
+}
+// the fill's work arrays, kept between fills of one reference size
+let fillCache = null;
+function fillBuffers(W, H) {
+  if (!fillCache || fillCache.W !== W || fillCache.H !== H) {
+    const paint = new ImageData(W, H), scratch = document.createElement("canvas");
+    scratch.width = W; scratch.height = H;
+    fillCache = {W, H, inside: new Uint8Array(W * H), seen: new Uint8Array(W * H), stack: new Int32Array(W * H + 1),
+                 paint, paint32: new Uint32Array(paint.data.buffer), scratch};
+  }
+  return fillCache;
 }
 function fillLasso(part, pts) {
   const ctx = part.ctx;
