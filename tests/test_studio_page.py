@@ -378,13 +378,18 @@ def test_reset_pose_clears_the_caption(driver, server, trained):
     S = d.execute_script("return state.S;")
     p = d.execute_script("""const f = state.info.faces.find(f => state.info.vertex_part[f[0]] === 1);
         const v = state.pose.vertices; return [0, 1].map(k => (v[f[0]][k] + v[f[1]][k] + v[f[2]][k]) / 3);""")
-    drag_on(d, by_id(d, "pose-canvas"), [(p[0], p[1]), (p[0] + 3, p[1]), (p[0] + 6, p[1])], (S, S))
+    drag_on(d, by_id(d, "pose-canvas"), [(p[0], p[1]), (p[0] + 5, p[1] + 2), (p[0] + 10, p[1] + 4)], (S, S))
     wait(d, "document.getElementById('pose-stats').textContent.includes('px off') && !state.inFlight && "
             "!state.settleAfter", what="the solved drag")
     by_id(d, "reset").click()
     wait(d, "busy === 0 && state.pose.pins.length === 0", what="the reset")
     assert by_id(d, "pose-stats").text == ""
     assert "undertrained: 2 of" in by_id(d, "run-name").text  # 2 steps of train's default
+    # bug 1 on the posing page: a refused action's banner goes with the next export that works
+    d.execute_script("showError('MP4 needs ffmpeg on the server');")
+    by_id(d, "export-png").click()
+    wait(d, "busy === 0", what="the export")
+    assert _banner(d) is None
 
 
 def test_training_presets_the_undertrained_badge_and_the_loss_note(driver, server, trained):
@@ -534,3 +539,24 @@ def test_the_training_time_is_estimated_by_timed_steps(driver, server):
     note = by_id(d, "estimate-note").text
     assert "for 1000 steps at 32 px, batch 2" in note and "measured: 4 steps" in note, note
     assert not (server["workspace"] / "timed" / "run").exists()
+
+
+def test_a_joint_is_added_by_a_shift_click_where_two_parts_overlap(driver, server):
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.keys import Keys
+
+    d = driver
+    built = _project(server, "addj")
+    _open(d, server, "addj", "template")
+    wait(d, "state.puppet && state.ref", what="the puppet")
+    (a, b, x, y), = built["info"]["joints"]
+    canvas = by_id(d, "paint-canvas")
+    drag_on(d, canvas, [(x, y)], (64, 64))  # a click releases it
+    wait(d, "busy === 0 && state.puppet && state.puppet.info.joints.length === 0", what="the released joint")
+    w = d.execute_script("return arguments[0].getBoundingClientRect().width;", canvas)
+    at = (32, 28)  # where the two bands overlap, off the old joint
+    off = [int(round(c * w / 64 - w / 2)) for c in at]
+    ActionChains(d).key_down(Keys.SHIFT).move_to_element_with_offset(canvas, *off).click().key_up(Keys.SHIFT).perform()
+    wait(d, "busy === 0 && state.puppet && state.puppet.info.joints.length === 1", what="the added joint")
+    j = d.execute_script("return state.puppet.info.joints[0];")
+    assert sorted(j[:2]) == sorted([a, b]) and abs(j[2] - at[0]) < 3 and abs(j[3] - at[1]) < 3, j

@@ -382,6 +382,7 @@ paintCanvas.addEventListener("pointerdown", (ev) => {
   if (ev.button !== 0 || !state.ref) return;
   const t0 = performance.now();
   const pt = refPoint(ev);
+  if (ev.shiftKey && state.puppet) { addJointAt(pt); return; }
   const joint = jointUnder(pt);
   if (joint) { state.jointDrag = joint; paintCanvas.setPointerCapture(ev.pointerId); return; }
   if (toggleJointAt(pt)) return;
@@ -478,7 +479,8 @@ function showPuppetInfo() {
   $("puppet-info").innerHTML = "";
   $("puppet-info").append(`${i.parts.length} parts, ${i.vertices} vertices, ${i.triangles} triangles, ${i.joints.length} joints` +
     (i.suggested_joints.length ? `, ${i.suggested_joints.length} suggested (hollow: click to make a joint)` : "") +
-    ". Click a joint to release it, drag it to move it" + (state.released.length ? ", click a dashed one to make it again." : "."));
+    ". Click a joint to release it, drag it to move it, shift-click where two parts overlap to add one" +
+    (state.released.length ? ", click a dashed one to make it again." : "."));
   const ul = $("puppet-warnings"); ul.innerHTML = "";
   for (const w of i.warnings) { const li = document.createElement("li"); li.textContent = w; ul.appendChild(li); }
   const jl = $("joint-list"); jl.innerHTML = "";  // each joint by its two parts (drag one on the canvas to move it)
@@ -541,6 +543,20 @@ function endJointDrag() {
   const same = (a, b) => (a[0] === b[0] && a[1] === b[1]) || (a[0] === b[1] && a[1] === b[0]);
   const edits = state.jointEdits.filter((e) => !same(e.parts, g.parts));
   edits.push({parts: g.parts, at: [Math.round(g.at[0] * 10) / 10, Math.round(g.at[1] * 10) / 10]});
+  saveAndBuild(edits).catch(() => {});
+}
+// shift-click where two parts overlap: a joint of those two there (the selected part and the
+// front-most other one under the point)
+function addJointAt(pt) {
+  const x = Math.floor(pt[0]), y = Math.floor(pt[1]);
+  const under = state.parts.filter((p) => p.ctx.getImageData(x, y, 1, 1).data[3] > 0).reverse();  // front first
+  const active = state.parts[state.active];
+  const pair = under.includes(active) ? [active, under.find((p) => p !== active)] : under.slice(0, 2);
+  if (pair.length < 2 || !pair[1]) { showError("a joint joins two parts: shift-click where two parts overlap"); return; }
+  const names = pair.map((p) => p.name), same = (e) => e.parts.includes(names[0]) && e.parts.includes(names[1]);
+  const edits = state.jointEdits.filter((e) => !same(e));
+  edits.push({parts: names, at: [Math.round(pt[0] * 10) / 10, Math.round(pt[1] * 10) / 10]});
+  state.released = state.released.filter((r) => !(r.parts.includes(names[0]) && r.parts.includes(names[1])));
   saveAndBuild(edits).catch(() => {});
 }
 // clicking a joint releases it, clicking a suggestion makes it: the edits go to template/joints.json.
