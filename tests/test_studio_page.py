@@ -560,3 +560,16 @@ def test_a_joint_is_added_by_a_shift_click_where_two_parts_overlap(driver, serve
     wait(d, "busy === 0 && state.puppet && state.puppet.info.joints.length === 1", what="the added joint")
     j = d.execute_script("return state.puppet.info.joints[0];")
     assert sorted(j[:2]) == sorted([a, b]) and abs(j[2] - at[0]) < 3 and abs(j[3] - at[1]) < 3, j
+
+
+def test_a_finished_run_trains_more_steps(driver, server, trained):
+    d = driver  # last: it changes the trained run (2 steps, then 4)
+    _open(d, server, trained, "train")
+    wait(d, "!document.getElementById('train-more-box').hidden", what="the more-steps control")
+    d.execute_script("document.getElementById('train-more-steps').value = '2';")
+    by_id(d, "train-more").click()
+    wait(d, "busy === 0 && document.getElementById('train-text').textContent.startsWith('done: step 4 of 4')",
+         timeout=120, what="the longer run")
+    assert _banner(d) is None
+    log = (server["workspace"] / trained / "train.log").read_text()
+    assert "--resume --steps 4" in log

@@ -139,6 +139,10 @@ def train_defaults() -> dict:
             "pose_augment": deform.pose_augment, "refine_steps": RefineConfig().steps}
 
 
+class MoreSteps(BaseModel):
+    steps: int = Field(ge=1, le=200000, description="deformation steps to add to a finished run")
+
+
 class Keypoints(BaseModel):
     points: list[str] = Field(max_length=200, description="the point names")
     frames: dict[str, dict[str, list[float]]] = Field(
@@ -1049,6 +1053,32 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
         asked = p.doc.get("train", {})
         cmd = resume_command(p.run_dir, stage=asked.get("stage", "deform"), refine_steps=asked.get("refine_steps"))
         return start_job(TrainingJob(p.name, p.run_dir, cmd, p.folder / LOG_FILE, resume=True))
+
+    @app.post("/api/projects/{name}/train/more")
+    def train_more(name: str, body: MoreSteps):
+        """A finished run trains ``steps`` more deformation steps (``train --resume --steps``:
+        its own settings, a later end)."""
+        with st.train_lock:
+            p = st.project(name)
+            try:
+                st.jobs.check_free()
+            except JobBusy as exc:
+                raise HTTPException(409, str(exc)) from None
+            holder = lock_holder(p.run_dir)
+            if holder is not None:
+                raise HTTPException(409, locked_message(p.run_dir, holder))
+            progress = read_progress(p.run_dir)
+            if not is_run(p.run_dir) or not progress or progress.get("state") != "done":
+                raise HTTPException(409, "no finished run to train further: start training, or resume a stopped run")
+            if (p.run_dir / run_folder.REFINE_DIR).exists():
+                raise HTTPException(409, "this run has a refinement stage, trained on its deformation stage as it is: "
+                                         "Start over to train longer")
+            total = int(progress["step"]) + body.steps
+            cmd = resume_command(p.run_dir, stage="deform") + ["--steps", str(total)]
+            if isinstance(p.doc.get("train"), dict):
+                p.doc["train"]["steps"] = total
+                p.save()
+            return start_job(TrainingJob(p.name, p.run_dir, cmd, p.folder / LOG_FILE, resume=True))
 
     @app.post("/api/projects/{name}/train/stop")
     def stop_training(name: str):

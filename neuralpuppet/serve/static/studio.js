@@ -622,6 +622,11 @@ onPress("train-restart", async () => {
   if (!confirm("Delete this project's run and train from the start (with the settings above)?")) return;
   await startTraining(true);
 });
+onPress("train-more", async () => {
+  const steps = Number($("train-more-steps").value);
+  if (!(steps >= 1)) { showError("how many more steps? a whole number of 1 or more"); return; }
+  showTrain(await api("POST", P("/train/more"), {steps}, {label: "starting the training job…"})); startPolling();
+});
 onPress("train-stop", async () => showTrain(await api("POST", P("/train/stop"), undefined, {label: "stopping after this step…"})));
 onPress("train-resume", async () => { showTrain(await api("POST", P("/train/resume"), undefined, {label: "resuming…"})); startPolling(); });
 // presets: train's defaults, a quick look (a tenth of the steps, no limb search) and the best
@@ -671,6 +676,7 @@ function showTrain(st) {
   setDisabled($("train-stop"), !running);
   setDisabled($("train-resume"), running || !(st.state === "stopped" || (st.state === "failed" && p)));
   setDisabled($("train-restart"), running || st.state === "none");
+  $("train-more-box").hidden = st.state !== "done" || !p || p.stage === "refine";
   const bar = $("train-progress");
   if (p) {
     bar.max = p.steps; bar.value = p.step;
