@@ -377,6 +377,63 @@ def _optimisation_step(run: _Run, step: int, config: TrainConfig, run_dir: Path,
 
 
 
+def _start_run(puppet: Puppet, frames: FrameSet, run_dir: Path, resume: bool, configs, device, frames_source: str,
+               frames_load: dict | None, progress: bool, wild: dict | None, on_created) -> _Run:
+    """The seeded model, optimiser and sampler on the frames; restored from the run's checkpoint
+    (``resume``) or split and written as a new run folder."""
+    model_config, train_config, loss_weights = configs
+    torch.manual_seed(train_config.seed)
+    np.random.seed(train_config.seed)
+    random.seed(train_config.seed)
+    bg = tuple(c / 255.0 for c in frames.background)
+    source_size = frames.source_sizes[0] if frames.source_sizes else None
+    model = build_model(puppet, frames.transform, source_size, model_config, loss_weights, bg, device)
+    optimizer = torch.optim.Adam(model.network.parameters(), lr=train_config.lr)
+    gen = torch.Generator().manual_seed(train_config.seed)
+    images, masks = to_tensor(frames, device=device)
+    run = _Run(model, optimizer, gen, images, masks, [], [])
+    if resume:
+        _restore(run, run_dir, device)
+    else:
+        split = _honest_split(puppet, frames, train_config, source_size, progress)
+        run.set_split(split.train, split.test)
+        _create_run_folder(run_dir, puppet, frames, split, configs, frames_source, frames_load, source_size, device,
+                           wild)
+        if on_created is not None:
+            on_created(run_dir)
+    return run
+
+
+def _tensorboard_writer(config: TrainConfig, run_dir: Path):
+    """A tensorboard ``SummaryWriter`` on RUN/tensorboard with ``--tensorboard``, else None."""
+    if not config.tensorboard:
+        return None
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        raise InputError("--tensorboard needs the tensorboard package: pip install tensorboard") from None
+    return SummaryWriter(str(run_dir / "tensorboard"))
+
+
+def _write_previews(run: _Run, run_dir: Path, config: TrainConfig, done: int, by_steps: bool, seconds: float,
+                    on_preview) -> None:
+    """RUN/preview_latest.png (numbered at the preview steps), the loss plot at the preview steps,
+    and progress.json; the network read in eval mode (no random numbers drawn)."""
+    from neuralpuppet.deform.preview import write_loss_plot, write_preview
+
+    net = run.model.network
+    net.eval()
+    write_preview(run.model, run.images, run.masks, run.train_idx, run.test_idx, run_dir / "preview_latest.png",
+                  step=done, numbered=by_steps)
+    if by_steps:
+        write_loss_plot(run.history, run_dir / "losses.png")
+    write_progress(run_dir, "deform", "done" if done == config.steps else "running", done,
+                   config.steps, seconds, run.history)
+    if on_preview is not None and by_steps:
+        on_preview(run.model, done)
+    net.train()
+
+
 def train_deformation(
     puppet: Puppet,
     frames: FrameSet,
@@ -416,8 +473,6 @@ def train_deformation(
     """
     import time
 
-    from neuralpuppet.deform.preview import write_loss_plot, write_preview
-
     run_dir = Path(run_dir)
     S = frames.canvas_size
     resume, model_config, train_config, loss_weights = _resolve_settings(run_dir, resume, model_config, train_config,
@@ -425,34 +480,11 @@ def train_deformation(
     if len(frames) < 2:
         raise InputError(f"need at least 2 frames to train (a train and a test frame), got {len(frames)}")
 
-    torch.manual_seed(train_config.seed)
-    np.random.seed(train_config.seed)
-    random.seed(train_config.seed)
-    bg = tuple(c / 255.0 for c in frames.background)
-    source_size = frames.source_sizes[0] if frames.source_sizes else None
-    model = build_model(puppet, frames.transform, source_size, model_config, loss_weights, bg, device)
+    run = _start_run(puppet, frames, run_dir, resume, (model_config, train_config, loss_weights), device,
+                     frames_source, frames_load, progress, wild, on_created)
+    model, optimizer = run.model, run.optimizer
     net = model.network
-    optimizer = torch.optim.Adam(net.parameters(), lr=train_config.lr)
-    gen = torch.Generator().manual_seed(train_config.seed)
-    images, masks = to_tensor(frames, device=device)
-    run = _Run(model, optimizer, gen, images, masks, [], [])
-    if resume:
-        _restore(run, run_dir, device)
-    else:
-        split = _honest_split(puppet, frames, train_config, source_size, progress)
-        run.set_split(split.train, split.test)
-        _create_run_folder(run_dir, puppet, frames, split, (model_config, train_config, loss_weights), frames_source,
-                           frames_load, source_size, device, wild)
-        if on_created is not None:
-            on_created(run_dir)
-
-    writer = None
-    if train_config.tensorboard:
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-        except ImportError:
-            raise InputError("--tensorboard needs the tensorboard package: pip install tensorboard") from None
-        writer = SummaryWriter(str(run_dir / "tensorboard"))
+    writer = _tensorboard_writer(train_config, run_dir)
 
     start, history = run.start, run.history
     end = train_config.steps if stop_after is None else min(train_config.steps, start + stop_after)
@@ -502,17 +534,8 @@ def train_deformation(
             by_time = (train_config.preview_seconds is not None
                        and time.perf_counter() - last_preview >= train_config.preview_seconds)
             if by_steps or by_time:
-                net.eval()
-                write_preview(model, images, masks, run.train_idx, run.test_idx, run_dir / "preview_latest.png",
-                              step=done, numbered=by_steps)
-                if by_steps:
-                    write_loss_plot(history, run_dir / "losses.png")
-                write_progress(run_dir, "deform", "done" if done == train_config.steps else "running", done,
-                               train_config.steps, rec["seconds"], history)
+                _write_previews(run, run_dir, train_config, done, by_steps, rec["seconds"], on_preview)
                 last_preview = time.perf_counter()
-                if on_preview is not None and by_steps:
-                    on_preview(model, done)
-                net.train()
     if writer is not None:
         writer.close()
     net.eval()
