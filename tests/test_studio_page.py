@@ -385,6 +385,10 @@ def test_reset_pose_clears_the_caption(driver, server, trained):
     wait(d, "busy === 0 && state.pose.pins.length === 0", what="the reset")
     assert by_id(d, "pose-stats").text == ""
     assert "undertrained: 2 of" in by_id(d, "run-name").text  # 2 steps of train's default
+    # pictures out at the character's own size: the canvas at its 64 px frames' scale (one exported
+    # pixel a frame's pixel, about 64 with the fitting's margin), not the 32 px canvas nor 512
+    own = int(by_id(d, "export-size").get_attribute("value"))
+    assert abs(own - 64) <= 2 and by_id(d, "ib-size").get_attribute("value") == str(own), own
     # bug 1 on the posing page: a refused action's banner goes with the next export that works
     d.execute_script("showError('MP4 needs ffmpeg on the server');")
     by_id(d, "export-png").click()

@@ -307,6 +307,17 @@ def create_app(run_dir, device: str = "cpu", tmp_dir=None, warm_up: bool = True,
     return app
 
 
+def own_size(srv: Server) -> int | None:
+    """The canvas's side in the pixels of the run's own frames (S / the frames' fitting scale,
+    within the export sizes): pictures out at the character's own size. None without frames."""
+    from neuralpuppet.apps.highres import MAX_SIZE, MIN_SIZE
+
+    scale = getattr(getattr(srv.frames, "transform", None), "scale", None)
+    if not scale:
+        return None
+    return int(min(MAX_SIZE, max(MIN_SIZE, round(srv.S / float(scale)))))
+
+
 def _run_routes(app: FastAPI, srv: Server, max_upload_bytes: int, title: str | None) -> None:
     """GET /api/info (the run, its mesh, frames and limits) and the run's frames as PNGs."""
     S, model = srv.S, srv.model
@@ -330,7 +341,7 @@ def _run_routes(app: FastAPI, srv: Server, max_upload_bytes: int, title: str | N
                 "joints": np.asarray(pz.joints).tolist(), "has_generator": srv.pipe.generator is not None,
                 "frames": frames, "frames_error": srv.frames_error, "max_upload_bytes": max_upload_bytes,
                 "upload_formats": list(UPLOAD_FORMATS), "ffmpeg": ffmpeg_available(),
-                "undertrained": undertrained(srv.run_dir),
+                "undertrained": undertrained(srv.run_dir), "own_size": own_size(srv),
                 "defaults": {"drag_steps": DRAG_STEPS, "settle_steps": 50, "vertex_steps": DRAG_VERTEX_STEPS,
                              "alpha_reg": 25.0, "alpha_joints": 50.0}}
 

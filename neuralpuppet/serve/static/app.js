@@ -438,6 +438,10 @@ for (const b of document.querySelectorAll("#tabs button")) {
     }
     if (!info.ffmpeg) $("ib-format").querySelector('option[value="mp4"]').disabled = true;
     if (info.frames_error) $("frames-note").textContent = `run frames not available: ${info.frames_error}`;
+    if (info.own_size) {  // pictures out at the character's own size (the size of its frames)
+      $("export-size").value = String(info.own_size); $("ib-size").value = String(Math.min(1024, info.own_size));
+      for (const id of ["export-size", "ib-size"]) $(id).title = `the character's own size is ${info.own_size} px (its frames)`;
+    }
     refreshSelects();
     if (info.frames.length) {
       $("key-b").value = `f:${info.frames[Math.min(info.frames.length - 1, 1)].index}`;
