@@ -369,6 +369,47 @@ def _new_run(config: RefineConfig, run_dir: Path, device: torch.device, fingerpr
     return _RefineRun(config, run_dir, generator, critic, opt_g, opt_d, data_rng, fingerprint, [])
 
 
+def _open_run(config: RefineConfig, run_dir: Path, device: torch.device, resume: bool, progress: bool, data):
+    """The run's networks and optimisers, restored from its checkpoint (``resume``) or new, its
+    config.json written and ``data`` (rendered, targets, real_pool, masks, real_masks) on the
+    device; and the stage's log."""
+    if (run_dir / CHECKPOINT_NAME).exists() and not resume:
+        raise TrainingError(f"{run_dir}: a refinement run exists here (use --resume to continue it, or another folder)")
+    run = _new_run(config, run_dir, device, _fingerprint(*data))
+    restored = resume and run.checkpoint.exists()
+    if restored:
+        run.restore(device)
+    log = StageLog("refine", config.steps, run.start, progress)
+    if restored:
+        log.say(f"refine: resuming {run_dir} at step {run.start} of {config.steps}")
+    elif resume:
+        log.note(f"refine: --resume but no checkpoint in {run_dir}; starting afresh")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_json(run_dir / CONFIG_NAME, config.to_dict())
+    run.to_device(device, *data)
+    return run, log
+
+
+def _gan_step(run, step: int, config: RefineConfig, prior_seconds: float, t_loop: float) -> dict:
+    """One generator step (Eq. 5) after ``config.critic_steps`` critic updates (Eq. 6, on fresh
+    batches); its record for the history."""
+    critic = run.critic
+    critic.requires_grad_(True)
+    for _ in range(config.critic_steps):
+        loss_d, parts_d = run.critic_update(step)
+    critic.requires_grad_(False)
+    _, parts_g = run.generator_update(step)
+    return {
+        "step": float(step),
+        "critic": float(loss_d.detach()),
+        "wasserstein": float(parts_d["wasserstein"]),
+        "gp": float(parts_d["gp"]),
+        "adversarial": float(parts_g["adversarial"]),
+        "l1": float(parts_g["l1"]),
+        "seconds": prior_seconds + time.perf_counter() - t_loop,  # training time so far, resumes included
+    }
+
+
 def train_refinement(
     rendered: Tensor,
     targets: Tensor,
@@ -417,21 +458,8 @@ def train_refinement(
     t_start = time.perf_counter()
     real_masks = _check_inputs(rendered, targets, real_pool, masks, real_masks, config)
     run_dir = Path(run_dir)
-    if (run_dir / CHECKPOINT_NAME).exists() and not resume:
-        raise TrainingError(f"{run_dir}: a refinement run exists here (use --resume to continue it, or another folder)")
-    device = torch.device(device)
-    run = _new_run(config, run_dir, device, _fingerprint(rendered, targets, real_pool, masks, real_masks))
-    restored = resume and run.checkpoint.exists()
-    if restored:
-        run.restore(device)
-    log = StageLog("refine", config.steps, run.start, progress)
-    if restored:
-        log.say(f"refine: resuming {run_dir} at step {run.start} of {config.steps}")
-    elif resume:
-        log.note(f"refine: --resume but no checkpoint in {run_dir}; starting afresh")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    write_json(run_dir / CONFIG_NAME, config.to_dict())
-    run.to_device(device, rendered, targets, real_pool, masks, real_masks)
+    run, log = _open_run(config, run_dir, torch.device(device), resume, progress,
+                         (rendered, targets, real_pool, masks, real_masks))
 
     generator, critic = run.generator, run.critic
     generator.train()
@@ -445,20 +473,7 @@ def train_refinement(
         stack.callback(log.close)
         stack.callback(critic.requires_grad_, True)
         for step in range(run.start + 1, config.steps + 1):
-            critic.requires_grad_(True)
-            for _ in range(config.critic_steps):  # Eq. 6, critic_steps times on fresh batches
-                loss_d, parts_d = run.critic_update(step)
-            critic.requires_grad_(False)
-            _, parts_g = run.generator_update(step)  # Eq. 5
-            record = {
-                "step": float(step),
-                "critic": float(loss_d.detach()),
-                "wasserstein": float(parts_d["wasserstein"]),
-                "gp": float(parts_d["gp"]),
-                "adversarial": float(parts_g["adversarial"]),
-                "l1": float(parts_g["l1"]),
-                "seconds": prior_seconds + time.perf_counter() - t_loop,  # training time so far, resumes included
-            }
+            record = _gan_step(run, step, config, prior_seconds, t_loop)
             run.history.append(record)
             log.step(l1=f"{record['l1']:.4f}", W=f"{record['wasserstein']:.3f}", gp=f"{record['gp']:.3f}")
             if callback is not None:
