@@ -217,6 +217,8 @@ def gltf_document(scene: EngineScene, *, pixels_per_unit: float = 100.0,
 
     The JSON's buffer and image carry no ``uri`` and the image no buffer view yet: the
     writer adds them for ``.glb`` (image in the buffer) or ``.gltf`` (files beside it).
+    The pieces: the parts' meshes (:func:`_part_meshes`), the skeleton (:func:`_bone_nodes`),
+    the camera (:func:`_camera`) and the animation (:func:`_animation`).
 
     Args:
         scene: the puppet and its animation, in export pixels (x right, y down).
@@ -233,7 +235,7 @@ def gltf_document(scene: EngineScene, *, pixels_per_unit: float = 100.0,
         if not (isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value) and value > 0):
             raise InputError(f"glTF export: {label} must be a positive number, got {value!r}")
     ppu, z_step = float(pixels_per_unit), float(z_step)
-    P, K, B = len(scene.parts), scene.num_keys, len(scene.bones)
+    P, B = len(scene.parts), len(scene.bones)
     buf = _Buffer()
 
     def to_gltf(px: np.ndarray) -> np.ndarray:  # (n, 2) px -> (n, 3) float64 metres, y up, z 0
@@ -247,88 +249,12 @@ def gltf_document(scene: EngineScene, *, pixels_per_unit: float = 100.0,
     bone_node0 = P  # nodes: parts, then bones (skeleton root first), then the camera
     camera_node = P + B
 
-    # each part's layer (its place back to front) at each key, and the closing key
-    layer_key = np.argsort(scene.draw_order, axis=1)  # (K, P): draw_order[k, layer] = part
-    layer_key = np.concatenate([layer_key, layer_key[-1:]]).astype(np.float64)  # (K + 1, P)
-
     atlas, uv_scale = power_of_two_atlas(scene.atlas)
-    meshes, nodes = [], []
-    for k, part in enumerate(scene.parts):
-        n = len(part.vertex_index)
-        bone_px = scene.bones[part.bone].position
-        base = to_gltf(scene.part_vertices(k) - bone_px).astype(np.float32)  # (n, 3), relative to the bone
-        attributes = {
-            "POSITION": buf.accessor(base, _FLOAT, target=_ARRAY_BUFFER, bounds=True),
-            "TEXCOORD_0": buf.accessor((part.uvs * uv_scale).astype(np.float32), _FLOAT, target=_ARRAY_BUFFER),
-        }
-        # deltas against the stored float32 base, so that base + delta lands on the key
-        deltas = np.stack([to_gltf(scene.part_vertices(k, key) - bone_px) for key in range(K)]) - base  # (K, n, 3)
-        deltas = deltas.astype(np.float32)
-        morph_view = buf.view(deltas.tobytes(), _ARRAY_BUFFER, stride=12)
-        targets = [{"POSITION": buf.accessor(deltas[key], _FLOAT, view=morph_view, offset=key * n * 12, bounds=True)}
-                   for key in range(K)]
-        tri = np.asarray(part.triangles, np.int64)[:, [0, 2, 1]]  # y flip: swap two corners to stay CCW
-        index_dtype, index_type = (np.uint16, _USHORT) if n < 65535 else (np.uint32, _UINT)
-        indices = buf.accessor(tri.reshape(-1).astype(index_dtype), index_type, target=_ELEMENT_ARRAY_BUFFER)
-        meshes.append({
-            "name": part_names[k],
-            "primitives": [{"attributes": attributes, "indices": indices, "material": 0, "mode": _TRIANGLES,
-                            "targets": targets}],
-            "weights": [0.0] * K,
-            "extras": {"targetNames": target_names},
-        })
-        # the part's layer at rest (its index: parts are listed back to front) in the node
-        nodes.append({"name": part_names[k], "mesh": k, "translation": [0.0, 0.0, k * z_step]})
-
-    # the skeleton: translations relative to the parent bone, never animated; each bone
-    # carries its part's node, then its child bones
-    world = [to_gltf(b.position.reshape(1, 2))[0] for b in scene.bones]  # (3,) each
-    children: dict[int, list[int]] = {j: [] for j in range(B)}
-    for k, part in enumerate(scene.parts):
-        children[part.bone].append(k)
-    for j, b in enumerate(scene.bones):
-        if b.parent is not None:
-            children[b.parent].append(bone_node0 + j)
-    for j, b in enumerate(scene.bones):
-        local = world[j] - (world[b.parent] if b.parent is not None else 0.0)
-        node = {"name": bone_names[j]}
-        if np.any(local != 0):
-            node["translation"] = [float(c) for c in local]
-        if children[j]:
-            node["children"] = children[j]
-        node["extras"] = {"part": None if b.part is None else part_names[b.part],
-                          "pixels": [float(c) for c in b.position]}
-        nodes.append(node)
-    roots = [j for j, b in enumerate(scene.bones) if b.parent is None]
-
-    # the camera: the canvas square, from in front of every layer
-    centre = np.asarray(scene.canvas_origin, np.float64) + scene.canvas_extent / 2.0
-    half = scene.canvas_extent / 2.0 / ppu
-    front = (P - 1) * z_step
-    cam_pos = to_gltf(centre.reshape(1, 2))[0] + [0.0, 0.0, front + CAMERA_DISTANCE]
-    nodes.append({"name": camera_name, "camera": 0, "translation": [float(c) for c in cam_pos]})
-    cameras = [{"name": camera_name, "type": "orthographic",
-                "orthographic": {"xmag": half, "ymag": half, "znear": CAMERA_DISTANCE / 100.0,
-                                 "zfar": front + 2.0 * CAMERA_DISTANCE}}]
-
-    # the animation: key k's target at weight 1 from times[k], and a closing key one frame
-    # after the last repeating it; one pair of accessors for all parts
-    closing = _closing_time(scene)
-    times = buf.accessor(key_times_f32(np.append(scene.times, closing)), _FLOAT, bounds=True)
-    eye = np.eye(K, dtype=np.float32)
-    weights = buf.accessor(np.concatenate([eye, eye[-1:]]).reshape(-1), _FLOAT)
-    mode = "STEP" if scene.interpolation == "step" else "LINEAR"
-    samplers = [{"input": times, "output": weights, "interpolation": mode} for _ in range(P)]
-    channels = [{"sampler": k, "target": {"node": k, "path": "weights"}} for k in range(P)]
-    if scene.order_changes:  # each part's layer at each key, held (STEP) to the next
-        z = np.zeros((P, K + 1, 3), np.float32)
-        z[:, :, 2] = layer_key.T * z_step
-        z_view = buf.view(z.tobytes())
-        for k in range(P):
-            out = buf.accessor(z[k], _FLOAT, view=z_view, offset=k * (K + 1) * 12)
-            channels.append({"sampler": len(samplers), "target": {"node": k, "path": "translation"}})
-            samplers.append({"input": times, "output": out, "interpolation": "STEP"})
-    animation = {"name": scene.name, "samplers": samplers, "channels": channels, "extras": {"keyNames": target_names}}
+    meshes, nodes = _part_meshes(scene, buf, to_gltf, part_names, target_names, uv_scale, z_step)
+    bones, roots = _bone_nodes(scene, to_gltf, part_names, bone_names, bone_node0)
+    camera, cameras = _camera(scene, to_gltf, camera_name, ppu, z_step)
+    nodes += bones + [camera]
+    animation = _animation(scene, buf, target_names, z_step)
 
     doc = {
         "asset": {"version": "2.0", "generator": "neuralpuppet"},
@@ -360,6 +286,106 @@ def gltf_document(scene: EngineScene, *, pixels_per_unit: float = 100.0,
     data = buf.data()
     doc["buffers"][0]["byteLength"] = len(data)
     return doc, data, _png(atlas)
+
+
+def _part_meshes(scene: EngineScene, buf, to_gltf, part_names, target_names, uv_scale, z_step: float):
+    """Each part's mesh (relative to its bone, a morph target per key) and its node, at its
+    layer's z at rest (parts are listed back to front)."""
+    K = scene.num_keys
+    meshes, nodes = [], []
+    for k, part in enumerate(scene.parts):
+        n = len(part.vertex_index)
+        bone_px = scene.bones[part.bone].position
+        base = to_gltf(scene.part_vertices(k) - bone_px).astype(np.float32)  # (n, 3), relative to the bone
+        attributes = {
+            "POSITION": buf.accessor(base, _FLOAT, target=_ARRAY_BUFFER, bounds=True),
+            "TEXCOORD_0": buf.accessor((part.uvs * uv_scale).astype(np.float32), _FLOAT, target=_ARRAY_BUFFER),
+        }
+        # deltas against the stored float32 base, so that base + delta lands on the key
+        deltas = np.stack([to_gltf(scene.part_vertices(k, key) - bone_px) for key in range(K)]) - base  # (K, n, 3)
+        deltas = deltas.astype(np.float32)
+        morph_view = buf.view(deltas.tobytes(), _ARRAY_BUFFER, stride=12)
+        targets = [{"POSITION": buf.accessor(deltas[key], _FLOAT, view=morph_view, offset=key * n * 12, bounds=True)}
+                   for key in range(K)]
+        tri = np.asarray(part.triangles, np.int64)[:, [0, 2, 1]]  # y flip: swap two corners to stay CCW
+        index_dtype, index_type = (np.uint16, _USHORT) if n < 65535 else (np.uint32, _UINT)
+        indices = buf.accessor(tri.reshape(-1).astype(index_dtype), index_type, target=_ELEMENT_ARRAY_BUFFER)
+        meshes.append({
+            "name": part_names[k],
+            "primitives": [{"attributes": attributes, "indices": indices, "material": 0, "mode": _TRIANGLES,
+                            "targets": targets}],
+            "weights": [0.0] * K,
+            "extras": {"targetNames": target_names},
+        })
+        # the part's layer at rest (its index: parts are listed back to front) in the node
+        nodes.append({"name": part_names[k], "mesh": k, "translation": [0.0, 0.0, k * z_step]})
+    return meshes, nodes
+
+
+def _bone_nodes(scene: EngineScene, to_gltf, part_names, bone_names, bone_node0: int):
+    """The skeleton's nodes: translations relative to the parent bone, never animated; each bone
+    carries its part's node, then its child bones. Returns the nodes and the root bones."""
+    B = len(scene.bones)
+    nodes = []
+    world = [to_gltf(b.position.reshape(1, 2))[0] for b in scene.bones]  # (3,) each
+    children: dict[int, list[int]] = {j: [] for j in range(B)}
+    for k, part in enumerate(scene.parts):
+        children[part.bone].append(k)
+    for j, b in enumerate(scene.bones):
+        if b.parent is not None:
+            children[b.parent].append(bone_node0 + j)
+    for j, b in enumerate(scene.bones):
+        local = world[j] - (world[b.parent] if b.parent is not None else 0.0)
+        node = {"name": bone_names[j]}
+        if np.any(local != 0):
+            node["translation"] = [float(c) for c in local]
+        if children[j]:
+            node["children"] = children[j]
+        node["extras"] = {"part": None if b.part is None else part_names[b.part],
+                          "pixels": [float(c) for c in b.position]}
+        nodes.append(node)
+    roots = [j for j, b in enumerate(scene.bones) if b.parent is None]
+    return nodes, roots
+
+
+def _camera(scene: EngineScene, to_gltf, camera_name: str, ppu: float, z_step: float):
+    """The camera's node and glTF camera: the canvas square, from in front of every layer."""
+    P = len(scene.parts)
+    centre = np.asarray(scene.canvas_origin, np.float64) + scene.canvas_extent / 2.0
+    half = scene.canvas_extent / 2.0 / ppu
+    front = (P - 1) * z_step
+    cam_pos = to_gltf(centre.reshape(1, 2))[0] + [0.0, 0.0, front + CAMERA_DISTANCE]
+    node = {"name": camera_name, "camera": 0, "translation": [float(c) for c in cam_pos]}
+    cameras = [{"name": camera_name, "type": "orthographic",
+                "orthographic": {"xmag": half, "ymag": half, "znear": CAMERA_DISTANCE / 100.0,
+                                 "zfar": front + 2.0 * CAMERA_DISTANCE}}]
+    return node, cameras
+
+
+def _animation(scene: EngineScene, buf, target_names, z_step: float) -> dict:
+    """The animation: key k's target at weight 1 from times[k], and a closing key one frame
+    after the last repeating it; one pair of accessors for all parts; where the draw order
+    changes, each part's layer (z) at each key, held (STEP) to the next."""
+    P, K = len(scene.parts), scene.num_keys
+    # each part's layer (its place back to front) at each key, and the closing key
+    layer_key = np.argsort(scene.draw_order, axis=1)  # (K, P): draw_order[k, layer] = part
+    layer_key = np.concatenate([layer_key, layer_key[-1:]]).astype(np.float64)  # (K + 1, P)
+    closing = _closing_time(scene)
+    times = buf.accessor(key_times_f32(np.append(scene.times, closing)), _FLOAT, bounds=True)
+    eye = np.eye(K, dtype=np.float32)
+    weights = buf.accessor(np.concatenate([eye, eye[-1:]]).reshape(-1), _FLOAT)
+    mode = "STEP" if scene.interpolation == "step" else "LINEAR"
+    samplers = [{"input": times, "output": weights, "interpolation": mode} for _ in range(P)]
+    channels = [{"sampler": k, "target": {"node": k, "path": "weights"}} for k in range(P)]
+    if scene.order_changes:  # each part's layer at each key, held (STEP) to the next
+        z = np.zeros((P, K + 1, 3), np.float32)
+        z[:, :, 2] = layer_key.T * z_step
+        z_view = buf.view(z.tobytes())
+        for k in range(P):
+            out = buf.accessor(z[k], _FLOAT, view=z_view, offset=k * (K + 1) * 12)
+            channels.append({"sampler": len(samplers), "target": {"node": k, "path": "translation"}})
+            samplers.append({"input": times, "output": out, "interpolation": "STEP"})
+    return {"name": scene.name, "samplers": samplers, "channels": channels, "extras": {"keyNames": target_names}}
 
 
 def write_gltf(scene: EngineScene, path, *, pixels_per_unit: float = 100.0, z_step: float = Z_STEP) -> list[Path]:
