@@ -32,6 +32,7 @@ COMMANDS: tuple[str, ...] = (
     "keypoints",
     "inbetween",
     "deform",
+    "animate",
     "correspond",
     "render",
     "export",

@@ -33,7 +33,7 @@ def add_out_folder(p: argparse.ArgumentParser, what: str = "output folder") -> N
 
 
 #: the kind of output folder (:data:`neuralpuppet.utils.io.OUTPUT_KINDS`) each command writes
-COMMAND_KINDS = {"fit": "fit", "render": "render", "inbetween": "inbetween", "deform": "deform",
+COMMAND_KINDS = {"fit": "fit", "render": "render", "inbetween": "inbetween", "deform": "deform", "animate": "animate",
                  "correspond": "correspond", "evaluate": "report"}
 
 

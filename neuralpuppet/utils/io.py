@@ -302,6 +302,7 @@ OUTPUT_KINDS: dict[str, OutputKind] = {
     "render": OutputKind("render", "render output", _render_output),
     "inbetween": OutputKind("inbetween", "in-between output", _has("inbetween.json", "contact.png")),
     "deform": OutputKind("deform", "deformation output", _has("deform.json", "compare.png")),
+    "animate": OutputKind("animate", "animation output", _has("animate.json", "compare.png")),
     "correspond": OutputKind("correspond", "correspondence output", _has("correspond.json", "correspond.png")),
     "report": OutputKind("evaluate", "evaluation report", _has("results.json", "report.md")),
     "demo": OutputKind("demo", "demo output", _has("puppet_preview.png", "puppet", "run")),
