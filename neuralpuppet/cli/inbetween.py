@@ -111,19 +111,16 @@ def _formats(text: str, explicit: bool) -> list[str]:
 
 
 def run(args) -> int:
-    import numpy as np
     import torch
 
     from neuralpuppet.apps import export
-    from neuralpuppet.apps.images import load_run_image, upscale_factor
+    from neuralpuppet.apps.images import load_run_image
     from neuralpuppet.apps.inbetween import inbetween, sequence_rgba
-    from neuralpuppet.utils.images import contact_sheet
     from neuralpuppet.data.frames import to_tensor
     from neuralpuppet.data.split import read_manifest
-    from neuralpuppet.utils.images import to_uint8
     from neuralpuppet.errors import InputError
     from neuralpuppet.pipeline import Pipeline
-    from neuralpuppet.utils.io import write_image, write_json
+    from neuralpuppet.utils.io import write_json
     from neuralpuppet.wild.data import crops_as_images, crops_for_images, is_wild_run
 
     formats = _formats(args.format, True)
@@ -172,19 +169,50 @@ def run(args) -> int:
     T = len(seq)
     out = args.out
     bg255 = tuple(int(round(c * 255)) for c in model.background)
+    written = _write_sequence(seq, formats, out, args.fps, args.loop, bg255)
+    written.append(str(_write_contact_sheet(res, frames if res.nearest_train_index is not None else None, S,
+                                            out / "contact.png")))
+    if wild:  # composited at the canvas size: reuse the exported frames when they are at it
+        canvas_seq = seq if seq.shape[1] == S else sequence_rgba(model, res, None, want_gen)
+        written += _composite_wild(model, res, canvas_seq, originals, transforms, args.steps, out, formats,
+                                   args.fps, args.loop)
+    doc = _inbetween_record(args, res, int(seq.shape[1]), len(keys), wild, want_gen, names, S)
+    write_json(out / "inbetween.json", doc)
+    print(f"{T} frames ({len(keys)} keyframes, {args.steps} in-betweens each): " + ", ".join(written), file=sys.stderr)
+    emit_json(args, {"command": "inbetween", "out": str(out), "frames": T, "files": written_files(out)})
+    return 0
+
+
+def _write_sequence(seq, formats, out: Path, fps: float, loop: bool, bg255) -> list[str]:
+    """The in-between (T, H, W, 4) as a PNG sequence, GIF, MP4 and sprite sheet (``formats``)."""
+    from neuralpuppet.apps import export
+
     written = []
     if "png" in formats:
         export.write_png_sequence(out / "frames", seq)
         written.append(str(out / "frames"))
     if "gif" in formats:
-        written.append(str(export.write_gif(out / "inbetween.gif", seq, args.fps, args.loop, bg255)))
+        written.append(str(export.write_gif(out / "inbetween.gif", seq, fps, loop, bg255)))
     if "mp4" in formats:
-        written.append(str(export.write_mp4(out / "inbetween.mp4", seq, args.fps, args.loop, background=bg255)))
+        written.append(str(export.write_mp4(out / "inbetween.mp4", seq, fps, loop, background=bg255)))
     if "sheet" in formats:
-        png, js = export.write_sprite_sheet(out / "sprites.png", seq, fps=args.fps, loop=args.loop)
+        png, js = export.write_sprite_sheet(out / "sprites.png", seq, fps=fps, loop=loop)
         written += [str(png), str(js)]
+    return written
 
-    # contact sheet as Figure 5: rows rendered / generated / nearest training frame, a column per frame
+
+def _write_contact_sheet(res, frames, S: int, path: Path) -> Path:
+    """The contact sheet as Figure 5: rows rendered / generated / nearest training frame (from
+    ``frames``, the run's), a column per frame, 12 columns a band."""
+    import numpy as np
+    import torch
+
+    from neuralpuppet.apps.images import upscale_factor
+    from neuralpuppet.data.frames import to_tensor
+    from neuralpuppet.utils.images import contact_sheet, to_uint8
+    from neuralpuppet.utils.io import write_image
+
+    T = len(res.key_index)
     k = upscale_factor(S, 96)
     up = lambda a: np.repeat(np.repeat(a, k, 0), k, 1)  # noqa: E731
     rows = [("rendered", to_uint8(res.rendered))]
@@ -208,20 +236,21 @@ def run(args) -> int:
                     labels.append("generated")
                 else:
                     labels.append(f"#{int(res.nearest_train_index[t])} d={float(res.nearest_distance[t]):.1f}")
-    write_image(out / "contact.png", contact_sheet(tiles, columns=min(band, T), labels=labels))
-    written.append(str(out / "contact.png"))
-    if wild:  # composited at the canvas size: reuse the exported frames when they are at it
-        canvas_seq = seq if seq.shape[1] == S else sequence_rgba(model, res, None, want_gen)
-        written += _composite_wild(model, res, canvas_seq, originals, transforms, args.steps, out, formats,
-                                   args.fps, args.loop)
+    return write_image(path, contact_sheet(tiles, columns=min(band, T), labels=labels))
+
+
+def _inbetween_record(args, res, size: int, n_keys: int, wild: bool, want_gen, names, S: int) -> dict:
+    """inbetween.json: the settings, and per frame its segment, its place in it, its keyframe,
+    its vertices and its nearest training frame."""
+    T = len(res.key_index)
     seg = args.steps + 1
     doc = {"run": str(args.run), "keyframes": [str(p) for p in args.keyframes], "steps": args.steps,
            "in_the_wild": wild,
-           "fps": args.fps, "loop": args.loop, "size": int(seq.shape[1]),
+           "fps": args.fps, "loop": args.loop, "size": size,
            "frames_exported": "generated" if (want_gen is not False and res.generated is not None) else "rendered",
            "frames": []}
     for t in range(T):
-        rec = {"index": t, "segment": min(t // seg, len(keys) - 2), "t": round((t % seg) / seg if t < T - 1 else 1.0, 6),
+        rec = {"index": t, "segment": min(t // seg, n_keys - 2), "t": round((t % seg) / seg if t < T - 1 else 1.0, 6),
                "keyframe": int(res.key_index[t]) if int(res.key_index[t]) >= 0 else None,
                "vertices_canvas_px": (res.vertices[t].cpu().numpy() * S).round(4).tolist()}
         if res.nearest_train_index is not None:
@@ -229,7 +258,4 @@ def run(args) -> int:
             rec.update(nearest_train_frame=i, nearest_train_name=names[i],
                        nearest_distance=round(float(res.nearest_distance[t]), 4))
         doc["frames"].append(rec)
-    write_json(out / "inbetween.json", doc)
-    print(f"{T} frames ({len(keys)} keyframes, {args.steps} in-betweens each): " + ", ".join(written), file=sys.stderr)
-    emit_json(args, {"command": "inbetween", "out": str(out), "frames": T, "files": written_files(out)})
-    return 0
+    return doc
