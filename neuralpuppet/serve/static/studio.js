@@ -206,6 +206,7 @@ function tintInto(part, maskImage) {
   ctx.globalCompositeOperation = "source-over";
 }
 function renderParts() {
+  invalidateLayers();
   const ol = $("part-list"); ol.innerHTML = "";
   state.parts.forEach((p, i) => {
     const li = document.createElement("li");
@@ -289,13 +290,10 @@ function redrawPaint() {
   ctx.setTransform(1, 0, 0, 1, -state.view.x * k, -state.view.y * k);  // reference px * k, panned
   ctx.imageSmoothingEnabled = state.view.zoom < 2;  // zoomed in: the pixels as they are
   ctx.globalAlpha = 1; ctx.drawImage(state.ref, 0, 0, w, h);
-  const others = $("show-others").checked;
-  state.parts.forEach((p, i) => {  // back to front
-    if (p.hidden || (i !== state.active && !others)) return;
-    ctx.globalAlpha = i === state.active ? 0.6 : 0.35;
-    ctx.drawImage(p.canvas, 0, 0, w, h);
-  });
-  ctx.globalAlpha = 1;
+  const {below, above} = composedLayers(), active = state.parts[state.active];
+  if (below) ctx.drawImage(below, 0, 0, w, h);
+  if (active && !active.hidden) { ctx.globalAlpha = 0.6; ctx.drawImage(active.canvas, 0, 0, w, h); ctx.globalAlpha = 1; }
+  if (above) ctx.drawImage(above, 0, 0, w, h);
   if (state.lasso && state.lasso.length > 1) {
     ctx.strokeStyle = "#000"; ctx.setLineDash([4, 3]); ctx.beginPath();
     state.lasso.forEach(([x, y], j) => (j ? ctx.lineTo(x * k, y * k) : ctx.moveTo(x * k, y * k)));
@@ -304,6 +302,28 @@ function redrawPaint() {
   if (state.puppet) drawPuppet(ctx, k);
   ctx.setTransform(1, 0, 0, 1, 0, 0);
 }
+// the parts behind and in front of the selected one, each composed once into a layer of the
+// reference's size (source-over is associative: the same picture), so that a stroke repaints
+// four images, not one per part; renderParts (any change of the list, the selection, a part's
+// visibility, an undo) composes them again. A stroke changes the selected part only.
+const layerCache = {key: null, below: null, above: null};
+function invalidateLayers() { layerCache.key = null; }
+function composedLayers() {
+  const key = `${state.active}|${state.parts.length}|${$("show-others").checked}|${state.W}x${state.H}`;
+  if (layerCache.key === key) return layerCache;
+  const compose = (from, to) => {
+    const list = state.parts.slice(from, to).filter((p) => !p.hidden);
+    if (!list.length || !$("show-others").checked) return null;
+    const c = document.createElement("canvas"); c.width = state.W; c.height = state.H;
+    const ctx = c.getContext("2d"); ctx.globalAlpha = 0.35;
+    for (const p of list) ctx.drawImage(p.canvas, 0, 0);
+    return c;
+  };
+  const k = Math.max(state.active, -1);
+  Object.assign(layerCache, {key, below: compose(0, Math.max(k, 0)), above: compose(k + 1, state.parts.length)});
+  return layerCache;
+}
+$("show-others").addEventListener("change", invalidateLayers);
 // a pointer event -> reference pixels, through the zoom and pan
 function refPoint(ev) {
   const pc = $("paint-canvas"), r = pc.getBoundingClientRect(), k = viewScale();
