@@ -228,7 +228,7 @@ function renderParts() {
     vis.textContent = p.hidden ? "◌" : "◉"; vis.title = p.hidden ? "hidden while painting: show it" : "hide it while painting";
     vis.onclick = (e) => { e.stopPropagation(); p.hidden = !p.hidden; renderParts(); redrawPaint(); };
     const lock = document.createElement("button"); lock.className = "part-lock";
-    lock.textContent = p.locked ? "🔒" : "🔓"; lock.title = p.locked ? "locked (not painted): unlock it" : "lock it (no painting on it)";
+    lock.textContent = p.locked ? "locked" : "lock"; lock.title = p.locked ? "locked (not painted): unlock it" : "lock it (no painting on it)";
     lock.onclick = (e) => { e.stopPropagation(); p.locked = !p.locked; renderParts(); };
     li.append(sw, name, up, down, del, vis, lock);
     li.onclick = () => { state.active = i; renderParts(); redrawPaint(); };
