@@ -168,6 +168,20 @@ def figures(results: dict, timing: dict) -> dict:
                 out[f"{pre}pck_{key}_{m}"] = None if r is None else r[f"pck@{a:g}"]
             if part == "reference":
                 out[f"vertex_error_pct_{m}"] = None if r is None else r["mean_error_pct"]
+    per = {}
+    for m, r in (tmpl.get("reference") or {}).items():
+        for row in r.get("per_frame", []):
+            per.setdefault(results["test_frames"][row["frame"]], {})[m] = row["pck@0.05"]
+    out["per_frame_pck_005"] = per
+    ex = results.get("explained") or {}
+    out["flagged_frames"] = ex.get("flagged")
+    out["flag_limit"] = ex.get("limit")
+    by = tmpl.get("by_flag") or {}
+    for side in ("unflagged", "flagged"):
+        for part, pre in (("pairs", "pair_"), ("reference", "")):
+            for m in ("ours", "dis", "tvl1", "identity"):
+                r = by.get(side, {}).get(part, {}).get(m)
+                out[f"{side}_{pre}pck_005_{m}"] = None if r is None else r["pck@0.05"]
     out["test_frames"] = len(results["test_frames"])
     out["excluded_test_frames"] = len(results["split"]["excluded"])
     out["L_px"] = corr.get("L", {}).get("character")
@@ -199,10 +213,43 @@ def table(name: str, f: dict) -> str:
     sratio = lambda v: "n/a" if v is None or not sbest else f"{v / sbest:.3f}"
     rows += ["", f"rendered / best flow ({best[1][3:]}): L2 {ratio(f['l2_rendered'])}, SSE {sratio(f['sse_rendered'])}; "
              f"generated / best flow: L2 {ratio(f['l2_generated'])}, SSE {sratio(f['sse_generated'])}",
+             _flag_line(f, pct), _harm_line(f, pct),
              f"time: deformation stage {num(f['deform_seconds'])} s ({f['deform_steps']} steps, limb searches "
              f"{num(f['search_seconds'])} s), refinement stage {num(f.get('refine_seconds'))} s, "
              f"train_seconds {num(f['train_seconds'])}; evaluate {num(f['evaluate_seconds'])} s"]
     return "\n".join(rows)
+
+
+def _harm_line(f: dict, pct) -> str:
+    """Per test frame, ref -> frame PCK@0.05: where the default fit is below the network alone,
+    and where ours is more than 10 points below the rest pose."""
+    per = f.get("per_frame_pck_005") or {}
+    if not per:
+        return "per frame: not reported"
+    cell = lambda n, r: f"{n} {pct(r.get('ours'))} (net {pct(r.get('ours_net'))}, rest {pct(r.get('identity'))})"
+    worse = [cell(n, r) for n, r in per.items() if r.get("ours_net") is not None and r.get("ours") is not None
+             and r["ours"] < r["ours_net"]]
+    below = [cell(n, r) for n, r in per.items() if r.get("identity") is not None and r.get("ours") is not None
+             and r["ours"] < r["identity"] - 0.10]
+    return (f"per frame, ref -> frame PCK@0.05: fit below the network alone on {len(worse)} of {len(per)}"
+            + (" (" + ", ".join(worse) + ")" if worse else "")
+            + f"; ours more than 10 points below the rest pose on {len(below)}"
+            + (" (" + ", ".join(below) + ")" if below else ""))
+
+
+def _flag_line(f: dict, pct) -> str:
+    """Frames the puppet cannot explain: how many, and PCK@0.05 over unflagged and flagged frames."""
+    flagged = f.get("flagged_frames")
+    if flagged is None:
+        return "explained: not reported (an evaluation before deform/explained.py)"
+    line = (f"explained: {len(flagged)} of {f['test_frames']} test frames flagged as not explained "
+            f"(limit {pct(f['flag_limit'])} % unexplained)" + (": " + ", ".join(flagged) if flagged else ""))
+    if flagged and f.get("unflagged_pck_005_ours") is not None:
+        cell = lambda side, pre: " / ".join(pct(f.get(f"{side}_{pre}pck_005_{m}")) for m in ("ours", "dis", "tvl1", "identity"))
+        line += ("; PCK@0.05 ours / DIS / TV-L1 / rest, ref -> frame unflagged " + cell("unflagged", "")
+                 + ", flagged " + cell("flagged", "") + "; pairs unflagged " + cell("unflagged", "pair_")
+                 + ", any flagged " + cell("flagged", "pair_"))
+    return line
 
 
 def run_character(cli, name: str, folder: Path, work: Path, args, test: str | None = None) -> dict:

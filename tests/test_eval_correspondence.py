@@ -33,6 +33,9 @@ def test_reference_pck_by_hand(tracks):
     assert r["mean_error_px"] == pytest.approx((1 + 2 + 0 + np.sqrt(50) + 3) / 5)
     assert r["mean_error_pct"] == pytest.approx(100 * r["mean_error_px"] / 40)
     assert r["points"] == 5 and r["groups"] == 2
+    # each frame's own figures, which average to the table's
+    assert r["per_frame"] == [{"frame": 0, "pck@0.1": 1.0, "pck@0.05": 1.0, "pck@0.025": pytest.approx(2 / 3)},
+                              {"frame": 1, "pck@0.1": 0.5, "pck@0.05": 0.0, "pck@0.025": 0.0}]
 
 
 def test_pair_pck_by_hand_and_nan_counts_wrong(tracks):

@@ -156,9 +156,17 @@ def reference_pck(sets: list[FramePoints], carry: Callable[[FramePoints], np.nda
 
     Args:
         carry: ``carry(frame_points) -> (M, 2)`` predicted positions in the frame (NaN = none).
+
+    Returns:
+        :func:`score`'s figures, and ``per_frame``: for each frame with points, its index among
+        the evaluated frames and its own PCK at each alpha.
     """
-    return score([np.linalg.norm(carry(s) - s.truth, axis=-1) if len(s.index) else np.zeros(0) for s in sets],
-                 L, alphas)
+    errors = [np.linalg.norm(carry(s) - s.truth, axis=-1) if len(s.index) else np.zeros(0) for s in sets]
+    out = score(errors, L, alphas)
+    out["per_frame"] = [{"frame": int(s.frame), **{alpha_key(a): float(np.mean(np.nan_to_num(e, nan=np.inf) <= a * L))
+                                                   for a in alphas}}
+                        for s, e in zip(sets, errors) if len(e)]
+    return out
 
 
 def pair_pck(pairs: list[PairPoints], carry: Callable[[int, int, np.ndarray], np.ndarray], L: float,
