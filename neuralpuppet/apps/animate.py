@@ -325,3 +325,67 @@ def render_drawing(mesh: DrawingMesh, vertices_px: np.ndarray, texture: np.ndarr
     rgba, _ = render_frames(vertices_px, mesh.faces, mesh.uv, mesh.face_part, layers,
                             texture_atlas(texture, min(1.0, scale)), (size, size))
     return rgba
+
+
+def puppet_stats(model: DeformationModel, framing: SynthFraming, clip: MocapClip, ours: Animation) -> dict:
+    """The figures of a posed sequence: joints to targets (frame and canvas px), jitter (frame px),
+    seconds and iterations per frame; and the targets' own jitter (the motion's share of it)."""
+    S, T = model.canvas_size, len(ours.vertices)
+    px_per_canvas = 1.0 / model.transform.scale  # frame pixels per canvas pixel
+    v_frame = model.transform.to_original(ours.vertices.cpu().numpy().reshape(-1, 2) * S).reshape(T, -1, 2)
+    return {"ours": {"mean_distance_frame_px": float(ours.distance_px.mean() * px_per_canvas),
+                     "mean_distance_canvas_px": float(ours.distance_px.mean()),
+                     "jitter_frame_px": jitter(v_frame), "seconds_per_frame": float(ours.seconds.mean()),
+                     "iterations_per_frame": float(ours.iterations.mean())},
+            "targets": {"jitter_frame_px": jitter(framing.to_frame(clip.joints_texture))}}
+
+
+def arap_baseline(clip: MocapClip, framing: SynthFraming) -> tuple[DrawingMesh, np.ndarray, dict]:
+    """The ARAP baseline of a clip, solved in texture pixels on the drawing's mesh and measured
+    in frame pixels: (mesh, (T, V, 2) texture-pixel vertices, figures)."""
+    from neuralpuppet.geometry.locate import carry_points, locate_nearest
+
+    mesh = drawing_mesh(clip)
+    base, secs = arap_sequence(mesh, clip.rest_texture, clip.joints_texture)
+    face, bary, _ = locate_nearest(mesh.vertices, mesh.faces, clip.rest_texture)
+    hit = np.stack([framing.to_frame(carry_points(face, bary, mesh.faces, b)) for b in base])  # (T, N, 2)
+    dist = np.linalg.norm(hit - framing.to_frame(clip.joints_texture), axis=-1)
+    return mesh, base, {"mean_distance_frame_px": float(dist.mean()), "jitter_frame_px": jitter(framing.to_frame(base)),
+                        "seconds_per_frame": float(secs.mean()), "vertices": int(len(mesh.vertices)),
+                        "triangles": int(len(mesh.faces))}
+
+
+def _dots(img: np.ndarray, points: np.ndarray, colour=(220, 30, 30), radius: int = 3) -> np.ndarray:
+    import cv2
+
+    out = np.ascontiguousarray(img.copy())
+    for x, y in points:
+        if np.isfinite(x) and np.isfinite(y):
+            cv2.circle(out, (int(round(x - 0.5)), int(round(y - 0.5))), radius, colour, -1, cv2.LINE_AA)
+    return out
+
+
+def compare_sheet(model: DeformationModel, framing: SynthFraming, clip: MocapClip, ours: Animation,
+                  mesh: DrawingMesh | None = None, base: np.ndarray | None = None, frames: int = 4) -> np.ndarray:
+    """A few frames evenly over the clip: a row of the puppet, below it a row of the ARAP
+    baseline (when given), the targets as red dots; (H, W, 3) uint8."""
+    from neuralpuppet.apps.export import flatten
+    from neuralpuppet.apps.highres import render_high_res
+    from neuralpuppet.apps.images import upscale_factor
+    from neuralpuppet.utils.images import contact_sheet
+
+    S, T = model.canvas_size, len(ours.vertices)
+    k = upscale_factor(S, 192)
+    shown = sorted(set(np.linspace(0, T - 1, min(frames, T)).round().astype(int).tolist()))
+    tgt = to_canvas(model, framing, clip.joints_texture[shown]) * k  # (n, N, 2) output pixels
+    px_per_canvas = 1.0 / model.transform.scale
+    ours_img = flatten(render_high_res(model, ours.vertices[shown], S * k))
+    tiles = [_dots(ours_img[c], tgt[c]) for c in range(len(shown))]
+    labels = [f"ours, frame {t}: {float(ours.distance_px[t].mean() * px_per_canvas):.1f} px off" for t in shown]
+    if base is not None:
+        pix = to_canvas(model, framing, base[shown]) * k
+        arap_img = flatten(render_drawing(mesh, pix, clip.character.texture, S * k,
+                                          framing.scale * model.transform.scale * k))
+        tiles += [_dots(arap_img[c], tgt[c]) for c in range(len(shown))]
+        labels += [f"ARAP of the drawing, frame {t}" for t in shown]
+    return contact_sheet(tiles, columns=len(shown), labels=labels)

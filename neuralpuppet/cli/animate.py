@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 from neuralpuppet.cli.options import (
     add_device_option,
@@ -73,30 +73,18 @@ def _formats(text: str) -> list[str]:
     return wanted
 
 
-def _dots(img, points, colour=(220, 30, 30), radius: int = 3):
-    import cv2
-    import numpy as np
-
-    out = np.ascontiguousarray(img.copy())
-    for x, y in points:
-        if np.isfinite(x) and np.isfinite(y):
-            cv2.circle(out, (int(round(x - 0.5)), int(round(y - 0.5))), radius, colour, -1, cv2.LINE_AA)
-    return out
-
-
 def run(args) -> int:
     import numpy as np
     import torch
 
     from neuralpuppet.apps import export
-    from neuralpuppet.apps.animate import (arap_sequence, check_same_drawing, drawing_mesh, find_ground_truth,
-                                           jitter, joint_controls, pose_sequence, read_framing, render_drawing,
-                                           retarget_clip, to_canvas)
+    from neuralpuppet.apps.animate import (arap_baseline, check_same_drawing, compare_sheet, find_ground_truth,
+                                           joint_controls, pose_sequence, puppet_stats, read_framing, retarget_clip,
+                                           to_canvas)
     from neuralpuppet.apps.highres import render_high_res
-    from neuralpuppet.apps.images import load_run_image, upscale_factor
+    from neuralpuppet.apps.images import load_run_image
     from neuralpuppet.errors import InputError
     from neuralpuppet.pipeline import Pipeline
-    from neuralpuppet.utils.images import contact_sheet
     from neuralpuppet.utils.io import write_image, write_json
 
     formats = _formats(args.format)
@@ -144,26 +132,10 @@ def run(args) -> int:
 
     ours = pose_sequence(model, z0, controls, targets, steps=args.steps, warm_start=not args.cold_start,
                          progress=progress)
-    px_per_canvas = 1.0 / model.transform.scale  # frame pixels per canvas pixel
-    v_frame = model.transform.to_original(ours.vertices.cpu().numpy().reshape(-1, 2) * S).reshape(T, -1, 2)
-    stats = {"ours": {"mean_distance_frame_px": float(ours.distance_px.mean() * px_per_canvas),
-                      "mean_distance_canvas_px": float(ours.distance_px.mean()),
-                      "jitter_frame_px": jitter(v_frame), "seconds_per_frame": float(ours.seconds.mean()),
-                      "iterations_per_frame": float(ours.iterations.mean())},
-             "targets": {"jitter_frame_px": jitter(framing.to_frame(clip.joints_texture))}}
-    base = None
+    stats = puppet_stats(model, framing, clip, ours)
+    mesh = base = None
     if not args.no_baseline:
-        mesh = drawing_mesh(clip)
-        tgt_f = framing.to_frame(clip.joints_texture)
-        # the baseline is solved in texture pixels (the drawing's own mesh), measured in frame pixels
-        base, secs = arap_sequence(mesh, clip.rest_texture, clip.joints_texture)
-        from neuralpuppet.geometry.locate import carry_points, locate_nearest
-
-        face, bary, _ = locate_nearest(mesh.vertices, mesh.faces, clip.rest_texture)
-        hit = np.stack([framing.to_frame(carry_points(face, bary, mesh.faces, b)) for b in base])
-        stats["arap"] = {"mean_distance_frame_px": float(np.linalg.norm(hit - tgt_f, axis=-1).mean()),
-                         "jitter_frame_px": jitter(framing.to_frame(base)), "seconds_per_frame": float(secs.mean()),
-                         "vertices": int(len(mesh.vertices)), "triangles": int(len(mesh.faces))}
+        mesh, base, stats["arap"] = arap_baseline(clip, framing)
     fps = args.fps or clip.fps
     size = args.size or S
     with torch.no_grad():
@@ -172,10 +144,7 @@ def run(args) -> int:
 
             gen = pipe.from_vertices(ours.vertices).generated
 
-            class _Seq:  # what sequence_rgba reads of a result
-                vertices, generated = ours.vertices, gen
-
-            seq = sequence_rgba(model, _Seq, size)
+            seq = sequence_rgba(model, SimpleNamespace(vertices=ours.vertices, generated=gen), size)
         else:
             seq = render_high_res(model, ours.vertices, size)  # (T, size, size, 4)
     out = args.out
@@ -192,23 +161,7 @@ def run(args) -> int:
         png, js = export.write_sprite_sheet(out / "sprites.png", seq, fps=fps, loop=args.loop)
         written += [str(png), str(js)]
 
-    # compare.png: per shown frame, ours | ARAP, the targets as dots
-    k = upscale_factor(S, 192)
-    shown = sorted(set(np.linspace(0, T - 1, min(COMPARE_FRAMES, T)).round().astype(int).tolist()))
-    ours_img = export.flatten(render_high_res(model, ours.vertices[shown], S * k))
-    tiles, labels = [], []
-    if base is not None:
-        pix = to_canvas(model, framing, base[shown]) * k
-        arap_img = export.flatten(render_drawing(mesh, pix, clip.character.texture, S * k,
-                                                 framing.scale * model.transform.scale * k))
-    for col, t in enumerate(shown):  # a row of ours, a row of ARAP below it
-        tiles.append(_dots(ours_img[col], tgt_c[t] * k))
-        labels.append(f"ours, frame {t}: {float(ours.distance_px[t].mean() * px_per_canvas):.1f} px off")
-    if base is not None:
-        for col, t in enumerate(shown):
-            tiles.append(_dots(arap_img[col], tgt_c[t] * k))
-            labels.append(f"ARAP of the drawing, frame {t}")
-    write_image(out / "compare.png", contact_sheet(tiles, columns=len(shown), labels=labels))
+    write_image(out / "compare.png", compare_sheet(model, framing, clip, ours, mesh, base, COMPARE_FRAMES))
     written.append(str(out / "compare.png"))
     if args.engine:
         from neuralpuppet.apps.engines.animation import export_scene
