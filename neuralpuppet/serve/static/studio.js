@@ -187,6 +187,7 @@ async function loadReference(savedParts) {
   state.active = state.parts.length - 1;
   clearHistory(); state.dirty = false;  // the layers as saved
   renderParts(); redrawPaint();
+  setTimeout(primeFill, 0);
 }
 function newPart(name) {
   const c = document.createElement("canvas"); c.width = state.W; c.height = state.H;
@@ -349,7 +350,7 @@ function fillRegion(part, x0, y0) {
       Math.abs(d[i + 3] - a0) <= tol ? 1 : 0;
   }
   seen.fill(0);
-  let top = 0;
+  let top = 0, x1 = W, x2 = -1, y1 = H, y2 = -1;  // the region's bounding box
   stack[top++] = Math.floor(y0) * W + Math.floor(x0);
   while (top > 0) {
     const j = stack[--top];
@@ -358,6 +359,10 @@ function fillRegion(part, x0, y0) {
     let l = j - row, r = l;
     while (l > 0 && inside[row + l - 1] && !seen[row + l - 1]) l--;
     while (r < W - 1 && inside[row + r + 1] && !seen[row + r + 1]) r++;
+    if (l < x1) x1 = l;
+    if (r > x2) x2 = r;
+    if (y < y1) y1 = y;
+    if (y > y2) y2 = y;
     for (let x = l; x <= r; x++) {
       seen[row + x] = 1;
       if (y > 0 && inside[row - W + x] && !seen[row - W + x] && (x === l || !inside[row - W + x - 1])) stack[top++] = row - W + x;
@@ -366,9 +371,18 @@ function fillRegion(part, x0, y0) {
   }
   // the region in the part's colour on a transparent scratch layer, drawn over the part (no read of the part)
   const [cr, cg, cb] = part.colour, rgba = new Uint8Array([cr, cg, cb, 255]), colour = new Uint32Array(rgba.buffer)[0];
-  for (let j = 0; j < W * H; j++) paint32[j] = seen[j] ? colour : 0;
-  scratch.getContext("2d").putImageData(paint, 0, 0);
-  part.ctx.drawImage(scratch, 0, 0);
+  if (x2 < 0) return;
+  for (let y = y1; y <= y2; y++) for (let j = y * W + x1, e = y * W + x2; j <= e; j++) paint32[j] = seen[j] ? colour : 0;
+  const w = x2 - x1 + 1, h = y2 - y1 + 1;  // only the box is written and drawn
+  scratch.getContext("2d").putImageData(paint, 0, 0, x1, y1, w, h);
+  part.ctx.drawImage(scratch, x1, y1, w, h, x1, y1, w, h);
+}
+// a fill on a throwaway layer once the reference is loaded: the first fill of the user then
+// runs compiled, with its arrays made (a cold first fill of 512 px took about 75 ms, the next ones 2-15)
+function primeFill() {
+  if (!state.ref) return;
+  const c = document.createElement("canvas"); c.width = state.W; c.height = state.H;
+  fillRegion({ctx: c.getContext("2d"), colour: [0, 0, 0]}, 0, 0);
 }
 // the fill's work arrays, kept between fills of one reference size
 let fillCache = null;
