@@ -116,6 +116,9 @@ def test_session_from_a_frame_returns_the_fit_and_images(client, info):
     assert _png_array(d["input"]).shape == (S, S, 3) and _png_array(d["rendered"]).shape == (S, S, 3)
     again = client.get(f"/api/sessions/{d['id']}").json()
     assert again["vertices"] == d["vertices"] and again["pins"] == []
+    ex = d["explained"]  # how well the fit explains the frame (deform/explained.py), kept with the session
+    assert again["explained"] == ex and 0.0 <= ex["unexplained"] <= 1.0
+    assert ex["flagged"] == (ex["unexplained"] > ex["flag_limit"])
     r = client.get(f"/api/sessions/{d['id']}/image.png", params={"which": "fit"})
     assert r.status_code == 200 and _png_array(r.content).shape == (S, S, 3)
     r = client.get(f"/api/sessions/{d['id']}/image.png", params={"kind": "generated"})
@@ -467,6 +470,8 @@ def test_page_runs_in_a_headless_browser(run):
         out = subprocess.run([exe, "--headless", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=8000",
                               "--dump-dom", f"http://127.0.0.1:{port}/"], capture_output=True, text=True, timeout=60)
         assert "run (32 px" in out.stdout, out.stderr[-2000:]
+        # the first frame is fitted on load, and the page says how well the fit explains it
+        assert "The fit explains the image but for" in out.stdout or "The puppet cannot explain this image" in out.stdout
     finally:
         server.should_exit = True
         t.join(10)

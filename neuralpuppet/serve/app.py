@@ -131,6 +131,9 @@ class Session:
     vertex_space: torch.Tensor | None = None
     pins: OrderedDict = field(default_factory=OrderedDict)
     next_pin: int = 1
+    #: how well the fit explains the image (:meth:`Explanation.record
+    #: <neuralpuppet.deform.explained.Explanation.record>`)
+    explained: dict | None = None
 
 
 class _Store(OrderedDict):
@@ -220,9 +223,14 @@ class Server:
         return to_uint8(self.pipe.from_vertices(vertices).generated)[0]
 
     def new_session(self, name: str, frame: int | None, image: torch.Tensor, mask: torch.Tensor) -> Session:
+        from neuralpuppet.deform.explained import explain_fits
+
         fit = self.pipe.fit(image, mask)
+        limit, _ = self.pipe.explanation_limit()
+        explained = explain_fits(self.model, fit.vertices, image, mask, limit).record(0)
         sid = uuid.uuid4().hex[:12]
-        s = Session(sid, name, frame, image, mask, fit.z, fit.vertices, fit.z.clone(), fit.vertices.clone())
+        s = Session(sid, name, frame, image, mask, fit.z, fit.vertices, fit.z.clone(), fit.vertices.clone(),
+                    explained=explained)
         self.sessions.put(sid, s)
         return s
 
@@ -231,7 +239,8 @@ class Server:
 
         doc = {"id": s.id, "name": s.name, "frame": s.frame, "fit_vertices": _px(s.v0, self.S),
                "vertices": _px(s.vertices, self.S), "pins": self.pins_doc(s),
-               "vertex_space": None if s.vertex_space is None else _px(s.vertex_space, self.S)}
+               "vertex_space": None if s.vertex_space is None else _px(s.vertex_space, self.S),
+               "explained": s.explained}
         if images:
             doc["input"] = _b64(to_uint8(s.image)[0])
             doc["rendered"] = _b64(self.rendered(s.vertices))

@@ -119,8 +119,22 @@ async function showPose(doc) {
   state.pose.vertex_space = null;
   state.pose.vertexAt = null;
   $("pose-stats").textContent = ""; $("vertex-stats").textContent = "";  // figures of the previous session
+  showExplained(doc.explained);
   if ($("view").value === "generated") await loadGenerated();
   redrawPose();
+}
+
+// How well the fit explains the image (deform/explained.py): a warning when it cannot.
+function showExplained(ex) {
+  const note = $("pose-explained");
+  note.classList.toggle("unexplained", Boolean(ex && ex.flagged));
+  if (!ex) { note.textContent = ""; return; }
+  const pct = Math.round(100 * ex.unexplained);
+  note.textContent = ex.flagged
+    ? `The puppet cannot explain this image: ${pct} % of the figure is left unexplained (more than this run's ` +
+      `${Math.round(100 * ex.flag_limit)} %). It may show a view, a turn or a drawing the puppet does not have; ` +
+      "the pose is a guess."
+    : `The fit explains the image but for ${pct} % of the figure.`;
 }
 
 async function openValue(value) {
