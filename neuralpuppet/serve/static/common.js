@@ -41,7 +41,7 @@ async function api(method, url, body, opts = {}) {
     if (!res.ok) throw new Error(await errorOf(res));
     return opts.blob ? res : await res.json();
   } catch (e) {
-    if (!opts.quiet) showError(e.message);
+    if (!opts.quiet) { showError(e.message); e.shown = true; }
     throw e;
   } finally { endBusy(); }
 }
@@ -56,7 +56,10 @@ function pressed(button, fn) {
     if (button.dataset.pending) return undefined;
     if (button.dataset.want === undefined) button.dataset.want = button.disabled ? "1" : "";
     button.dataset.pending = "1"; button.disabled = true;
-    try { return await fn(...args); } catch (e) { return undefined; /* shown */ } finally {
+    try { return await fn(...args); } catch (e) {
+      if (!e.shown) showError(e.message);  // a request's error is shown already; anything else now
+      return undefined;
+    } finally {
       delete button.dataset.pending; button.disabled = button.dataset.want === "1";
     }
   };
