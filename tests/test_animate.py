@@ -157,6 +157,7 @@ def test_parser_without_running():
     a = p.parse_args(["RUN", "--bvh", "c.bvh", "--retarget", "r.yaml", "--drawing", "D", "--out", "O",
                       "--engine", "spine", "--cold-start"])
     assert a.engine == "spine" and a.cold_start and a.steps == 20 and a.frames is None and a.func is animate.run
+    assert (a.alpha_reg, a.alpha_joints) == (25.0, 50.0)  # the paper's, as `deform`
 
 
 def test_smoke_outputs_and_frame_count(mocap_run, tmp_path):
@@ -217,6 +218,7 @@ def test_bad_input_one_line(mocap_run, tmp_path, capsys):
     out = ["--out", str(tmp_path / "o")]
     _one_line_error([*argv[:3], str(root / "nope.bvh"), *argv[4:], *out], capsys, "--bvh", "not found")
     _one_line_error([*argv, "--steps", "0", *out], capsys, "--steps")
+    _one_line_error([*argv, "--alpha-reg", "-1", *out], capsys, "--alpha-reg")
     _one_line_error([*argv, "--format", "png,avi", *out], capsys, "--format")
     _one_line_error([*argv[:-1], str(root / "missing_char"), *out], capsys, "--drawing", "not a folder")
     # another drawing: its skeleton is not the one the run's frames were made from

@@ -45,6 +45,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=None, metavar="N",
                    help="frames, evenly over the clip's range (default every 1/30 s)")
     p.add_argument("--steps", type=int, default=20, help="most Gauss-Newton iterations per frame (default 20)")
+    p.add_argument("--alpha-reg", type=float, default=25.0,
+                   help="alpha_1, weight of ARAP against the targets (default 25, as `deform`)")
+    p.add_argument("--alpha-joints", type=float, default=50.0, help="alpha_2, weight of the joints (default 50)")
     p.add_argument("--cold-start", action="store_true",
                    help="start every frame from the reference frame's latent instead of the previous frame's")
     add_out_folder(p, "output folder")
@@ -88,6 +91,9 @@ def run(args) -> int:
     from neuralpuppet.utils.io import write_image, write_json
 
     formats = _formats(args.format)
+    for flag, v in (("--alpha-reg", args.alpha_reg), ("--alpha-joints", args.alpha_joints)):
+        if not (np.isfinite(v) and v >= 0):
+            raise InputError(f"{flag} must be a number >= 0, got {v}")
     if args.steps < 1:
         raise InputError(f"--steps must be >= 1, got {args.steps}")
     if args.fps is not None and not (np.isfinite(args.fps) and args.fps > 0):
@@ -131,7 +137,7 @@ def run(args) -> int:
             say(f"posed {done}/{total} frames")
 
     ours = pose_sequence(model, z0, controls, targets, steps=args.steps, warm_start=not args.cold_start,
-                         progress=progress)
+                         progress=progress, alpha_1=args.alpha_reg, alpha_2=args.alpha_joints)
     stats = puppet_stats(model, framing, clip, ours)
     mesh = base = None
     if not args.no_baseline:
@@ -172,7 +178,8 @@ def run(args) -> int:
         written += [str(p) for p in export_scene(scene, args.engine, out / "engine", clip.name, force=True)]
     doc = {"run": str(args.run), "bvh": str(args.bvh), "retarget": str(args.retarget),
            "motion": str(args.motion) if args.motion else None, "drawing": str(args.drawing), "clip": clip.name,
-           "frames": T, "fps": fps, "steps": args.steps, "warm_start": not args.cold_start, "canvas_size": S,
+           "frames": T, "fps": fps, "steps": args.steps, "alpha_reg": args.alpha_reg,
+           "alpha_joints": args.alpha_joints, "warm_start": not args.cold_start, "canvas_size": S,
            "joints": list(clip.joint_names), "units": "frame px: pixels of the synth character's frames; canvas px: "
            "the run's canvas", "stats": stats,
            "per_frame": [{"index": t, "time": round(float(clip.times[t]), 6),
