@@ -182,6 +182,11 @@ def figures(results: dict, timing: dict) -> dict:
             for m in ("ours", "dis", "tvl1", "identity"):
                 r = by.get(side, {}).get(part, {}).get(m)
                 out[f"{side}_{pre}pck_005_{m}"] = None if r is None else r["pck@0.05"]
+    ours_pairs, strict = tmpl.get("pairs", {}).get("ours") or {}, tmpl.get("pairs_strict", {}).get("ours") or {}
+    out["pair_points_ours"], out["pair_uncarried_ours"] = ours_pairs.get("points"), ours_pairs.get("uncarried")
+    out["pair_uncarried_ours_strict"] = strict.get("uncarried")
+    for a, key in ((0.1, "01"), (0.05, "005"), (0.025, "0025")):
+        out[f"pair_pck_{key}_ours_strict"] = strict.get(f"pck@{a:g}")
     out["test_frames"] = len(results["test_frames"])
     out["excluded_test_frames"] = len(results["split"]["excluded"])
     out["L_px"] = corr.get("L", {}).get("character")
@@ -213,11 +218,22 @@ def table(name: str, f: dict) -> str:
     sratio = lambda v: "n/a" if v is None or not sbest else f"{v / sbest:.3f}"
     rows += ["", f"rendered / best flow ({best[1][3:]}): L2 {ratio(f['l2_rendered'])}, SSE {sratio(f['sse_rendered'])}; "
              f"generated / best flow: L2 {ratio(f['l2_generated'])}, SSE {sratio(f['sse_generated'])}",
-             _flag_line(f, pct), _harm_line(f, pct),
+             _flag_line(f, pct), _harm_line(f, pct), _outline_line(f, pct),
              f"time: deformation stage {num(f['deform_seconds'])} s ({f['deform_steps']} steps, limb searches "
              f"{num(f['search_seconds'])} s), refinement stage {num(f.get('refine_seconds'))} s, "
              f"train_seconds {num(f['train_seconds'])}; evaluate {num(f['evaluate_seconds'])} s"]
     return "\n".join(rows)
+
+
+def _outline_line(f: dict, pct) -> str:
+    """Between pairs: the points ours carries by the nearest triangle (A's fitted mesh just misses
+    them), those left uncarried, and ours' pair PCK without that."""
+    if f.get("pair_uncarried_ours_strict") is None:
+        return "outline points: not reported"
+    return (f"pairs: {f['pair_uncarried_ours_strict'] - f['pair_uncarried_ours']} of {f['pair_points_ours']} points "
+            f"carried by the nearest triangle, {f['pair_uncarried_ours']} uncarried; without that ours' pairs PCK "
+            f"would be {pct(f['pair_pck_01_ours_strict'])} / {pct(f['pair_pck_005_ours_strict'])} / "
+            f"{pct(f['pair_pck_0025_ours_strict'])}")
 
 
 def _harm_line(f: dict, pct) -> str:

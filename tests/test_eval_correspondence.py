@@ -120,3 +120,23 @@ def test_truth_track_sets_through_the_rig_are_exact(tiny_run):
     p = C.pair_pck(pairs, lambda a, b, q: correspond(true_v[a], true_v[b], model.puppet.faces,
                                                      model.puppet.face_part, q), L=S)
     assert p["pooled_pck@0.05"] > 0.97 and p["pck@0.1"] > 0.99
+
+
+def test_points_just_outside_the_fitted_mesh_are_carried_by_the_nearest_triangle():
+    """A point within ``snap`` of A's mesh is carried by its nearest triangle's affine map (so a
+    known affine motion carries it exactly); farther out, or with no snap, it is not carried."""
+    from neuralpuppet.geometry.locate import correspond
+
+    va = np.array([[10.0, 10.0], [30.0, 10.0], [10.0, 30.0], [30.0, 30.0]])
+    faces = np.array([[0, 1, 2], [1, 3, 2]])
+    M, t = np.array([[0.8, -0.6], [0.6, 0.8]]) * 1.2, np.array([5.0, -3.0])
+    vb = va @ M.T + t
+    pts = np.array([[20.0, 20.0],   # inside
+                    [31.5, 20.0],   # 1.5 outside the right edge
+                    [20.0, 8.2],    # 1.8 above the top edge
+                    [36.0, 20.0]])  # 6 outside
+    strict = correspond(va, vb, faces, np.zeros(2, np.int64), pts)
+    assert np.allclose(strict[0], pts[0] @ M.T + t) and np.isnan(strict[1:]).all()
+    snapped = correspond(va, vb, faces, np.zeros(2, np.int64), pts, snap=2.0)
+    assert np.allclose(snapped[:3], pts[:3] @ M.T + t) and np.isnan(snapped[3]).all()
+    assert np.isnan(correspond(va, vb, faces, np.zeros(2, np.int64), pts, snap=1.6)[2]).all()

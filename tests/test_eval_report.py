@@ -81,6 +81,11 @@ def test_results_json_tables(report, trained):
     assert "weights" in r["baselines"]["pwc_net"]
     tf = r["template_fit"]
     assert tf["pck_005"] == corr["sets"]["template"]["reference"]["ours"]["pck@0.05"]
+    # points A's fitted mesh just misses are carried by the nearest triangle: fewer uncarried, never a lower PCK
+    snapped, strict = corr["sets"]["template"]["pairs"]["ours"], corr["sets"]["template"]["pairs_strict"]["ours"]
+    assert snapped["points"] == strict["points"] and snapped["uncarried"] <= strict["uncarried"]
+    for a in (0.1, 0.05, 0.025):
+        assert snapped[f"pck@{a:g}"] >= strict[f"pck@{a:g}"]
 
 
 def test_frames_the_puppet_cannot_explain(report):

@@ -72,6 +72,12 @@ PWC_NOTE = ("PWC-Net (the paper's flow baseline) is not run here: its trained we
             "obtained on this machine. OpenCV's DIS and TV-L1 flow stand in for it.")
 TEMPLATE_POINTS = 300
 
+OUTLINE_SNAP = 0.02
+"""Between pairs, a point of frame A that A's fitted mesh just misses (a hand tip, an outline
+pixel) is carried by the nearest triangle when it lies within this fraction of L of it
+(:func:`~neuralpuppet.geometry.locate.correspond`); ``pairs_strict`` keeps ours' figures
+without it."""
+
 
 @dataclass(frozen=True)
 class EvalSettings:
@@ -667,6 +673,7 @@ def _correspondences(truth_src, manifest, fs, model: DeformationModel, test, nam
         pair_carriers["dae"] = lambda a, b, p: correspond_dae(grids[a], grids[b], p)
 
     out_sets = {}
+    strict = {}
     for name, ts in sets:
         face, bary = (locate_template(rest_px, faces, face_part, ts.template, ts.parts) if ts.has_template
                       else (None, None))
@@ -677,7 +684,9 @@ def _correspondences(truth_src, manifest, fs, model: DeformationModel, test, nam
             if face is not None:
                 ref_carriers[key] = (lambda v, face, bary: lambda s: carry_points(face[s.index], bary[s.index], faces,
                                                                                v[s.frame]))(v, face, bary)
-            pair_carriers[key] = (lambda v: lambda a, b, p: correspond(v[a], v[b], faces, face_part, p))(v)
+            pair_carriers[key] = (lambda v: lambda a, b, p: correspond(v[a], v[b], faces, face_part, p,
+                                                                       snap=OUTLINE_SNAP * L))(v)
+            strict[key] = (lambda v: lambda a, b, p: correspond(v[a], v[b], faces, face_part, p))(v)
         rsets, psets = C.reference_sets(ts), C.pair_sets(ts, pairs)
         row = {"label": ts.label, "points": len(ts.names), "reference": {}, "pairs": {}}
         for key in CORR_LABELS:
@@ -685,6 +694,7 @@ def _correspondences(truth_src, manifest, fs, model: DeformationModel, test, nam
                 row["reference"][key] = C.reference_pck(rsets, ref_carriers[key], L)
             if key in pair_carriers:
                 row["pairs"][key] = C.pair_pck(psets, pair_carriers[key], L)
+        row["pairs_strict"] = {k: C.pair_pck(psets, c, L) for k, c in strict.items()}
         if flagged is not None and flagged.any():
             row["by_flag"] = _pck_by_flag(rsets, psets, ref_carriers, pair_carriers, L, flagged, face is not None)
         out_sets["template" if name.startswith("template") else "keypoints" if "keypoint" in name else name] = row

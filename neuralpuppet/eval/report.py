@@ -23,7 +23,7 @@ import numpy as np
 
 from neuralpuppet.errors import InputError
 from neuralpuppet.eval import tables as T
-from neuralpuppet.eval.evaluate import (CORR_LABELS, METHOD_LABELS, PWC_NOTE, EvalSettings, Evaluation,  # noqa: F401
+from neuralpuppet.eval.evaluate import (CORR_LABELS, METHOD_LABELS, OUTLINE_SNAP, PWC_NOTE, EvalSettings, Evaluation,  # noqa: F401
                                         _sheet_indices, evaluate_run, find_truth, load_run_frames,
                                         reference_on_canvas)
 
@@ -165,6 +165,13 @@ def markdown_tables(results: dict) -> str:
                         f"{_pct(r[f'pck@{a:g}'])} ({_pct(r[f'pooled_pck@{a:g}'])})" for a in (0.1, 0.05, 0.025))
                         + f" | {_f(r['mean_error_pct'], '{:.2f}')} | {r['points']} |")
                 lines.append("")
+                if part == "pairs" and row.get("pairs_strict", {}).get("ours"):
+                    r, st = row["pairs"].get("ours", {}), row["pairs_strict"]["ours"]
+                    lines += [f"Ours carries {st['uncarried'] - r.get('uncarried', 0)} points that its fitted mesh of A "
+                              f"just misses by the nearest triangle (within {100 * OUTLINE_SNAP:g} % of L); "
+                              f"{r.get('uncarried', 0)} of {r.get('points', 0)} stay uncarried. Without that, "
+                              "PCK@0.1 / 0.05 / 0.025 would be " + " / ".join(_pct(st[f'pck@{a:g}']) for a in (0.1, 0.05, 0.025))
+                              + f" ({st['uncarried']} uncarried).", ""]
         for n in corr.get("notes", []):
             lines.append(f"- {n}")
         if corr.get("notes"):
@@ -241,7 +248,7 @@ def _notes(results: dict) -> list[str]:
                      "visible in the frame, carried from the reference (ours: barycentric coordinates on the rest mesh "
                      "moved with the fitted mesh; flow: the flow reference -> frame). Between pairs (the paper's "
                      "Table 2): points visible in both A and B, located on A (ours: the top-most triangle of A's "
-                     "fitted mesh) and carried to B (flow: the flow A -> B). PCK per frame or pair, averaged; "
+                     "fitted mesh, or within 2 % of L of it, its nearest triangle) and carried to B (flow: the flow A -> B). PCK per frame or pair, averaged; "
                      f"points a method cannot carry count as wrong. Ground truth: {corr['truth']}.")
     dae = results["baselines"].get("dae")
     if dae:

@@ -115,12 +115,36 @@ def carry_points(face: np.ndarray, bary: np.ndarray, faces: np.ndarray, vertices
 
 
 def correspond(vertices_a: np.ndarray, vertices_b: np.ndarray, faces: np.ndarray, face_layer: np.ndarray,
-               points_a: np.ndarray) -> np.ndarray:
+               points_a: np.ndarray, snap: float = 0.0) -> np.ndarray:
     """Carry points of frame A to frame B through the template (paper section 4.3).
 
     Each point is located on A's fitted mesh (top-most triangle, barycentric coordinates)
-    and moved with the same coordinates on B's fitted mesh. (N, 2); NaN for points outside
-    the character in A.
+    and moved with the same coordinates on B's fitted mesh. A point outside A's mesh but
+    within ``snap`` (the units of the vertices) of one of its triangles (a hand tip, an
+    outline pixel just past the fitted mesh) is carried by the nearest triangle's affine map
+    (:func:`locate_nearest`); one farther out is not carried. (N, 2); NaN for points not
+    carried.
     """
     face, bary = locate_points(vertices_a, faces, face_layer, points_a)
+    miss = np.nonzero(face < 0)[0]
+    if snap > 0 and len(miss):
+        near_face, near_bary, _ = locate_nearest(vertices_a, faces, np.asarray(points_a, float).reshape(-1, 2)[miss])
+        ok = near_face >= 0
+        if ok.any():
+            tri = np.asarray(vertices_a, float)[np.asarray(faces, np.int64)[near_face[ok]]]  # (n, 3, 2)
+            q = np.asarray(points_a, float).reshape(-1, 2)[miss[ok]]
+            ok[ok] = _distance_to_triangles(q, tri) <= snap
+        face[miss[ok]], bary[miss[ok]] = near_face[ok], near_bary[ok]
     return carry_points(face, bary, faces, vertices_b)
+
+
+def _distance_to_triangles(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """(n,) distance of each point (n, 2) to its triangle (n, 3, 2), from outside (to the
+    nearest edge)."""
+    d = np.full(len(points), np.inf)
+    for e in range(3):
+        a, b = tri[:, e], tri[:, (e + 1) % 3]
+        ab = b - a
+        t = np.clip(((points - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-300), 0, 1)
+        d = np.minimum(d, np.linalg.norm(points - (a + t[:, None] * ab), axis=-1))
+    return d
