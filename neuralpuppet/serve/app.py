@@ -180,6 +180,7 @@ class Server:
         self.frames = None
         self.frames_error = None
         self.train = np.zeros(0, np.int64)
+        self._flag_limit: float | None = None
         try:
             own = self.pipe.run_frames()
             self.frames, self.images, self.masks, self.train = own.frameset, own.images, own.masks, own.train
@@ -187,8 +188,19 @@ class Server:
             self.frames_error = str(exc)
 
     # -- model work (call with the lock held) ---------------------------------------------------
+    def flag_limit(self) -> float:
+        """The run's limit for frames its puppet cannot explain, from the frames already loaded
+        (:func:`~neuralpuppet.deform.explained.training_limit`; the absolute limit without them)."""
+        from neuralpuppet.deform.explained import flag_limit, training_limit
+
+        if self._flag_limit is None:
+            self._flag_limit = (flag_limit(None) if self.frames is None
+                                else training_limit(self.model, self.images, self.masks, self.train))
+        return self._flag_limit
+
     def warm_up(self) -> None:
-        """Compile the renderer's kernels and run each solve once, so the first drag is not slow (~1.5 s)."""
+        """Compile the renderer's kernels, run each solve once, so the first drag is not slow (~1.5 s), and
+        find the run's flag limit, so the first fit is not slower than the next."""
         from neuralpuppet.apps.constrain import constrained_deformation, locate_controls, vertex_space_deformation
 
         m = self.model
@@ -197,6 +209,7 @@ class Server:
             with torch.no_grad():
                 v = m.network.decode(z)
                 self.rendered(v)
+            self.flag_limit()
             faces = np.asarray(m.puppet.faces)
             top = int(np.argmax(np.asarray(m.puppet.face_part)))  # a face of the front-most part
             p = v[0, faces[top]].mean(0).cpu().numpy() * self.S
@@ -226,8 +239,7 @@ class Server:
         from neuralpuppet.deform.explained import explain_fits
 
         fit = self.pipe.fit(image, mask)
-        limit, _ = self.pipe.explanation_limit()
-        explained = explain_fits(self.model, fit.vertices, image, mask, limit).record(0)
+        explained = explain_fits(self.model, fit.vertices, image, mask, self.flag_limit()).record(0)
         sid = uuid.uuid4().hex[:12]
         s = Session(sid, name, frame, image, mask, fit.z, fit.vertices, fit.z.clone(), fit.vertices.clone(),
                     explained=explained)
