@@ -12,8 +12,6 @@ ROOT = Path(neuralpuppet.__file__).parent
 LIMIT = 120
 #: module:function -> why it is still longer
 STILL_LONG = {
-    "serve/studio.py:create_studio": "the studio's routes, being split by the studio's own work (issue 32)",
-    "serve/app.py:_session_routes": "the posing page's routes, in the studio's part of the tree (issue 32)",
     "cli/animate.py:run": "a command being written as this was (not yet cut)",
 }
 

@@ -323,6 +323,9 @@ def create_app(run_dir, device: str = "cpu", tmp_dir=None, warm_up: bool = True,
 
     _run_routes(app, srv, max_upload_bytes, title)
     _session_routes(app, srv, max_upload_bytes)
+    _pin_routes(app, srv)
+    _drag_routes(app, srv)
+    _session_image_routes(app, srv)
     _inbetween_routes(app, srv)
     _correspond_routes(app, srv)
     return app
@@ -378,10 +381,9 @@ def _run_routes(app: FastAPI, srv: Server, max_upload_bytes: int, title: str | N
 
 
 def _session_routes(app: FastAPI, srv: Server, max_upload_bytes: int) -> None:
-    """Sessions (a frame or an upload, fitted), pins, drags, their images and exports."""
-    S, model = srv.S, srv.model
+    """Sessions: from a frame of the run or an uploaded image, fitted; read, reset, deleted."""
+    model = srv.model
 
-    # -- sessions -----------------------------------------------------------------------------
     @app.post("/api/sessions")
     def new_session(body: NewSession):
         if srv.frames is None:
@@ -440,6 +442,11 @@ def _session_routes(app: FastAPI, srv: Server, max_upload_bytes: int) -> None:
             s.z, s.vertices, s.vertex_space = s.z0.clone(), s.v0.clone(), None
             return srv.session_doc(s, images=False) | {"rendered": _b64(srv.rendered(s.vertices))}
 
+
+def _pin_routes(app: FastAPI, srv: Server) -> None:
+    """A session's pins, added and removed."""
+    S, model = srv.S, srv.model
+
     @app.post("/api/sessions/{sid}/pins")
     def add_pin(sid: str, body: NewPin):
         from neuralpuppet.apps.constrain import locate_controls
@@ -465,6 +472,11 @@ def _session_routes(app: FastAPI, srv: Server, max_upload_bytes: int) -> None:
                 raise HTTPException(404, f"no pin {pid!r} in this session")
             del s.pins[pid]
             return {"pins": srv.pins_doc(s)}
+
+
+def _drag_routes(app: FastAPI, srv: Server) -> None:
+    """A drag: the pins' targets moved, the pose solved again."""
+    S, model = srv.S, srv.model
 
     @app.post("/api/sessions/{sid}/drag")
     def drag(sid: str, body: Drag):
@@ -514,16 +526,23 @@ def _session_routes(app: FastAPI, srv: Server, max_upload_bytes: int) -> None:
         out["server_ms"] = round(1000 * (time.perf_counter() - t0), 2)
         return _json(out)
 
-    def _pose(s: Session, which: str) -> torch.Tensor:
-        if which == "current":
-            return s.vertices
-        if which == "fit":
-            return s.v0
-        if which == "vertex":
-            if s.vertex_space is None:
-                raise HTTPException(409, "no vertex-space solve yet: drag with the comparison on")
-            return s.vertex_space
-        raise HTTPException(422, f"which must be current, fit or vertex, got {which!r}")
+
+def _pose(s: Session, which: str) -> torch.Tensor:
+    """The vertices of a session's pose ``which``: current, fit or vertex (the vertex-space solve)."""
+    if which == "current":
+        return s.vertices
+    if which == "fit":
+        return s.v0
+    if which == "vertex":
+        if s.vertex_space is None:
+            raise HTTPException(409, "no vertex-space solve yet: drag with the comparison on")
+        return s.vertex_space
+    raise HTTPException(422, f"which must be current, fit or vertex, got {which!r}")
+
+
+def _session_image_routes(app: FastAPI, srv: Server) -> None:
+    """A session's pose as an image, an export (PNG, game engine) or JSON."""
+    S, model = srv.S, srv.model
 
     @app.get("/api/sessions/{sid}/image.png")
     def session_image(sid: str, which: str = "current", kind: str = "rendered"):
@@ -586,7 +605,6 @@ def _session_routes(app: FastAPI, srv: Server, max_upload_bytes: int) -> None:
                "vertices_canvas_px": np.round(v.detach().reshape(-1, 2).cpu().numpy().astype(np.float64) * S,
                                               4).tolist()}
         return Response(json.dumps(doc), media_type="application/json", headers=attachment(f"{label}_{which}_pose.json"))
-
 
 ENGINE_FORMATS = ("gltf", "spine", "godot")
 

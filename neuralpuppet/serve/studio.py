@@ -44,6 +44,7 @@ import numpy as np
 from fastapi import FastAPI, HTTPException, Request
 from fastapi.responses import FileResponse, RedirectResponse, Response
 from pydantic import BaseModel, Field
+from starlette.concurrency import run_in_threadpool
 
 from neuralpuppet.data.canvas import _as_rgba
 from neuralpuppet.deform.config import TrainConfig
@@ -597,7 +598,6 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
     """
     from contextlib import asynccontextmanager
 
-    from starlette.concurrency import run_in_threadpool
     from starlette.routing import Mount
 
     own_tmp = tmp_dir is None
@@ -614,32 +614,53 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
 
     app = FastAPI(title="neuralpuppet studio", docs_url=None, redoc_url=None, openapi_url=None, lifespan=lifespan)
     app.state.studio = st
-
-    def body_limit(path: str) -> int:
-        if path.startswith("/runs/"):
-            return MAX_STUDIO_UPLOAD  # the posing page checks its own limits
-        if path.endswith("/upload"):
-            return MAX_STUDIO_UPLOAD
-        if path.endswith("/template"):
-            return MAX_TEMPLATE_BYTES
-        return MAX_JSON_BYTES
-
-    install_common(app, allowed_hosts, body_limit)
+    install_common(app, allowed_hosts, _body_limit)
     app.router.routes.append(Mount("/runs/{name}", app=RunPages(st)))
 
-    def need_local() -> None:
-        if not st.local_paths:
-            raise HTTPException(403, "this server reads no paths of its machine (it is not bound to loopback): "
-                                     "upload the files instead")
+    _page_routes(app)
+    _project_routes(app, st)
+    _frame_upload_routes(app, st)
+    _frame_routes(app, st)
+    _template_routes(app, st)
+    _template_import_routes(app, st)
+    _build_routes(app, st)
+    _train_routes(app, st)
+    _train_control_routes(app, st)
+    _keypoint_routes(app, st)
+    return app
 
-    # -- page ---------------------------------------------------------------------------------
+
+def _body_limit(path: str) -> int:
+    """The largest request body for ``path``, bytes."""
+    if path.startswith("/runs/"):
+        return MAX_STUDIO_UPLOAD  # the posing page checks its own limits
+    if path.endswith("/upload"):
+        return MAX_STUDIO_UPLOAD
+    if path.endswith("/template"):
+        return MAX_TEMPLATE_BYTES
+    return MAX_JSON_BYTES
+
+
+def _need_local(st: Studio) -> None:
+    """403 unless this server may read paths of its machine."""
+    if not st.local_paths:
+        raise HTTPException(403, "this server reads no paths of its machine (it is not bound to loopback): "
+                                 "upload the files instead")
+
+
+def _page_routes(app: FastAPI) -> None:
+    """The start screen's page and its static files."""
+    from fastapi.staticfiles import StaticFiles
+
     @app.get("/", include_in_schema=False)
     def index():
         return FileResponse(STATIC_DIR / "studio.html", media_type="text/html")
 
-    from fastapi.staticfiles import StaticFiles
-
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+
+
+def _project_routes(app: FastAPI, st: Studio) -> None:
+    """The workspace's listing and its projects: create, open, delete."""
 
     @app.get("/api/studio")
     def studio_info():
@@ -671,7 +692,7 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
         p = st.project(name)
         out = {"name": p.name, "folder": str(p.folder), "canvas_size": p.canvas_size, "reference": p.doc.get("reference"),
                "frames": None, "template": None, "has_puppet": (p.puppet_dir / "puppet.json").is_file(),
-               "has_run": is_run(p.run_dir), "train": train_status(p), "train_settings": p.doc.get("train")}
+               "has_run": is_run(p.run_dir), "train": _train_status(st, p), "train_settings": p.doc.get("train")}
         if p.source is not None:
             out["frames"] = st.frames_doc(p)
         masks = p.template / "masks"
@@ -679,12 +700,67 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
             out["template"] = {"parts": [f.stem.split("_", 1)[1] for f in sorted(masks.glob("*.png"))]}
         return out
 
-    # -- frames in ----------------------------------------------------------------------------
+
+def _store_frames(st: Studio, name: str, kind: str, data: bytes, label: str, sheet_grid: str | None,
+                  if_new: bool) -> dict:
+    """An uploaded file into project ``name``'s frames, as :func:`_frame_upload_routes`' upload says."""
+    from neuralpuppet.data.frames import VIDEO_SUFFIXES, parse_sheet_grid
+
+    if kind == "video":
+        suffix = Path(label).suffix.lower()
+        if suffix not in VIDEO_SUFFIXES:
+            raise HTTPException(415, f"{label}: not a video or GIF (accepted: {', '.join(VIDEO_SUFFIXES)})")
+        if not data:
+            raise HTTPException(400, "empty upload")
+        content, grid = data, None
+    else:
+        suffix = ".png"
+        content = _png(decode_upload(data))  # a non-image: 415 with a clear message
+        grid = None
+        if kind == "sheet":
+            parse_sheet_grid(sheet_grid)
+            grid = sheet_grid
+    # one change of a project's frames at a time: parallel uploads each get their own name
+    with st.project_lock(name):
+        q = st.project(name)  # as the upload before this one left it
+        folder = q.folder / FRAMES_DIR
+        staging = Path(tempfile.mkdtemp(prefix=f".{FRAMES_DIR}-new-", dir=q.folder))
+        try:
+            if kind == "image" and q.source is not None and q.source == folder and folder.is_dir():
+                same = _same_file(folder, content) if if_new else None
+                if same is not None:
+                    raise HTTPException(409, f"{label} is already in the project as {same}: not added again")
+                # one more frame: in place under a new name, taken back if the frames no longer load
+                dest = _fresh(folder, Path(label).stem, suffix)
+                (staging / dest.name).write_bytes(content)
+                os.replace(staging / dest.name, dest)
+                try:
+                    doc = st.frames_doc(q)
+                except BaseException:
+                    dest.unlink(missing_ok=True)
+                    raise
+                q.save()
+                return {"saved": dest.name, **doc}
+            # new frames: written and read in the staging folder, then swapped in
+            dest = _fresh(staging, Path(label).stem, suffix)
+            dest.write_bytes(content)
+            st.replace_frames(q, dest if kind != "image" else staging, staging, grid)
+            if kind != "image":
+                q.doc["reference"] = None
+                q.save()
+            return {"saved": dest.name, **st.frames_doc(q)}
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+
+
+def _frame_upload_routes(app: FastAPI, st: Studio) -> None:
+    """A project's frames in: a path on this machine, or an uploaded file."""
+
     @app.post("/api/projects/{name}/frames/path")
     def frames_from_path(name: str, body: FramesPath):
         from neuralpuppet.data.frames import parse_sheet_grid
 
-        need_local()
+        _need_local(st)
         st.project(name)
         src = Path(body.path).expanduser()
         if not src.exists():
@@ -709,62 +785,17 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
         """One file as the body: kind=image adds a frame to the project's frames folder (with
         if_new, as the page sends it, a frame already there is refused, 409, not added again);
         kind=video (or GIF) and kind=sheet (with sheet_grid) make the file the project's frames."""
-        from neuralpuppet.data.frames import VIDEO_SUFFIXES, parse_sheet_grid
-
         st.project(name)  # 404 before the body is read
         if kind not in ("image", "video", "sheet"):
             raise HTTPException(422, f"kind must be image, video or sheet, got {kind!r}")
         data = await read_limited(request, MAX_STUDIO_UPLOAD)
         label = _safe_label(header_name(request.headers.get("x-filename")))
 
-        def work():
-            if kind == "video":
-                suffix = Path(label).suffix.lower()
-                if suffix not in VIDEO_SUFFIXES:
-                    raise HTTPException(415, f"{label}: not a video or GIF (accepted: {', '.join(VIDEO_SUFFIXES)})")
-                if not data:
-                    raise HTTPException(400, "empty upload")
-                content, grid = data, None
-            else:
-                suffix = ".png"
-                content = _png(decode_upload(data))  # a non-image: 415 with a clear message
-                grid = None
-                if kind == "sheet":
-                    parse_sheet_grid(sheet_grid)
-                    grid = sheet_grid
-            # one change of a project's frames at a time: parallel uploads each get their own name
-            with st.project_lock(name):
-                q = st.project(name)  # as the upload before this one left it
-                folder = q.folder / FRAMES_DIR
-                staging = Path(tempfile.mkdtemp(prefix=f".{FRAMES_DIR}-new-", dir=q.folder))
-                try:
-                    if kind == "image" and q.source is not None and q.source == folder and folder.is_dir():
-                        same = _same_file(folder, content) if if_new else None
-                        if same is not None:
-                            raise HTTPException(409, f"{label} is already in the project as {same}: not added again")
-                        # one more frame: in place under a new name, taken back if the frames no longer load
-                        dest = _fresh(folder, Path(label).stem, suffix)
-                        (staging / dest.name).write_bytes(content)
-                        os.replace(staging / dest.name, dest)
-                        try:
-                            doc = st.frames_doc(q)
-                        except BaseException:
-                            dest.unlink(missing_ok=True)
-                            raise
-                        q.save()
-                        return {"saved": dest.name, **doc}
-                    # new frames: written and read in the staging folder, then swapped in
-                    dest = _fresh(staging, Path(label).stem, suffix)
-                    dest.write_bytes(content)
-                    st.replace_frames(q, dest if kind != "image" else staging, staging, grid)
-                    if kind != "image":
-                        q.doc["reference"] = None
-                        q.save()
-                    return {"saved": dest.name, **st.frames_doc(q)}
-                finally:
-                    shutil.rmtree(staging, ignore_errors=True)
+        return await run_in_threadpool(_store_frames, st, name, kind, data, label, sheet_grid, if_new)
 
-        return await run_in_threadpool(work)
+
+def _frame_routes(app: FastAPI, st: Studio) -> None:
+    """A project's frames: listed, shown, removed; the reference frame chosen."""
 
     @app.delete("/api/projects/{name}/frames/{index}")
     def remove_frame(name: str, index: int):
@@ -825,7 +856,10 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
         p.save()
         return st.frames_doc(p)
 
-    # -- template -----------------------------------------------------------------------------
+
+def _template_routes(app: FastAPI, st: Studio) -> None:
+    """The painted template: saved as masks, each shown again."""
+
     @app.post("/api/projects/{name}/template")
     def save_template(name: str, body: Template):
         """The painted parts, back to front: saved as the mask folder ``template/masks``."""
@@ -864,24 +898,30 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
             raise HTTPException(404, f"no saved mask {index}")
         return Response(files[index].read_bytes(), media_type="image/png", headers={"Cache-Control": "no-store"})
 
-    def _import(p: Project, path: Path, order: str | None) -> dict:
-        from neuralpuppet.puppet.sources import parse_order, read_parts
 
-        # the reference frame is given, so read_parts checks the sizes against it
-        try:
-            src = read_parts(path, st.reference_path(p), parse_order(order))
-        except InputError as exc:  # the page's words: its order field, not the command's flag
-            raise InputError(str(exc).replace("pass --order", "type in the order field").replace(
-                "--order ", "the order field: ")) from None
-        return {"parts": [{"name": layer.name, "mask": "data:image/png;base64," +
-                           base64.b64encode(_mask_png(layer.mask)).decode()} for layer in src.parts]}
+def _import_parts(st: Studio, p: Project, path: Path, order: str | None) -> dict:
+    """The parts of a label map, mask folder, PSD or ORA at ``path``, as masks to paint on."""
+    from neuralpuppet.puppet.sources import parse_order, read_parts
+
+    # the reference frame is given, so read_parts checks the sizes against it
+    try:
+        src = read_parts(path, st.reference_path(p), parse_order(order))
+    except InputError as exc:  # the page's words: its order field, not the command's flag
+        raise InputError(str(exc).replace("pass --order", "type in the order field").replace(
+            "--order ", "the order field: ")) from None
+    return {"parts": [{"name": layer.name, "mask": "data:image/png;base64," +
+                       base64.b64encode(_mask_png(layer.mask)).decode()} for layer in src.parts]}
+
+
+def _template_import_routes(app: FastAPI, st: Studio) -> None:
+    """A template read from a layered file: a path on this machine, or an upload."""
 
     @app.post("/api/projects/{name}/template/import")
     def import_template(name: str, body: TemplateImport):
         """A label map, a mask folder, a PSD or an ORA on this machine, as masks to paint on."""
-        need_local()
+        _need_local(st)
         p = st.project(name)
-        return _import(p, Path(body.path).expanduser(), body.order)
+        return _import_parts(st, p, Path(body.path).expanduser(), body.order)
 
     @app.post("/api/projects/{name}/template/upload")
     async def upload_template(name: str, request: Request, order: str | None = None):
@@ -905,13 +945,17 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
                 else:
                     path.write_bytes(data)
                 try:
-                    return _import(p, path, order)
+                    return _import_parts(st, p, path, order)
                 except InputError as exc:  # named as the user's file, not the server's temporary one
                     raise InputError(str(exc).replace(str(path), label)) from None
             finally:
                 shutil.rmtree(work_dir, ignore_errors=True)
 
         return await run_in_threadpool(work)
+
+
+def _build_routes(app: FastAPI, st: Studio) -> None:
+    """The puppet: built from the template, shown."""
 
     @app.post("/api/projects/{name}/puppet")
     def build(name: str, body: Build):
@@ -945,55 +989,102 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
         p = st.project(name)
         return Response(_png(preview(load_puppet(p.puppet_dir))), media_type="image/png")
 
-    # -- training -----------------------------------------------------------------------------
-    def train_status(p: Project) -> dict:
-        job = st.jobs.get(p.name)
-        if job is not None:
-            return job.status()
-        progress = read_progress(p.run_dir)
-        state = "none" if progress is None and not is_run(p.run_dir) else (
-            "done" if progress and progress.get("state") == "done" else "stopped")
-        return {"project": p.name, "state": state, "progress": progress, "log": []}
 
-    def start_job(job: TrainingJob) -> dict:
-        try:
-            return st.jobs.start(job).status()
-        except JobBusy as exc:
-            raise HTTPException(409, str(exc)) from None
+def _train_status(st: Studio, p: Project) -> dict:
+    job = st.jobs.get(p.name)
+    if job is not None:
+        return job.status()
+    progress = read_progress(p.run_dir)
+    state = "none" if progress is None and not is_run(p.run_dir) else (
+        "done" if progress and progress.get("state") == "done" else "stopped")
+    return {"project": p.name, "state": state, "progress": progress, "log": []}
+
+def _start_job(st: Studio, job: TrainingJob) -> dict:
+    try:
+        return st.jobs.start(job).status()
+    except JobBusy as exc:
+        raise HTTPException(409, str(exc)) from None
+
+
+def _start_training(st: Studio, name: str, body: TrainRequest):
+    p = st.project(name)
+    if not (p.puppet_dir / "puppet.json").is_file():
+        raise HTTPException(409, "build the puppet first")
+    st.frameset(p)  # frames that do not load: one line now, not in the job's log
+    try:
+        st.jobs.check_free()  # before anything is deleted
+    except JobBusy as exc:
+        raise HTTPException(409, str(exc)) from None
+    holder = lock_holder(p.run_dir)  # a trainer this server did not start writes the run
+    if holder is not None:
+        raise HTTPException(409, locked_message(p.run_dir, holder))
+    if p.run_dir.exists():
+        if not body.replace:
+            raise HTTPException(409, f"{p.name} already has a run: resume it, or start over (replace)")
+        shutil.rmtree(p.run_dir)
+    cmd = train_command(str(p.source), p.puppet_dir, p.run_dir, steps=body.steps, size=p.canvas_size,
+                        batch_size=body.batch_size, sheet_grid=p.doc["frames"].get("sheet_grid"),
+                        search=body.search, pose_augment=body.pose_augment, stage=body.stage,
+                        refine_steps=body.refine_steps if body.stage == "all" else None)
+    # the settings the job runs with: the page shows them again (a reload, Start over) and resume reads them
+    p.doc["train"] = {"steps": body.steps, "batch_size": body.batch_size, "search": body.search,
+                      "pose_augment": body.pose_augment, "stage": body.stage,
+                      "refine_steps": body.refine_steps if body.stage == "all" else None}
+    p.save()
+    return _start_job(st, TrainingJob(p.name, p.run_dir, cmd, p.folder / LOG_FILE))
+
+
+def _measure_steps(st: Studio, p: Project, body: TrainRequest, steps: int = ESTIMATE_STEPS) -> dict:
+    import subprocess
+    import time
+
+    out = Path(tempfile.mkdtemp(prefix="estimate-", dir=st.tmp)) / RUN_DIR
+    cmd = train_command(str(p.source), p.puppet_dir, out, steps=steps, size=p.canvas_size,
+                        batch_size=body.batch_size, sheet_grid=p.doc["frames"].get("sheet_grid"), search=False,
+                        pose_augment=body.pose_augment, preview_seconds=1e6)
+    try:
+        t0 = time.monotonic()
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, stdin=subprocess.DEVNULL)
+        wall = time.monotonic() - t0
+        progress = read_progress(out)
+        if done.returncode != 0 or not progress or not progress.get("step"):
+            last = (done.stderr or done.stdout or "").strip().splitlines()[-1:] or ["no output"]
+            raise HTTPException(500, f"the timed steps failed: {last[0]}")
+    finally:
+        shutil.rmtree(out.parent, ignore_errors=True)
+    per_step = progress["seconds"] / progress["step"]
+    start = max(0.0, wall - progress["seconds"])
+    return {"measured_steps": int(progress["step"]), "seconds_per_step": round(per_step, 4),
+            "start_seconds": round(start, 1), "steps": body.steps, "batch_size": body.batch_size,
+            "canvas_size": p.canvas_size, "search": body.search,
+            "estimate_seconds": round(start + per_step * body.steps, 1)}
+
+
+def _resume_training(st: Studio, name: str):
+    p = st.project(name)
+    try:
+        st.jobs.check_free()  # a job running (or one left running by a killed server) comes first
+    except JobBusy as exc:
+        raise HTTPException(409, str(exc)) from None
+    holder = lock_holder(p.run_dir)
+    if holder is not None:
+        raise HTTPException(409, locked_message(p.run_dir, holder))
+    if not is_run(p.run_dir):
+        raise HTTPException(409, "no stopped run to resume: start training first")
+    asked = p.doc.get("train", {})
+    cmd = resume_command(p.run_dir, stage=asked.get("stage", "deform"), refine_steps=asked.get("refine_steps"))
+    return _start_job(st, TrainingJob(p.name, p.run_dir, cmd, p.folder / LOG_FILE, resume=True))
+
+
+def _train_routes(app: FastAPI, st: Studio) -> None:
+    """A training job started, or its time estimated."""
 
     @app.post("/api/projects/{name}/train")
     def start_training(name: str, body: TrainRequest):
         # one start at a time: the checks, the deletion of a replaced run and the start, so that
         # concurrent requests never delete a run that another one has just started (409, not 500)
         with st.train_lock:
-            return _start_training(name, body)
-
-    def _start_training(name: str, body: TrainRequest):
-        p = st.project(name)
-        if not (p.puppet_dir / "puppet.json").is_file():
-            raise HTTPException(409, "build the puppet first")
-        st.frameset(p)  # frames that do not load: one line now, not in the job's log
-        try:
-            st.jobs.check_free()  # before anything is deleted
-        except JobBusy as exc:
-            raise HTTPException(409, str(exc)) from None
-        holder = lock_holder(p.run_dir)  # a trainer this server did not start writes the run
-        if holder is not None:
-            raise HTTPException(409, locked_message(p.run_dir, holder))
-        if p.run_dir.exists():
-            if not body.replace:
-                raise HTTPException(409, f"{p.name} already has a run: resume it, or start over (replace)")
-            shutil.rmtree(p.run_dir)
-        cmd = train_command(str(p.source), p.puppet_dir, p.run_dir, steps=body.steps, size=p.canvas_size,
-                            batch_size=body.batch_size, sheet_grid=p.doc["frames"].get("sheet_grid"),
-                            search=body.search, pose_augment=body.pose_augment, stage=body.stage,
-                            refine_steps=body.refine_steps if body.stage == "all" else None)
-        # the settings the job runs with: the page shows them again (a reload, Start over) and resume reads them
-        p.doc["train"] = {"steps": body.steps, "batch_size": body.batch_size, "search": body.search,
-                          "pose_augment": body.pose_augment, "stage": body.stage,
-                          "refine_steps": body.refine_steps if body.stage == "all" else None}
-        p.save()
-        return start_job(TrainingJob(p.name, p.run_dir, cmd, p.folder / LOG_FILE))
+            return _start_training(st, name, body)
 
     @app.post("/api/projects/{name}/train/estimate")
     def estimate_training(name: str, body: TrainRequest):
@@ -1007,52 +1098,16 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
                 st.jobs.check_free()
             except JobBusy as exc:
                 raise HTTPException(409, f"{exc}: estimate when no job runs") from None
-            return _measure_steps(p, body)
+            return _measure_steps(st, p, body)
 
-    def _measure_steps(p: Project, body: TrainRequest, steps: int = ESTIMATE_STEPS) -> dict:
-        import subprocess
-        import time
 
-        out = Path(tempfile.mkdtemp(prefix="estimate-", dir=st.tmp)) / RUN_DIR
-        cmd = train_command(str(p.source), p.puppet_dir, out, steps=steps, size=p.canvas_size,
-                            batch_size=body.batch_size, sheet_grid=p.doc["frames"].get("sheet_grid"), search=False,
-                            pose_augment=body.pose_augment, preview_seconds=1e6)
-        try:
-            t0 = time.monotonic()
-            done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, stdin=subprocess.DEVNULL)
-            wall = time.monotonic() - t0
-            progress = read_progress(out)
-            if done.returncode != 0 or not progress or not progress.get("step"):
-                last = (done.stderr or done.stdout or "").strip().splitlines()[-1:] or ["no output"]
-                raise HTTPException(500, f"the timed steps failed: {last[0]}")
-        finally:
-            shutil.rmtree(out.parent, ignore_errors=True)
-        per_step = progress["seconds"] / progress["step"]
-        start = max(0.0, wall - progress["seconds"])
-        return {"measured_steps": int(progress["step"]), "seconds_per_step": round(per_step, 4),
-                "start_seconds": round(start, 1), "steps": body.steps, "batch_size": body.batch_size,
-                "canvas_size": p.canvas_size, "search": body.search,
-                "estimate_seconds": round(start + per_step * body.steps, 1)}
+def _train_control_routes(app: FastAPI, st: Studio) -> None:
+    """A run resumed, trained further, stopped, followed."""
 
     @app.post("/api/projects/{name}/train/resume")
     def resume_training(name: str):
         with st.train_lock:
-            return _resume_training(name)
-
-    def _resume_training(name: str):
-        p = st.project(name)
-        try:
-            st.jobs.check_free()  # a job running (or one left running by a killed server) comes first
-        except JobBusy as exc:
-            raise HTTPException(409, str(exc)) from None
-        holder = lock_holder(p.run_dir)
-        if holder is not None:
-            raise HTTPException(409, locked_message(p.run_dir, holder))
-        if not is_run(p.run_dir):
-            raise HTTPException(409, "no stopped run to resume: start training first")
-        asked = p.doc.get("train", {})
-        cmd = resume_command(p.run_dir, stage=asked.get("stage", "deform"), refine_steps=asked.get("refine_steps"))
-        return start_job(TrainingJob(p.name, p.run_dir, cmd, p.folder / LOG_FILE, resume=True))
+            return _resume_training(st, name)
 
     @app.post("/api/projects/{name}/train/more")
     def train_more(name: str, body: MoreSteps):
@@ -1078,7 +1133,7 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
             if isinstance(p.doc.get("train"), dict):
                 p.doc["train"]["steps"] = total
                 p.save()
-            return start_job(TrainingJob(p.name, p.run_dir, cmd, p.folder / LOG_FILE, resume=True))
+            return _start_job(st, TrainingJob(p.name, p.run_dir, cmd, p.folder / LOG_FILE, resume=True))
 
     @app.post("/api/projects/{name}/train/stop")
     def stop_training(name: str):
@@ -1091,7 +1146,7 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
 
     @app.get("/api/projects/{name}/train")
     def get_training(name: str):
-        return train_status(st.project(name))
+        return _train_status(st, st.project(name))
 
     @app.get("/api/projects/{name}/train/preview.png")
     def training_preview(name: str):
@@ -1101,7 +1156,10 @@ def create_studio(workspace, device: str = "cpu", tmp_dir=None, local_paths: boo
             raise HTTPException(404, "no preview yet")
         return Response(path.read_bytes(), media_type="image/png", headers={"Cache-Control": "no-store"})
 
-    # -- keypoints ----------------------------------------------------------------------------
+
+def _keypoint_routes(app: FastAPI, st: Studio) -> None:
+    """Named points clicked on frames (point-tracks format)."""
+
     @app.get("/api/projects/{name}/keypoints")
     def get_keypoints(name: str):
         p = st.project(name)
