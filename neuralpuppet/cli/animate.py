@@ -17,8 +17,8 @@ from neuralpuppet.cli.options import (
     say,
     written_files,
 )
+from neuralpuppet.cli.inbetween import parse_formats
 
-FORMATS = ("png", "gif", "mp4", "sheet")
 ENGINES = ("gltf", "spine", "godot")
 #: frames shown in compare.png
 COMPARE_FRAMES = 4
@@ -66,16 +66,6 @@ def add_parser(sub) -> argparse.ArgumentParser:
     return p
 
 
-def _formats(text: str) -> list[str]:
-    from neuralpuppet.errors import InputError
-
-    wanted = [f.strip().lower() for f in text.split(",") if f.strip()]
-    bad = [f for f in wanted if f not in FORMATS]
-    if bad or not wanted:
-        raise InputError(f"--format {text!r}: choose from {','.join(FORMATS)}")
-    return wanted
-
-
 def run(args) -> int:
     import numpy as np
     import torch
@@ -90,7 +80,7 @@ def run(args) -> int:
     from neuralpuppet.pipeline import Pipeline
     from neuralpuppet.utils.io import write_image, write_json
 
-    formats = _formats(args.format)
+    formats = parse_formats(args.format)
     for flag, v in (("--alpha-reg", args.alpha_reg), ("--alpha-joints", args.alpha_joints)):
         if not (np.isfinite(v) and v >= 0):
             raise InputError(f"{flag} must be a number >= 0, got {v}")

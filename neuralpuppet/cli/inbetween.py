@@ -100,7 +100,8 @@ def _composite_wild(model: DeformationModel, res, seq, originals, transforms, st
     return written
 
 
-def _formats(text: str, explicit: bool) -> list[str]:
+def parse_formats(text: str) -> list[str]:
+    """The ``--format`` list of an image-sequence command (``inbetween``, ``animate``)."""
     from neuralpuppet.errors import InputError
 
     wanted = [f.strip().lower() for f in text.split(",") if f.strip()]
@@ -123,7 +124,7 @@ def run(args) -> int:
     from neuralpuppet.utils.io import write_json
     from neuralpuppet.wild.data import crops_as_images, crops_for_images, is_wild_run
 
-    formats = _formats(args.format, True)
+    formats = parse_formats(args.format)
     if len(args.keyframes) < 2:
         raise InputError("inbetween needs at least two keyframes")
     if args.steps < 0:
