@@ -20,7 +20,7 @@ from PIL import Image
 
 from neuralpuppet.cli import main
 from neuralpuppet.errors import InputError
-from test_mocap_synth import BASE, write_bvh, write_character, write_configs
+from test_mocap_synth import BASE, _one_line_error, write_bvh, write_character, write_configs
 
 
 # ---------------------------------------------------------------------------------------------
@@ -202,15 +202,6 @@ def test_warm_start_lowers_jitter(mocap_run):
     runs = {w: pose_sequence(model, z0, controls, targets, steps=4, warm_start=w) for w in (True, False)}
     j = {w: jitter(r.vertices.numpy() * S) for w, r in runs.items()}
     assert j[True] < j[False], j
-
-
-def _one_line_error(argv, capsys, *words):
-    capsys.readouterr()
-    assert main(argv) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error: "), err
-    for w in words:
-        assert w in err[0], err[0]
 
 
 def test_bad_input_one_line(mocap_run, tmp_path, capsys):

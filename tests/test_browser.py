@@ -49,18 +49,17 @@ def driver():
     d.quit()
 
 
-@pytest.fixture(scope="module")
-def studio(tmp_path_factory):
-    """A real ``serve`` start screen on 127.0.0.1 over a fresh workspace, and a frames folder."""
+def live_studio(root: Path, frames: int):
+    """A real ``serve`` start screen on 127.0.0.1 over a fresh workspace in ``root``, and a
+    frames folder of a synth character with ``frames`` frames: a generator for a fixture, which
+    yields ``{"url", "frames", "workspace", "root"}`` and stops the server after."""
     import uvicorn
 
     from neuralpuppet.data.synth import SynthConfig, synthesize, write_character
     from neuralpuppet.serve.studio import create_studio
 
     _need_browser()
-    root = tmp_path_factory.mktemp("studio")
-    char = synthesize(SynthConfig(frames=12, size=64, seed=3))
-    folder = write_character(char, root / "char")
+    folder = write_character(synthesize(SynthConfig(frames=frames, size=64, seed=3)), root / "char")
     sock = socket.socket()
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
@@ -73,6 +72,12 @@ def studio(tmp_path_factory):
            "root": root}
     server.should_exit = True
     t.join(15)
+
+
+@pytest.fixture(scope="module")
+def studio(tmp_path_factory):
+    """The start screen over a 12-frame character (:func:`live_studio`)."""
+    yield from live_studio(tmp_path_factory.mktemp("studio"), 12)
 
 
 def shot(d, name: str) -> Path:

@@ -12,14 +12,12 @@ from __future__ import annotations
 
 import io
 import json
-import socket
-import threading
 import time
 
 import numpy as np
 import pytest
 from PIL import Image
-from test_browser import _need_browser, by_id, wait
+from test_browser import _need_browser, by_id, live_studio, wait
 
 from neuralpuppet.serve.headless import drag_on, launch
 
@@ -36,25 +34,8 @@ def driver():
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    import uvicorn
-
-    from neuralpuppet.data.synth import SynthConfig, synthesize, write_character
-    from neuralpuppet.serve.studio import create_studio
-
-    _need_browser()
-    root = tmp_path_factory.mktemp("studio_page")
-    folder = write_character(synthesize(SynthConfig(frames=6, size=64, seed=3)), root / "char")
-    sock = socket.socket()
-    sock.bind(("127.0.0.1", 0))
-    server = uvicorn.Server(uvicorn.Config(create_studio(root / "workspace"), log_level="error"))
-    t = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-    t.start()
-    while not server.started:
-        time.sleep(0.05)
-    url = f"http://127.0.0.1:{sock.getsockname()[1]}/"
-    yield {"url": url, "frames": folder / "frames", "workspace": root / "workspace", "root": root}
-    server.should_exit = True
-    t.join(15)
+    """The start screen over a 6-frame character (:func:`test_browser.live_studio`)."""
+    yield from live_studio(tmp_path_factory.mktemp("studio_page"), 6)
 
 
 # ---- helpers ------------------------------------------------------------------------------------
